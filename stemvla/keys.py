@@ -1,0 +1,71 @@
+"""Every tensordict key StemVLA reads or writes, spelled once.
+
+Keys that torchrl's VLA schema already names are re-exported from :mod:`torchrl.data.vla`;
+the ones StemVLA adds are defined here. Import keys from this module, never spell them inline.
+
+Example:
+    >>> from stemvla import keys
+    >>> keys.ACTION_CHUNK
+    ('vla_action', 'chunk')
+"""
+
+from __future__ import annotations
+
+from torchrl.data.vla import (
+    ACTION_CHUNK_KEY as ACTION_CHUNK,
+)
+from torchrl.data.vla import (
+    ACTION_IS_PAD_KEY as ACTION_IS_PAD,
+)
+from torchrl.data.vla import (
+    ACTION_KEY as ACTION,
+)
+from torchrl.data.vla import (
+    IMAGE_KEY as IMAGE,
+)
+from torchrl.data.vla import (
+    INSTRUCTION_KEY as INSTRUCTION,
+)
+from torchrl.data.vla import (
+    STATE_KEY as STATE,
+)
+from torchrl.data.vla import (
+    VLA_ACTION_KEY as VLA_ACTION,
+)
+
+# --- observations (env / dataset) -------------------------------------------------------------
+WRIST_IMAGE = ("observation", "wrist_image")  # uint8 [3,H,W]
+
+# --- history (frame-history transform / sampler) ----------------------------------------------
+HISTORY_IMAGE = ("history", "image")  # uint8 [T,3,H,W]
+HISTORY_GEOMETRY = ("history", "geometry")  # float [T,P,Cg]: cached per-frame VGGT features
+HISTORY_MASK = ("history", "mask")  # bool [T]: True where the frame is real (not start padding)
+
+# --- tokens (encoders) -------------------------------------------------------------------------
+TOKENS_HISTORY = ("tokens", "history")  # float [T*q, D]
+TOKENS_TEXT = ("tokens", "text")  # float [N_text, D]
+TOKENS_STATE = ("tokens", "state")  # float [1, D]
+TOKENS_IMAGE = ("tokens", "image")  # float [N_img, D] (agentview + wrist)
+TEXT_EMBEDDING = ("text", "embedding")  # float [E]: cached frozen text-encoder output
+
+# --- latents (backbone) -------------------------------------------------------------------------
+LATENT_GEOMETRY = ("latent", "geometry")  # float [9, D]
+LATENT_ACTION = ("latent", "action")  # float [q_a, D]
+
+# --- training heads ----------------------------------------------------------------------------
+PRED_FUTURE_GEOMETRY = ("prediction", "future_geometry")
+PRED_FUTURE_IMAGE = ("prediction", "future_image")
+TARGET_FUTURE_GEOMETRY = ("target", "future_geometry")
+TARGET_FUTURE_IMAGE = ("target", "future_image")
+
+# --- actor extras (on-policy RL) ---------------------------------------------------------------
+ACTION_CHAIN = ("vla_action", "chain")  # float [K+1, n, A]: the sampled denoising chain x_K..x_0
+ACTION_CHAIN_LOG_PROB = ("vla_action", "chain_log_prob")  # float [K]: per-step Gaussian log-prob
+ACTION_NOISE = ("vla_action", "noise")  # float [n, A]: the initial noise x_K (for replay)
+
+# --- bookkeeping ---------------------------------------------------------------------------------
+SUCCESS = "success"
+EPISODE = ("collector", "traj_ids")
+TASK_ID = "task_id"
+
+__all__ = [name for name in dir() if name.isupper()]
