@@ -67,5 +67,7 @@ ACTION_NOISE = ("vla_action", "noise")  # float [n, A]: the initial noise x_K (f
 SUCCESS = "success"
 EPISODE = ("collector", "traj_ids")
 TASK_ID = "task_id"
+FRAME_INDEX = "frame_index"  # int64: index of a frame within its episode (dataset frames)
+DONE = ("next", "done")  # bool [1]: True on the last frame of an episode (torchrl convention)
 
 __all__ = [name for name in dir() if name.isupper()]
