@@ -1,0 +1,737 @@
+"""Action heads: a DiT (epsilon prediction, DDIM sampling) and a flow-matching actor (Euler sampling).
+
+Both read the backbone's action latents ``("latent","action") [..., q, D]`` and write a normalized
+action chunk ``("vla_action","chunk") [..., n, A]``; any number of leading batch dims (also none).
+Both wrap the same tensor-level transformer, :class:`~stemvla.modules.dit.ChunkDiT`, at ``actor.net``.
+
+**RL support** (DPPO for the DiT, ReinFlow / Flow-SDE for the flow head). With ``return_chain=True``
+sampling turns every denoising step ``k = 0..K-1`` (``x_K -> ... -> x_0``) into a Gaussian transition
+``x_{k+1} ~ N(loc_k(x_k, cond), scale_k^2)`` with ``scale_k >= min_std`` (DPPO floor, 0.1), and also
+writes
+
+- ``ACTION_CHAIN  [..., K+1, n, A]``: ``x_K, ..., x_0`` (chain index 0 is the initial noise, the last
+  entry is the chunk);
+- ``ACTION_CHAIN_LOG_PROB [..., K, n]``: per-step, **per-chunk-step** Gaussian log-densities, summed
+  over the action dims ``A`` only, so that a loss can keep the executed prefix of the chunk and
+  choose a sum or a mean (DPPO averages, RLinf sums);
+- ``ACTION_NOISE [..., n, A]``: ``x_K``.
+
+:meth:`chain_log_prob` recomputes the same numbers, differentiably, from ``cond`` and a stored chain
+(``steps=slice(K - K', None)`` keeps only the last ``K'`` denoising steps, DPPO's fine-tuned ones);
+:meth:`chain_dist` returns the per-step ``Normal`` (entropy, KL). Sampling itself runs under
+``torch.no_grad``. The network has no dropout by default, which keeps the first PPO ratio at 1.
+
+Example:
+    >>> import torch
+    >>> from tensordict import TensorDict
+    >>> from stemvla import keys
+    >>> from stemvla.modules.actors import DiTActor
+    >>> actor = DiTActor(cond_dim=16, chunk_len=4, num_cond_tokens=3, hidden_dim=32, depth=1)
+    >>> td = TensorDict({keys.LATENT_ACTION: torch.randn(2, 3, 16)}, batch_size=[2])
+    >>> actor(td, seed=0)[keys.ACTION_CHUNK].shape
+    torch.Size([2, 4, 7])
+    >>> rl = actor.get_new_version(return_chain=True)
+    >>> out = rl(td, seed=0)
+    >>> out[keys.ACTION_CHAIN].shape, out[keys.ACTION_CHAIN_LOG_PROB].shape
+    (torch.Size([2, 11, 4, 7]), torch.Size([2, 10, 4]))
+    >>> lp = rl.chain_log_prob(td[keys.LATENT_ACTION], out[keys.ACTION_CHAIN])
+    >>> bool(torch.allclose(lp, out[keys.ACTION_CHAIN_LOG_PROB], atol=1e-4))
+    True
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+
+from stemvla import keys as K
+from stemvla._checks import StemVLAInputError, check_tensor, check_value
+from stemvla.modules.dit import ChunkDiT
+from stemvla.modules.noise_schedule import (
+    BETA_SCHEDULES,
+    FLOW_NOISE_METHODS,
+    TIMESTEP_SPACINGS,
+    alphas_cumprod,
+    ddim_coefficients,
+    ddim_timesteps,
+    flow_sde_sigma,
+    flow_time_grid,
+)
+
+__all__ = ["ActorKeys", "DiTActor", "FlowMatchingActor", "gaussian_log_prob"]
+
+NestedKey = str | tuple[str, ...]
+Steps = slice | Sequence[int] | None
+
+_LOG_SQRT_2PI = 0.5 * math.log(2 * math.pi)
+
+
+def gaussian_log_prob(x: torch.Tensor, loc: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:
+    """Elementwise ``log N(x; loc, scale^2)`` (the one formula used for sampling and re-evaluation).
+
+    Example:
+        >>> round(float(gaussian_log_prob(torch.zeros(()), torch.zeros(()), torch.ones(()))), 4)
+        -0.9189
+    """
+    return -((x - loc) ** 2) / (2 * scale**2) - torch.log(scale) - _LOG_SQRT_2PI
+
+
+@dataclass
+class ActorKeys:
+    """Tensordict keys of an actor; pass an instance or a dict of overrides as ``keys=``.
+
+    Example:
+        >>> ActorKeys(condition="cond").chunk
+        ('vla_action', 'chunk')
+    """
+
+    condition: NestedKey = K.LATENT_ACTION
+    chunk: NestedKey = K.ACTION_CHUNK
+    chain: NestedKey = K.ACTION_CHAIN
+    chain_log_prob: NestedKey = K.ACTION_CHAIN_LOG_PROB
+    noise: NestedKey = K.ACTION_NOISE
+
+
+class _ChunkActor(TensorDictModuleBase):
+    """Shared machinery: keys, input checks, the sampling loop, chain log-probabilities."""
+
+    net: ChunkDiT
+
+    def __init__(
+        self,
+        cond_dim: int,
+        chunk_len: int,
+        action_dim: int,
+        num_cond_tokens: int,
+        *,
+        hidden_dim: int,
+        depth: int,
+        num_heads: int,
+        mlp_ratio: float,
+        dropout: float,
+        adaln: bool,
+        num_inference_steps: int,
+        clip_sample: float | None,
+        return_chain: bool,
+        min_std: float,
+        noise_clip: float | None,
+        keys: ActorKeys | Mapping[str, NestedKey] | None,
+    ) -> None:
+        super().__init__()
+        self.net = ChunkDiT(
+            action_dim,
+            chunk_len,
+            cond_dim,
+            num_cond_tokens,
+            hidden_dim=hidden_dim,
+            depth=depth,
+            num_heads=num_heads,
+            mlp_ratio=mlp_ratio,
+            dropout=dropout,
+            adaln=adaln,
+        )
+        self.cond_dim = cond_dim
+        self.chunk_len = chunk_len
+        self.action_dim = action_dim
+        self.num_cond_tokens = num_cond_tokens
+        self.num_inference_steps = int(num_inference_steps)
+        self.clip_sample = clip_sample
+        self.return_chain = bool(return_chain)
+        self.min_std = float(min_std)
+        self.noise_clip = noise_clip
+        if min_std <= 0:
+            raise ValueError(f"min_std must be > 0 (the RL std floor), got {min_std}")
+        if keys is None:
+            keys = ActorKeys()
+        elif isinstance(keys, Mapping):
+            keys = ActorKeys(**keys)
+        self.keys = dataclasses.replace(keys)
+        self._update_keys()
+
+    # ------------------------------------------------------------------ keys
+    def _update_keys(self) -> None:
+        self.in_keys = [self.keys.condition]
+        out = [self.keys.chunk]
+        if self.return_chain:
+            out += [self.keys.chain, self.keys.chain_log_prob, self.keys.noise]
+        self.out_keys = out
+
+    def set_keys(self, **kwargs: NestedKey) -> None:
+        """Change tensordict keys in place (names of :class:`ActorKeys`); ``None`` resets to default.
+
+        Example:
+            >>> actor = FlowMatchingActor(cond_dim=8, chunk_len=2, hidden_dim=16, depth=1)
+            >>> actor.set_keys(chunk="my_chunk"); actor.out_keys
+            ['my_chunk']
+        """
+        fields = {f.name for f in dataclasses.fields(ActorKeys)}
+        for name, value in kwargs.items():
+            if name not in fields:
+                raise ValueError(f"{name!r} is not an actor key; accepted keys are {sorted(fields)}")
+            setattr(self.keys, name, getattr(ActorKeys(), name) if value is None else value)
+        self._update_keys()
+
+    _RUNTIME = ("return_chain", "num_inference_steps", "min_std", "noise_clip", "clip_sample")
+
+    def get_new_version(self, **kwargs: object) -> _ChunkActor:
+        """Shallow copy that shares ``net`` (and the schedule) with changed runtime settings.
+
+        Accepted: ``return_chain``, ``num_inference_steps``, ``min_std``, ``noise_clip``,
+        ``clip_sample``, ``keys`` and the subclass's sampling options (``eta``/``rl_eta`` for the DiT,
+        ``noise_method``/``noise_std``/``noise_level`` for the flow actor).
+
+        Example:
+            >>> actor = DiTActor(cond_dim=8, chunk_len=2, hidden_dim=16, depth=1)
+            >>> rl = actor.get_new_version(return_chain=True)
+            >>> rl.net is actor.net, len(rl.out_keys), len(actor.out_keys)
+            (True, 4, 1)
+        """
+        allowed = set(self._RUNTIME) | set(self._EXTRA_RUNTIME) | {"keys"}
+        bad = set(kwargs) - allowed
+        if bad:
+            raise ValueError(f"get_new_version: unknown settings {sorted(bad)}; accepted {sorted(allowed)}")
+        new = copy.copy(self)
+        for attr in ("_modules", "_parameters", "_buffers", "_forward_hooks", "_forward_pre_hooks"):
+            new.__dict__[attr] = copy.copy(self.__dict__[attr])
+        new.keys = dataclasses.replace(self.keys)
+        for name, value in kwargs.items():
+            if name == "keys":
+                value = ActorKeys(**value) if isinstance(value, Mapping) else dataclasses.replace(value)
+            setattr(new, name, value)
+        new._validate()
+        new._update_keys()
+        return new
+
+    _EXTRA_RUNTIME: tuple[str, ...] = ()
+
+    def _validate(self) -> None:
+        if self.min_std <= 0:
+            raise ValueError(f"min_std must be > 0 (the RL std floor), got {self.min_std}")
+        if self.num_inference_steps < 1:
+            raise ValueError(f"num_inference_steps must be >= 1, got {self.num_inference_steps}")
+
+    # ---------------------------------------------------------------- checks
+    @property
+    def _name(self) -> str:
+        return type(self).__name__
+
+    def _check_cond(self, cond: torch.Tensor, key: NestedKey | None = None) -> torch.Tensor:
+        return check_value(
+            cond,
+            self.keys.condition if key is None else key,
+            trailing_shape=(self.num_cond_tokens, self.cond_dim),
+            floating=True,
+            module=self._name,
+        )
+
+    def _check_chain(self, cond: torch.Tensor, chain: torch.Tensor) -> torch.Tensor:
+        chain = check_value(
+            chain,
+            self.keys.chain,
+            trailing_shape=(self.num_inference_steps + 1, self.chunk_len, self.action_dim),
+            floating=True,
+            module=self._name,
+        )
+        if chain.shape[:-3] != cond.shape[:-2]:
+            raise StemVLAInputError(
+                f"{self._name}: input {self.keys.chain!r} has batch dims {list(chain.shape[:-3])}, expected "
+                f"those of {self.keys.condition!r}: {list(cond.shape[:-2])}"
+            )
+        return chain
+
+    # ------------------------------------------------------ subclass hooks
+    def _grid(self, rl: bool, device: torch.device, dtype: torch.dtype) -> dict[str, torch.Tensor]:
+        raise NotImplementedError
+
+    def _transition(
+        self, x: torch.Tensor, k: torch.Tensor, cond: torch.Tensor, grid: dict[str, torch.Tensor]
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(loc, scale)`` of ``x_{k+1} | x_k``; ``x [M, n, A]``, ``k [M]`` long, ``cond [M, q, D]``."""
+        raise NotImplementedError
+
+    def _deterministic(self) -> bool:
+        """True when plain (non-RL) sampling injects no noise after ``x_K``."""
+        raise NotImplementedError
+
+    # -------------------------------------------------------------- sampling
+    @staticmethod
+    def _randn(
+        shape: tuple[int, ...], generator: torch.Generator | None, device: torch.device, dtype: torch.dtype
+    ) -> torch.Tensor:
+        if generator is None:
+            return torch.randn(shape, device=device, dtype=dtype)
+        return torch.randn(shape, generator=generator, device=generator.device, dtype=dtype).to(device)
+
+    @torch.no_grad()
+    def sample(
+        self,
+        cond: torch.Tensor,
+        *,
+        return_chain: bool | None = None,
+        generator: torch.Generator | None = None,
+        seed: int | None = None,
+        noise: torch.Tensor | None = None,
+    ) -> dict[str, torch.Tensor]:
+        """Sample a chunk from ``cond [..., q, D]`` (tensor level, no tensordict).
+
+        Returns a dict with ``"chunk" [..., n, A]`` and, with ``return_chain``, ``"chain"``,
+        ``"chain_log_prob"`` and ``"noise"`` (shapes in the module docstring). ``seed`` makes a fresh
+        CPU generator (results then do not depend on the device's RNG); ``noise`` fixes ``x_K``.
+
+        Example:
+            >>> actor = FlowMatchingActor(cond_dim=8, chunk_len=2, hidden_dim=16, depth=1)
+            >>> a = actor.sample(torch.randn(3, 1, 8), seed=1)["chunk"]
+            >>> b = actor.sample(torch.randn(3, 1, 8), seed=1)["chunk"]
+            >>> a.shape, bool((a == b).all())
+            (torch.Size([3, 2, 7]), True)
+        """
+        rl = self.return_chain if return_chain is None else bool(return_chain)
+        cond = self._check_cond(cond)
+        if seed is not None:
+            generator = torch.Generator().manual_seed(int(seed))
+        lead = cond.shape[:-2]
+        n, a, q = self.chunk_len, self.action_dim, self.num_cond_tokens
+        dtype = torch.float64 if cond.dtype == torch.float64 else torch.float32
+        device = cond.device
+        c = cond.reshape(-1, q, self.cond_dim)
+        m = c.shape[0]
+        if noise is None:
+            x = self._randn((m, n, a), generator, device, dtype)
+        else:
+            noise = check_value(
+                noise, self.keys.noise, trailing_shape=(n, a), floating=True, module=self._name
+            )
+            x = noise.to(device=device, dtype=dtype).expand(*lead, n, a).reshape(m, n, a)
+        grid = self._grid(rl, device, dtype)
+        deterministic = not rl and self._deterministic()
+        chain, log_probs = [x], []
+        steps = self.num_inference_steps
+        for k in range(steps):
+            kk = torch.full((m,), k, dtype=torch.long, device=device)
+            loc, scale = self._transition(x, kk, c, grid)
+            if deterministic:
+                x = loc
+            else:
+                z = self._randn((m, n, a), generator, device, dtype)
+                if self.noise_clip is not None:
+                    z = z.clamp(-self.noise_clip, self.noise_clip)
+                x = loc + scale * z
+            if k == steps - 1 and self.clip_sample is not None:
+                x = x.clamp(-self.clip_sample, self.clip_sample)
+            if rl:
+                log_probs.append(gaussian_log_prob(x, loc, scale).sum(-1))
+            chain.append(x)
+        out = {"chunk": x.reshape(*lead, n, a)}
+        if rl:
+            out["chain"] = torch.stack(chain, dim=1).reshape(*lead, steps + 1, n, a)
+            out["chain_log_prob"] = torch.stack(log_probs, dim=1).reshape(*lead, steps, n)
+            out["noise"] = chain[0].reshape(*lead, n, a)
+        return out
+
+    def forward(
+        self,
+        tensordict: TensorDictBase,
+        *,
+        generator: torch.Generator | None = None,
+        seed: int | None = None,
+        return_chain: bool | None = None,
+    ) -> TensorDictBase:
+        """Read the condition, sample, write the chunk (and the chain entries in RL mode)."""
+        cond = check_tensor(
+            tensordict,
+            self.keys.condition,
+            trailing_shape=(self.num_cond_tokens, self.cond_dim),
+            floating=True,
+            module=self._name,
+        )
+        out = self.sample(cond, return_chain=return_chain, generator=generator, seed=seed)
+        tensordict.set(self.keys.chunk, out["chunk"])
+        if "chain" in out:
+            tensordict.set(self.keys.chain, out["chain"])
+            tensordict.set(self.keys.chain_log_prob, out["chain_log_prob"])
+            tensordict.set(self.keys.noise, out["noise"])
+        return tensordict
+
+    # ------------------------------------------------------------ log-probs
+    def _step_indices(self, steps: Steps, device: torch.device) -> torch.Tensor:
+        idx = list(range(self.num_inference_steps))
+        if steps is None:
+            chosen = idx
+        elif isinstance(steps, slice):
+            chosen = idx[steps]
+        else:
+            chosen = [idx[int(s)] for s in steps]
+        if not chosen:
+            raise ValueError(f"{self._name}: steps={steps!r} selects no denoising step")
+        return torch.tensor(chosen, dtype=torch.long, device=device)
+
+    def chain_dist(
+        self, cond: torch.Tensor, chain: torch.Tensor, *, steps: Steps = None
+    ) -> torch.distributions.Normal:
+        """Per-step Gaussians of the RL sampler given a stored chain, ``batch_shape [..., K', n, A]``.
+
+        ``steps`` indexes denoising transitions ``k`` (``x_k -> x_{k+1}`` in chain order; ``k=K-1``
+        produces the chunk): ``None`` (all), a ``slice`` such as ``slice(-3, None)`` or a list of ints.
+        Differentiable in the parameters and ``cond``; the chain itself is treated as data.
+
+        Example:
+            >>> actor = DiTActor(cond_dim=8, chunk_len=2, hidden_dim=16, depth=1, return_chain=True)
+            >>> cond = torch.randn(3, 1, 8)
+            >>> chain = actor.sample(cond, seed=0)["chain"]
+            >>> d = actor.chain_dist(cond, chain, steps=slice(-2, None))
+            >>> d.loc.shape, float(d.scale.min())
+            (torch.Size([3, 2, 2, 7]), 0.10000000149011612)
+        """
+        dist, _ = self._chain_dist_and_target(cond, chain, steps)
+        return dist
+
+    def _chain_dist_and_target(
+        self, cond: torch.Tensor, chain: torch.Tensor, steps: Steps
+    ) -> tuple[torch.distributions.Normal, torch.Tensor]:
+        cond = self._check_cond(cond)
+        chain = self._check_chain(cond, chain)
+        lead = cond.shape[:-2]
+        n, a, q, d = self.chunk_len, self.action_dim, self.num_cond_tokens, self.cond_dim
+        dtype = chain.dtype if chain.dtype in (torch.float32, torch.float64) else torch.float32
+        chain = chain.to(dtype)
+        idx = self._step_indices(steps, chain.device)
+        kp = idx.numel()
+        x_in = chain.index_select(-3, idx)  # [..., K', n, A]
+        x_out = chain.index_select(-3, idx + 1)
+        c = cond.unsqueeze(-3).expand(*lead, kp, q, d).reshape(-1, q, d)
+        kk = idx.expand(*lead, kp).reshape(-1)
+        grid = self._grid(True, chain.device, dtype)
+        loc, scale = self._transition(x_in.reshape(-1, n, a), kk, c, grid)
+        loc = loc.reshape(*lead, kp, n, a)
+        scale = scale.reshape(*lead, kp, n, a)
+        return torch.distributions.Normal(loc, scale, validate_args=False), x_out
+
+    def chain_log_prob(self, cond: torch.Tensor, chain: torch.Tensor, *, steps: Steps = None) -> torch.Tensor:
+        """Per-step, per-chunk-step log-probs ``[..., K', n]`` of a stored chain (summed over ``A``).
+
+        Equals the ``ACTION_CHAIN_LOG_PROB`` written while sampling (up to float round-off) as long as
+        parameters and the RL settings are unchanged, so ``exp(new - old)`` is the PPO ratio.
+
+        Example:
+            >>> actor = FlowMatchingActor(cond_dim=8, chunk_len=2, hidden_dim=16, depth=1, return_chain=True)
+            >>> cond = torch.randn(3, 1, 8)
+            >>> out = actor.sample(cond, seed=0)
+            >>> lp = actor.chain_log_prob(cond, out["chain"])
+            >>> lp.shape, bool(torch.allclose(lp, out["chain_log_prob"], atol=1e-4))
+            (torch.Size([3, 10, 2]), True)
+        """
+        dist, x_out = self._chain_dist_and_target(cond, chain, steps)
+        return gaussian_log_prob(x_out, dist.loc, dist.scale).sum(-1)
+
+    def log_prob(self, tensordict: TensorDictBase, *, steps: Steps = None) -> torch.Tensor:
+        """:meth:`chain_log_prob` reading the condition and chain keys from ``tensordict``.
+
+        Example:
+            >>> from tensordict import TensorDict
+            >>> actor = DiTActor(cond_dim=8, chunk_len=2, hidden_dim=16, depth=1, return_chain=True)
+            >>> td = actor(TensorDict({("latent", "action"): torch.randn(4, 1, 8)}, [4]), seed=0)
+            >>> actor.log_prob(td, steps=[9]).shape
+            torch.Size([4, 1, 2])
+        """
+        cond = check_tensor(tensordict, self.keys.condition, floating=True, module=self._name)
+        chain = check_tensor(tensordict, self.keys.chain, floating=True, module=self._name)
+        return self.chain_log_prob(cond, chain, steps=steps)
+
+
+class DiTActor(_ChunkActor):
+    """Diffusion-transformer action head: epsilon prediction, DDIM sampling.
+
+    Training (see :class:`~stemvla.objectives.action.DiffusionActionLoss`): ``x_t = sqrt(abar_t) x_0 +
+    sqrt(1 - abar_t) eps`` over ``num_train_steps`` (default 100, cosine ``squaredcos_cap_v2``), MSE on
+    ``eps``. Sampling: DDIM over ``num_inference_steps`` (default 10) timesteps (``leading`` spacing:
+    90, 80, ..., 0; ``trailing`` starts at 99, where the cosine ``abar`` is ~2e-7, and needs
+    ``clip_sample``), ``eta`` (default 0, deterministic). ``clip_sample`` clamps each ``x0`` estimate
+    and the output chunk to ``[-clip_sample, clip_sample]``.
+
+    RL mode (``return_chain=True``): DPPO's DDIM branch. Step ``k`` is ``N(mu_k, max(sigma_k,
+    min_std)^2)`` where ``mu_k = sqrt(abar_prev) x0_hat + sqrt(1 - abar_prev - sigma_k^2) eps_hat`` and
+    ``sigma_k`` is the DDIM sigma for ``rl_eta`` (default: ``eta``); with ``eta = 0`` the deterministic
+    step gets ``min_std`` as exploration noise. ``noise_clip`` clamps the standard-normal draws
+    (DPPO: 3); the log-prob stays the untruncated Gaussian density.
+
+    Args:
+        cond_dim: ``D`` of the action latents. chunk_len: ``n``. action_dim: ``A`` (default 7).
+        num_cond_tokens: ``q`` (number of action latents; default 1).
+
+    Keyword Args:
+        hidden_dim, depth, num_heads, mlp_ratio, dropout, adaln: the transformer
+            (:class:`~stemvla.modules.dit.ChunkDiT`).
+        num_train_steps, beta_schedule, timestep_spacing, num_inference_steps, eta, clip_sample: above.
+        return_chain, min_std, rl_eta, noise_clip: RL sampling (above).
+        keys: :class:`ActorKeys` or a dict of overrides.
+
+    Example:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> actor = DiTActor(cond_dim=16, chunk_len=3, num_cond_tokens=2, hidden_dim=32, depth=1)
+        >>> td = TensorDict({("latent", "action"): torch.randn(2, 3, 2, 16)}, batch_size=[2, 3])
+        >>> actor(td)["vla_action", "chunk"].shape
+        torch.Size([2, 3, 3, 7])
+    """
+
+    _EXTRA_RUNTIME = ("eta", "rl_eta", "timestep_spacing")
+
+    def __init__(
+        self,
+        cond_dim: int,
+        chunk_len: int,
+        action_dim: int = 7,
+        num_cond_tokens: int = 1,
+        *,
+        hidden_dim: int = 256,
+        depth: int = 4,
+        num_heads: int = 4,
+        mlp_ratio: float = 4.0,
+        dropout: float = 0.0,
+        adaln: bool = True,
+        num_train_steps: int = 100,
+        beta_schedule: str = "squaredcos_cap_v2",
+        timestep_spacing: str = "leading",
+        num_inference_steps: int = 10,
+        eta: float = 0.0,
+        clip_sample: float | None = None,
+        return_chain: bool = False,
+        min_std: float = 0.1,
+        rl_eta: float | None = None,
+        noise_clip: float | None = None,
+        keys: ActorKeys | Mapping[str, NestedKey] | None = None,
+    ) -> None:
+        if beta_schedule not in BETA_SCHEDULES:
+            raise ValueError(f"unknown beta_schedule {beta_schedule!r}; expected one of {BETA_SCHEDULES}")
+        super().__init__(
+            cond_dim,
+            chunk_len,
+            action_dim,
+            num_cond_tokens,
+            hidden_dim=hidden_dim,
+            depth=depth,
+            num_heads=num_heads,
+            mlp_ratio=mlp_ratio,
+            dropout=dropout,
+            adaln=adaln,
+            num_inference_steps=num_inference_steps,
+            clip_sample=clip_sample,
+            return_chain=return_chain,
+            min_std=min_std,
+            noise_clip=noise_clip,
+            keys=keys,
+        )
+        self.num_train_steps = int(num_train_steps)
+        self.beta_schedule = beta_schedule
+        self.timestep_spacing = timestep_spacing
+        self.eta = float(eta)
+        self.rl_eta = rl_eta
+        self._abar64 = alphas_cumprod(self.num_train_steps, beta_schedule)
+        self.register_buffer("alphas_cumprod", self._abar64.to(torch.float32), persistent=False)
+        self._validate()
+
+    def _validate(self) -> None:
+        super()._validate()
+        if self.timestep_spacing not in TIMESTEP_SPACINGS:
+            raise ValueError(
+                f"unknown timestep_spacing {self.timestep_spacing!r}; expected one of {TIMESTEP_SPACINGS}"
+            )
+        ddim_timesteps(self.num_train_steps, self.num_inference_steps, self.timestep_spacing)
+
+    # ------------------------------------------------------------ training
+    def add_noise(self, x0: torch.Tensor, noise: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+        """Forward process ``x_t = sqrt(abar_t) x0 + sqrt(1 - abar_t) noise``; ``t [...]`` long.
+
+        Example:
+            >>> actor = DiTActor(cond_dim=8, chunk_len=2, hidden_dim=16, depth=1)
+            >>> x0 = torch.ones(4, 2, 7)
+            >>> actor.add_noise(x0, torch.zeros_like(x0), torch.zeros(4, dtype=torch.long)).mean() > 0.99
+            tensor(True)
+        """
+        ab = self.alphas_cumprod.to(x0.device)[t].to(x0.dtype)[..., None, None]
+        return ab.sqrt() * x0 + (1 - ab).sqrt() * noise
+
+    # ------------------------------------------------------------ sampling
+    def _deterministic(self) -> bool:
+        return self.eta == 0.0
+
+    def _grid(self, rl: bool, device: torch.device, dtype: torch.dtype) -> dict[str, torch.Tensor]:
+        ts = ddim_timesteps(self.num_train_steps, self.num_inference_steps, self.timestep_spacing)
+        eta = self.eta if not rl or self.rl_eta is None else float(self.rl_eta)
+        ab_t, ab_prev, sigma = ddim_coefficients(self._abar64, ts, eta)
+        scale = sigma.clamp_min(self.min_std) if rl else sigma
+        dir_coef = (1 - ab_prev - sigma**2).clamp_min(0).sqrt()
+        g = {
+            "t": torch.tensor(ts, dtype=torch.float64),
+            "sqrt_ab": ab_t.sqrt(),
+            "sqrt_1m_ab": (1 - ab_t).sqrt(),
+            "sqrt_ab_prev": ab_prev.sqrt(),
+            "dir_coef": dir_coef,
+            "scale": scale,
+        }
+        return {k: v.to(device=device, dtype=dtype) for k, v in g.items()}
+
+    def _transition(
+        self, x: torch.Tensor, k: torch.Tensor, cond: torch.Tensor, grid: dict[str, torch.Tensor]
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        eps = self.net(x, grid["t"][k], cond)
+        sa, s1a = grid["sqrt_ab"][k][:, None, None], grid["sqrt_1m_ab"][k][:, None, None]
+        x0 = (x - s1a * eps) / sa
+        if self.clip_sample is not None:
+            x0 = x0.clamp(-self.clip_sample, self.clip_sample)
+            eps = (x - sa * x0) / s1a
+        loc = grid["sqrt_ab_prev"][k][:, None, None] * x0 + grid["dir_coef"][k][:, None, None] * eps
+        return loc, grid["scale"][k][:, None, None].expand_as(loc)
+
+
+class FlowMatchingActor(_ChunkActor):
+    """Flow-matching action head: velocity prediction, Euler integration.
+
+    Convention (pi0-style): ``x_t = (1 - t) x_0 + t * noise`` with ``t = 1`` pure noise and ``t = 0``
+    the action; the net predicts ``v = noise - x_0`` (its time input is ``1000 t``). Sampling integrates
+    ``x_{t-dt} = x_t - dt * v(x_t, t)`` on ``t = 1, 1-1/K, ..., 0`` (``num_inference_steps = K``,
+    default 10). ``clip_sample`` clamps the output chunk.
+
+    RL mode (``return_chain=True``), ``noise_method``:
+
+    - ``"fixed"`` (default; ReinFlow with a fixed, state-independent std): ``x_{t-dt} ~ N(x_t - dt v,
+      max(noise_std, min_std)^2)``, default ``noise_std = 0.1``.
+    - ``"sde"`` (Flow-SDE, pi-RL/RLinf with every step stochastic): with ``x0 = x_t - t v``,
+      ``x1 = x_t + (1 - t) v``, ``sigma_t = noise_level sqrt(t / (1 - t))`` (default 0.5),
+      ``loc = x0 (1 - t') + x1 (t' - sigma_t^2 dt / (2 t))``, ``std = max(sqrt(dt) sigma_t, min_std)``.
+
+    A loss that wants RLinf's "one random stochastic step" can restrict :meth:`chain_log_prob` with
+    ``steps=[k]``. Arguments as :class:`DiTActor` where shared.
+
+    Example:
+        >>> import torch
+        >>> actor = FlowMatchingActor(cond_dim=16, chunk_len=3, hidden_dim=32, depth=1)
+        >>> actor.sample(torch.randn(16))["chunk"].shape
+        Traceback (most recent call last):
+        ...
+        stemvla._checks.StemVLAInputError: FlowMatchingActor: input ('latent', 'action') expected shape [..., 1, 16], got [16]
+        >>> actor.sample(torch.randn(1, 16))["chunk"].shape
+        torch.Size([3, 7])
+    """
+
+    _EXTRA_RUNTIME = ("noise_method", "noise_std", "noise_level")
+    TIME_SCALE = 1000.0
+
+    def __init__(
+        self,
+        cond_dim: int,
+        chunk_len: int,
+        action_dim: int = 7,
+        num_cond_tokens: int = 1,
+        *,
+        hidden_dim: int = 256,
+        depth: int = 4,
+        num_heads: int = 4,
+        mlp_ratio: float = 4.0,
+        dropout: float = 0.0,
+        adaln: bool = True,
+        num_inference_steps: int = 10,
+        clip_sample: float | None = None,
+        return_chain: bool = False,
+        min_std: float = 0.1,
+        noise_method: str = "fixed",
+        noise_std: float = 0.1,
+        noise_level: float = 0.5,
+        noise_clip: float | None = None,
+        keys: ActorKeys | Mapping[str, NestedKey] | None = None,
+    ) -> None:
+        super().__init__(
+            cond_dim,
+            chunk_len,
+            action_dim,
+            num_cond_tokens,
+            hidden_dim=hidden_dim,
+            depth=depth,
+            num_heads=num_heads,
+            mlp_ratio=mlp_ratio,
+            dropout=dropout,
+            adaln=adaln,
+            num_inference_steps=num_inference_steps,
+            clip_sample=clip_sample,
+            return_chain=return_chain,
+            min_std=min_std,
+            noise_clip=noise_clip,
+            keys=keys,
+        )
+        self.noise_method = noise_method
+        self.noise_std = float(noise_std)
+        self.noise_level = float(noise_level)
+        self._validate()
+
+    def _validate(self) -> None:
+        super()._validate()
+        if self.noise_method not in FLOW_NOISE_METHODS:
+            raise ValueError(
+                f"unknown noise_method {self.noise_method!r}; expected one of {FLOW_NOISE_METHODS}"
+            )
+
+    # ------------------------------------------------------------ training
+    @staticmethod
+    def interpolate(x0: torch.Tensor, noise: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+        """``x_t = (1 - t) x0 + t noise`` with ``t [...]`` in ``[0, 1]``; the velocity target is ``noise - x0``.
+
+        Example:
+            >>> FlowMatchingActor.interpolate(torch.zeros(2, 1, 1), torch.ones(2, 1, 1), torch.tensor([0.25, 1.0]))
+            tensor([[[0.2500]],
+            <BLANKLINE>
+                    [[1.0000]]])
+        """
+        t = t.to(x0.dtype)[..., None, None]
+        return (1 - t) * x0 + t * noise
+
+    def velocity(self, x_t: torch.Tensor, t: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
+        """The velocity net at flow time ``t [...]`` in ``[0, 1]`` (``net`` gets ``1000 t``).
+
+        Example:
+            >>> actor = FlowMatchingActor(cond_dim=8, chunk_len=2, hidden_dim=16, depth=1)
+            >>> actor.velocity(torch.randn(5, 2, 7), torch.rand(5), torch.randn(5, 1, 8)).shape
+            torch.Size([5, 2, 7])
+        """
+        return self.net(x_t, t * self.TIME_SCALE, cond)
+
+    # ------------------------------------------------------------ sampling
+    def _deterministic(self) -> bool:
+        return True
+
+    def _grid(self, rl: bool, device: torch.device, dtype: torch.dtype) -> dict[str, torch.Tensor]:
+        grid = flow_time_grid(self.num_inference_steps)
+        t, t_next = grid[:-1], grid[1:]
+        dt = t - t_next
+        g = {"t": t, "t_next": t_next, "dt": dt}
+        if not rl:
+            g["scale"] = torch.zeros_like(t)
+        elif self.noise_method == "fixed":
+            g["scale"] = torch.full_like(t, max(self.noise_std, self.min_std))
+        else:
+            sigma = flow_sde_sigma(grid, self.noise_level)
+            g["sigma2"] = sigma**2
+            g["scale"] = (dt.sqrt() * sigma).clamp_min(self.min_std)
+        g["sde"] = torch.tensor(float(rl and self.noise_method == "sde"), dtype=torch.float64)
+        return {k: v.to(device=device, dtype=dtype) for k, v in g.items()}
+
+    def _transition(
+        self, x: torch.Tensor, k: torch.Tensor, cond: torch.Tensor, grid: dict[str, torch.Tensor]
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        t = grid["t"][k]
+        v = self.velocity(x, t, cond)
+        t, dt = t[:, None, None], grid["dt"][k][:, None, None]
+        if bool(grid["sde"]):
+            t_next = grid["t_next"][k][:, None, None]
+            x0 = x - t * v
+            x1 = x + (1 - t) * v
+            loc = x0 * (1 - t_next) + x1 * (t_next - grid["sigma2"][k][:, None, None] * dt / (2 * t))
+        else:
+            loc = x - dt * v
+        return loc, grid["scale"][k][:, None, None].expand_as(loc)
