@@ -1,7 +1,16 @@
-"""StemVLA: a torchrl-style library of vision-language-action blocks for LIBERO manipulation."""
+"""StemVLA: a torchrl-style library of vision-language-action blocks for LIBERO manipulation.
+
+Example:
+    >>> from stemvla import make_stemvla
+    >>> policy = make_stemvla("tiny")
+    >>> type(policy).__name__
+    'StemVLAPolicy'
+"""
 
 from stemvla import keys
+from stemvla.configs.model import StemVLAConfig, model_config
+from stemvla.modules.policy import StemVLAPolicy, make_stemvla
 
 __version__ = "0.1.0"
 
-__all__ = ["keys", "__version__"]
+__all__ = ["StemVLAConfig", "StemVLAPolicy", "keys", "make_stemvla", "model_config", "__version__"]

@@ -1,0 +1,54 @@
+"""StemVLA blocks: each a tensor-level ``nn.Module`` plus a TensorDict wrapper with declared keys."""
+
+from stemvla.modules.actors import DiTActor, FlowMatchingActor
+from stemvla.modules.backbone import StemBackbone, StemBackboneConfig, StemBackboneNet
+from stemvla.modules.heads import ForesightDecoderConfig, FutureGeometryHead, FutureImageHead
+from stemvla.modules.history_encoder import HistoryEncoder, HistoryEncoderNet
+from stemvla.modules.image_encoder import ImageEncoder, ImageEncoderConfig, ImageEncoderNet
+from stemvla.modules.policy import StemVLAPolicy, build_stemvla, make_stemvla
+from stemvla.modules.resampler import PerceiverResampler, PerceiverResamplerConfig, PerceiverResamplerModule
+from stemvla.modules.state_encoder import StateEncoder, StateEncoderConfig, StateEncoderNet
+from stemvla.modules.text_encoder import ByteTokenizer, TextEncoder, TextEncoderConfig, TextEncoderNet
+from stemvla.modules.vggt import (
+    VGGTAggregator,
+    VGGTAggregatorConfig,
+    VGGTFeatureEncoder,
+    VGGTFeatures,
+)
+from stemvla.modules.video_former import VideoFormer, VideoFormerConfig, VideoFormerModule
+
+__all__ = [
+    "ByteTokenizer",
+    "DiTActor",
+    "FlowMatchingActor",
+    "ForesightDecoderConfig",
+    "FutureGeometryHead",
+    "FutureImageHead",
+    "HistoryEncoder",
+    "HistoryEncoderNet",
+    "ImageEncoder",
+    "ImageEncoderConfig",
+    "ImageEncoderNet",
+    "PerceiverResampler",
+    "PerceiverResamplerConfig",
+    "PerceiverResamplerModule",
+    "StateEncoder",
+    "StateEncoderConfig",
+    "StateEncoderNet",
+    "StemBackbone",
+    "StemBackboneConfig",
+    "StemBackboneNet",
+    "StemVLAPolicy",
+    "TextEncoder",
+    "TextEncoderConfig",
+    "TextEncoderNet",
+    "VGGTAggregator",
+    "VGGTAggregatorConfig",
+    "VGGTFeatureEncoder",
+    "VGGTFeatures",
+    "VideoFormer",
+    "VideoFormerConfig",
+    "VideoFormerModule",
+    "build_stemvla",
+    "make_stemvla",
+]

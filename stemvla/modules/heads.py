@@ -83,7 +83,11 @@ class _HeadBase(TensorDictModuleBase):
 
     def _latents(self, td: TensorDictBase) -> torch.Tensor:
         lat = check_tensor(
-            td, self.in_keys[0], trailing_shape=(None, self._hidden), floating=True, module=type(self).__name__
+            td,
+            self.in_keys[0],
+            trailing_shape=(None, self._hidden),
+            floating=True,
+            module=type(self).__name__,
         )
         return lat.reshape(-1, *lat.shape[-2:])
 
@@ -125,7 +129,9 @@ class FutureImageHead(_HeadBase):
     ) -> None:
         super().__init__(in_key, out_key, config.hidden_size)
         if image_size % patch_size:
-            raise ValueError(f"FutureImageHead: image_size={image_size} is not a multiple of patch_size={patch_size}")
+            raise ValueError(
+                f"FutureImageHead: image_size={image_size} is not a multiple of patch_size={patch_size}"
+            )
         self.image_size = image_size
         self.patch_size = patch_size
         self.grid = image_size // patch_size

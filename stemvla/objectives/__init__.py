@@ -1,0 +1,14 @@
+"""StemVLA losses in torchrl ``LossModule`` style (``loss_*`` outputs, ``set_keys``)."""
+
+from stemvla.objectives.action import DiffusionActionLoss, FlowMatchingActionLoss
+from stemvla.objectives.foresight import FutureGeometryLoss, FutureImageLoss
+from stemvla.objectives.stemvla_loss import StemVLALoss, total_loss
+
+__all__ = [
+    "DiffusionActionLoss",
+    "FlowMatchingActionLoss",
+    "FutureGeometryLoss",
+    "FutureImageLoss",
+    "StemVLALoss",
+    "total_loss",
+]

@@ -44,7 +44,7 @@ def test_mask_structure():
     # history causal over frames
     assert m[0, 2] == False and m[2, 0] == True  # noqa: E712
     # inputs read all history and inputs, no queries
-    assert m[n_hist, :n_hist + 3].all() and not m[n_hist, n_hist + 3 :].any()
+    assert m[n_hist, : n_hist + 3].all() and not m[n_hist, n_hist + 3 :].any()
     # geometry queries read inputs, not the action query
     geo = n_hist + 3
     assert m[geo, :geo].all() and not m[geo, -1]
@@ -105,7 +105,10 @@ def test_gradients_flow_to_inputs_and_queries():
     "mutate, match",
     [
         (lambda td: td.exclude(keys.TOKENS_TEXT), "missing input key .*'text'"),
-        (lambda td: td.set(keys.TOKENS_STATE, torch.randn(4, 1, D + 1)), r"expected shape \[\.\.\., \*, 32\]"),
+        (
+            lambda td: td.set(keys.TOKENS_STATE, torch.randn(4, 1, D + 1)),
+            r"expected shape \[\.\.\., \*, 32\]",
+        ),
         (lambda td: td.set(keys.TOKENS_IMAGE, torch.ones(4, 5, D, dtype=torch.long)), "floating-point"),
         (lambda td: td.set(keys.TOKENS_IMAGE, torch.full((4, 5, D), float("nan"))), "non-finite"),
         (lambda td: td.set(keys.HISTORY_MASK, torch.ones(4, T + 1, dtype=torch.bool)), "history"),
