@@ -11,27 +11,16 @@ Example:
 
 from __future__ import annotations
 
-from torchrl.data.vla import (
-    ACTION_CHUNK_KEY as ACTION_CHUNK,
-)
-from torchrl.data.vla import (
-    ACTION_IS_PAD_KEY as ACTION_IS_PAD,
-)
-from torchrl.data.vla import (
-    ACTION_KEY as ACTION,
-)
-from torchrl.data.vla import (
-    IMAGE_KEY as IMAGE,
-)
-from torchrl.data.vla import (
-    INSTRUCTION_KEY as INSTRUCTION,
-)
-from torchrl.data.vla import (
-    STATE_KEY as STATE,
-)
-from torchrl.data.vla import (
-    VLA_ACTION_KEY as VLA_ACTION,
-)
+from torchrl.data import vla as _vla
+
+# --- reused from torchrl's VLA schema ------------------------------------------------------------
+ACTION_CHUNK = _vla.ACTION_CHUNK_KEY  # ("vla_action", "chunk"): float [n, A]
+ACTION_IS_PAD = _vla.ACTION_IS_PAD_KEY  # "action_is_pad": bool [n], True past the episode end
+ACTION = _vla.ACTION_KEY  # "action": float [A], what the env executes
+IMAGE = _vla.IMAGE_KEY  # ("observation", "image"): uint8 [3,H,W]
+INSTRUCTION = _vla.INSTRUCTION_KEY  # "language_instruction": str (NonTensor)
+STATE = _vla.STATE_KEY  # ("observation", "state"): float [8]
+VLA_ACTION = _vla.VLA_ACTION_KEY  # "vla_action"
 
 # --- observations (env / dataset) -------------------------------------------------------------
 WRIST_IMAGE = ("observation", "wrist_image")  # uint8 [3,H,W]
