@@ -41,18 +41,21 @@ from stemvla.data.libero_hdf5 import LiberoHDF5Dataset
 
 
 def index_rows(column: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
-    """Gather rows ``column[index]`` for any index shape, via ``index_select`` on a flat 2-D view.
+    """Gather rows ``column[index]`` for any index shape; works directly on memory-mapped columns.
 
-    On uint8 images this is several times faster than advanced indexing (one contiguous copy per
-    row) and works directly on memory-mapped columns.
+    The gather is a NumPy fancy index over the rows viewed as bytes: one ``memcpy`` per row, single
+    threaded, so it neither competes for OpenMP threads with the model nor collapses when the cores
+    are shared (``torch.index_select`` on uint8 images was 3-30x slower here under load).
 
     Example:
         >>> index_rows(torch.arange(10).view(5, 2), torch.tensor([[4, 0]])).tolist()
         [[[8, 9], [0, 1]]]
     """
-    flat_index = index.reshape(-1)
-    flat = column.reshape(column.shape[0], -1) if column.ndim > 1 else column
-    out = torch.index_select(flat.as_subclass(torch.Tensor), 0, flat_index)
+    rows = column.as_subclass(torch.Tensor).reshape(column.shape[0], -1)
+    raw = rows if rows.dtype == torch.uint8 else rows.view(torch.uint8)
+    out = torch.from_numpy(raw.numpy()[index.reshape(-1).numpy()])
+    if column.dtype != torch.uint8:
+        out = out.view(column.dtype)
     return out.view(*index.shape, *column.shape[1:])
 
 

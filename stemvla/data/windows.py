@@ -24,7 +24,7 @@ from __future__ import annotations
 from typing import Any, Literal, NamedTuple
 
 import torch
-from tensordict import NonTensorStack, TensorDictBase
+from tensordict import NonTensorData, NonTensorStack, TensorDictBase
 from torchrl.envs.transforms import Transform
 
 from stemvla import keys
@@ -105,6 +105,7 @@ class TemporalWindowTransform(Transform):
         self._images = store.column(keys.IMAGE)
         self._actions = store.column(keys.ACTION)
         self._features = _checked_cache(features, store.num_frames, store.fingerprint, "features")
+        self._instruction_leaves: dict[torch.device | None, list[NonTensorData]] = {}
         self._text = _checked_cache(
             text_embeddings,
             len(store.instructions),
@@ -132,8 +133,7 @@ class TemporalWindowTransform(Transform):
         tensordict.set(keys.ACTION_IS_PAD, w.chunk_pad)
         tensordict.set(keys.TARGET_FUTURE_IMAGE, index_rows(self._images, w.future))
         task = tensordict.get(keys.TASK_ID).reshape(-1)
-        instructions = self.store.instructions
-        tensordict.set(keys.INSTRUCTION, NonTensorStack.from_list([instructions[i] for i in task.tolist()]))
+        tensordict.set(keys.INSTRUCTION, self._instructions(task, tensordict.device))
         if self._features is not None:
             tensordict.set(keys.HISTORY_GEOMETRY, self._cast(index_rows(self._features, w.history)))
             tensordict.set(keys.TARGET_FUTURE_GEOMETRY, self._cast(index_rows(self._features, w.future)))
@@ -143,6 +143,18 @@ class TemporalWindowTransform(Transform):
 
     _call = forward
 
+    def _instructions(self, task: torch.Tensor, device: torch.device | None) -> NonTensorStack:
+        """A ``NonTensorStack`` of the tasks' strings, stacked from one cached ``NonTensorData`` per task.
+
+        Building (and moving to the batch's device) a fresh ``NonTensorData`` per sample cost about
+        4 ms per batch of 64, a quarter of the whole sample; stacking cached leaves costs ~0.1 ms.
+        """
+        cached = self._instruction_leaves.get(device)
+        if cached is None:
+            cached = [NonTensorData(text, device=device) for text in self.store.instructions]
+            self._instruction_leaves[device] = cached
+        return NonTensorStack(*[cached[i] for i in task.tolist()], stack_dim=0)
+
     def _cast(self, x: torch.Tensor) -> torch.Tensor:
         return x if self.feature_dtype is None else x.to(self.feature_dtype)
 
@@ -151,7 +163,7 @@ def _checked_cache(cache: Any, rows: int, expected: str, name: str) -> torch.Ten
     """Accept a FeatureCache (its data fingerprint must be ``expected``) or a plain ``[rows, ...]`` tensor."""
     if cache is None:
         return None
-    tensor = getattr(cache, "values", cache)
+    tensor = cache if isinstance(cache, torch.Tensor) else getattr(cache, "values", cache)
     fingerprint = getattr(cache, "data_fingerprint", None)
     if fingerprint is not None and fingerprint != expected:
         raise data_error(

@@ -97,3 +97,18 @@ def test_list_of_files(libero_dir):
     files = sorted(libero_dir.glob("*.hdf5"), reverse=True)
     ds = LiberoHDF5Dataset(files)
     assert ds.instructions == ["pick up the bowl", "turn on the stove"]
+
+
+def test_reads_files_of_our_hdf5_writer(tmp_path):
+    writer = pytest.importorskip("stemvla.data.hdf5_writer")
+    path = tmp_path / "KITCHEN_SCENE1_open_the_drawer_demo.hdf5"
+    demos = [
+        writer.DemoData.dummy(num_steps=4, image_size=8),
+        writer.DemoData.dummy(num_steps=3, image_size=8),
+    ]
+    writer.write_libero_hdf5(path, demos, writer.FileAttrs.dummy())
+    episodes = read_libero_hdf5(path)
+    assert [len(e) for e in episodes] == [4, 3]
+    assert episodes[0].frames[keys.IMAGE].shape == (4, 3, 8, 8)
+    assert episodes[0].frames[keys.STATE].shape == (4, STATE_DIM)
+    assert episodes[0].instruction == writer.FileAttrs.dummy().problem_info["language_instruction"]
