@@ -238,6 +238,7 @@ def _paper() -> StemVLAConfig:
         image=ImageEncoderConfig(
             out_dim=d,
             pretrained="facebook/vit-mae-base",
+            trainable=False,
             image_size=224,
             num_latents=16,
             resampler_depth=3,
@@ -245,7 +246,11 @@ def _paper() -> StemVLAConfig:
             resampler_dim_head=64,
         ),
         text=TextEncoderConfig(
-            out_dim=d, pretrained="openai/clip-vit-base-patch32", vocab_size=49408, max_length=77
+            out_dim=d,
+            pretrained="openai/clip-vit-base-patch32",
+            trainable=False,
+            vocab_size=49408,
+            max_length=77,
         ),
         state=StateEncoderConfig(out_dim=d, token_dim=128, heads=4, mlp_hidden=1024),
         geometry=GeometryConfig(

@@ -1,0 +1,109 @@
+"""Decision latency (ms per action chunk) of the StemVLA inference policy.
+
+For each preset and history length T it times one decision two ways:
+
+* ``recomputed``: the T history frames go through the frozen VGGT encoder at every decision;
+* ``cached``: only the new frame goes through VGGT, the other T-1 features come from the cache
+  (what the env's feature-cache transform does), so the encoder cost does not grow with T.
+
+Prints a markdown table and the ratio latency(T=8)/latency(T=1) with the cache (target <= 1.15).
+
+Usage:
+    python bench/policy_latency.py                       # tiny + small on CPU, fp32 and bf16
+    python bench/policy_latency.py --presets small --repeats 20
+    python bench/policy_latency.py --presets paper --device cuda   # needs a GPU (random weights)
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import statistics
+import time
+
+import torch
+
+from stemvla import keys
+from stemvla.modules.policy import make_stemvla
+from stemvla.synthetic import synthetic_batch
+
+
+def _autocast(device: str, dtype: str) -> contextlib.AbstractContextManager:
+    if dtype == "fp32":
+        return contextlib.nullcontext()
+    return torch.autocast(device_type=device.split(":")[0], dtype=torch.bfloat16)
+
+
+def time_decisions(policy, batch, *, cached: bool, repeats: int, device: str, dtype: str) -> float:
+    """Median wall time (ms) of one decision (batch of 1)."""
+    encoder = policy.geometry_encoder
+    hist = batch.get(keys.HISTORY_IMAGE)
+    t = hist.shape[1]
+    td = batch.exclude(keys.HISTORY_IMAGE) if cached else batch
+    with torch.inference_mode(), _autocast(device, dtype):
+        cache = encoder(hist[:, :-1]) if cached and t > 1 else None
+        times = []
+        for i in range(repeats + 2):
+            start = time.perf_counter()
+            step = td.clone(False)
+            if cached:
+                new = encoder(batch.get(keys.IMAGE)).unsqueeze(1)
+                geometry = new if cache is None else torch.cat([cache, new], dim=1)
+                step.set(keys.HISTORY_GEOMETRY, geometry)
+            policy(step, seed=i)
+            if device.startswith("cuda"):
+                torch.cuda.synchronize()
+            if i >= 2:  # warm-up
+                times.append((time.perf_counter() - start) * 1e3)
+    return statistics.median(times)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--presets", nargs="+", default=["tiny", "small"])
+    parser.add_argument("--history", nargs="+", type=int, default=[1, 4, 8])
+    parser.add_argument("--dtypes", nargs="+", default=["fp32", "bf16"], choices=["fp32", "bf16"])
+    parser.add_argument("--repeats", type=int, default=10)
+    parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    parser.add_argument("--threads", type=int, default=None)
+    args = parser.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
+
+    rows = []
+    ratios = []
+    for preset in args.presets:
+        build_device = "meta" if preset == "paper" and args.device == "cpu" else None
+        if build_device == "meta":
+            print("paper preset: skipped on CPU (use --device cuda on a GPU machine)")
+            continue
+        torch.manual_seed(0)
+        policy = make_stemvla(preset, history_len=max(args.history)).to(args.device).eval()
+        for dtype in args.dtypes:
+            per_t = {}
+            for t in args.history:
+                batch = synthetic_batch(policy.config, batch_size=1, history_len=t).to(args.device)
+                rec = time_decisions(
+                    policy, batch, cached=False, repeats=args.repeats, device=args.device, dtype=dtype
+                )
+                cac = time_decisions(
+                    policy, batch, cached=True, repeats=args.repeats, device=args.device, dtype=dtype
+                )
+                per_t[t] = cac
+                rows.append((preset, dtype, t, rec, cac))
+            lo, hi = min(args.history), max(args.history)
+            ratios.append((preset, dtype, lo, hi, per_t[hi] / per_t[lo]))
+
+    print(f"\ndevice: {args.device}, threads: {torch.get_num_threads()}, batch 1, median of {args.repeats}\n")
+    print("| preset | dtype | T | recomputed (ms) | cached (ms) | speed-up |")
+    print("|---|---|---|---|---|---|")
+    for preset, dtype, t, rec, cac in rows:
+        print(f"| {preset} | {dtype} | {t} | {rec:.1f} | {cac:.1f} | {rec / cac:.2f}x |")
+    print("\n| preset | dtype | cached latency(T=hi)/latency(T=lo) | target |")
+    print("|---|---|---|---|")
+    for preset, dtype, lo, hi, r in ratios:
+        print(f"| {preset} | {dtype} | T={hi}/T={lo}: {r:.2f} | <= 1.15 {'ok' if r <= 1.15 else 'MISSED'} |")
+
+
+if __name__ == "__main__":
+    main()
