@@ -53,8 +53,11 @@ _DTYPES = {"float32": torch.float32, "float16": torch.float16, "bfloat16": torch
 def encoder_fingerprint(
     encoder: Callable, *, config: Any = None, input_size: Sequence[int] | None = None
 ) -> str:
-    """Hash of the encoder's class name, ``config`` (or ``encoder.config``), ``input_size`` and weights.
+    """Hash of the encoder's class name, configuration, ``input_size`` and weights.
 
+    Configuration: ``config`` if given, else ``encoder.config``, else (for an ``nn.Module``) the plain
+    public attributes of it and its submodules (numbers, strings, tuples, dtypes, dataclass configs),
+    which catches settings like ``image_size``/``layers``/``pool`` that are not in the ``state_dict``.
     Weights are the bytes of every ``state_dict`` tensor (for ``nn.Module`` encoders, also when wrapped
     by a bound method); a plain function is identified by its name and ``config`` only.
 
@@ -72,6 +75,8 @@ def encoder_fingerprint(
     digest.update(f"{getattr(name, '__module__', '')}.{getattr(name, '__qualname__', repr(name))}".encode())
     if config is None:
         config = getattr(module if module is not None else encoder, "config", None)
+    if config is None and isinstance(module, nn.Module):
+        config = _module_attributes(module)
     digest.update(_config_text(config).encode())
     digest.update(repr(tuple(input_size) if input_size is not None else None).encode())
     if isinstance(module, nn.Module):
@@ -356,6 +361,23 @@ def _config_text(config: Any) -> str:
     elif hasattr(config, "to_dict"):
         config = config.to_dict()
     return json.dumps(config, sort_keys=True, default=repr)
+
+
+_PLAIN = (int, float, str, bool, tuple, list, torch.dtype, type(None))
+
+
+def _module_attributes(module: nn.Module) -> dict[str, Any]:
+    """Public plain attributes of a module and its submodules (what shapes the output besides weights)."""
+    out: dict[str, Any] = {}
+    for prefix, sub in module.named_modules():
+        for name, value in vars(sub).items():
+            if name.startswith("_") or name == "training":
+                continue
+            if isinstance(value, _PLAIN):
+                out[f"{prefix}.{name}"] = repr(value)
+            elif dataclasses.is_dataclass(value) and not isinstance(value, type):
+                out[f"{prefix}.{name}"] = dataclasses.asdict(value)
+    return out
 
 
 def _tensor_fingerprint(tensor: torch.Tensor) -> str:

@@ -103,13 +103,22 @@ class TinyConvEncoder(nn.Module):
         super().__init__()
         torch.manual_seed(0)
         self.conv = nn.Conv2d(3, channels, kernel_size=4, stride=4)
-        self.calls = 0
-        self.frames = 0
+        self.scale = 1.0  # a setting outside the state_dict, like VGGTFeatureEncoder's image_size
+        self._calls = 0  # private: public attributes are part of the fingerprint
+        self._frames = 0
+
+    @property
+    def calls(self) -> int:
+        return self._calls
+
+    @property
+    def frames(self) -> int:
+        return self._frames
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
-        self.calls += 1
-        self.frames += images.shape[0]
-        return self.conv(images.float() / 255.0).flatten(2).transpose(1, 2)
+        self._calls += 1
+        self._frames += images.shape[0]
+        return self.scale * self.conv(images.float() / 255.0).flatten(2).transpose(1, 2)
 
 
 class CountingTextEncoder:

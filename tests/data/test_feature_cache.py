@@ -55,6 +55,22 @@ def test_weight_change_invalidates(store, tiny_encoder, tmp_path):
     assert not torch.allclose(second.values, first.values)
 
 
+def test_setting_outside_state_dict_invalidates(store, tiny_encoder, tmp_path):
+    first = precompute_frame_features(store, tiny_encoder, tmp_path / "c", progress=False)
+    tiny_encoder.scale = 2.0
+    second = precompute_frame_features(store, tiny_encoder, tmp_path / "c", progress=False)
+    assert second.path != first.path and torch.allclose(second.values, 2 * first.values)
+
+
+def test_rebuilt_store_reuses_cache(libero_file, store, tiny_encoder, tmp_path):
+    first = precompute_frame_features(store, tiny_encoder, tmp_path / "c", progress=False)
+    rebuilt = build_frame_store(libero_file, tmp_path / "store2")
+    assert rebuilt.fingerprint == store.fingerprint
+    calls = tiny_encoder.calls
+    assert precompute_frame_features(rebuilt, tiny_encoder, tmp_path / "c", progress=False).path == first.path
+    assert tiny_encoder.calls == calls
+
+
 def test_fingerprint_covers_config_input_size_and_class(tiny_encoder):
     base = encoder_fingerprint(tiny_encoder, config={"layers": [4, 11]}, input_size=(3, 8, 8))
     assert base == encoder_fingerprint(tiny_encoder, config={"layers": [4, 11]}, input_size=(3, 8, 8))
