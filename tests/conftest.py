@@ -1,0 +1,14 @@
+"""Test-wide settings.
+
+Tests use the ``tiny`` preset, whose ops are so small that intra-op threads only add overhead; on a
+busy 2-core machine two OpenMP threads per process made a tiny training step 40x slower (measured:
+0.1 s with one thread vs 4.9 s with two). So every test runs single-threaded.
+"""
+
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import torch  # noqa: E402
+
+torch.set_num_threads(1)
