@@ -1,0 +1,202 @@
+"""Typed configuration of :mod:`stemvla.recipes.online_finetune` with the presets ``quick``, ``toy``
+and ``libero``.
+
+Sections: ``model`` (what to fine-tune), ``env`` (toy or LIBERO, workers, collector backend),
+``algo`` (DPPO loss and advantages), ``train`` (iterations, optimizers, critic warm-up), ``eval``
+(held-out greedy success) and ``run`` (run dir, seed, logging). :func:`rl_config` applies dotted
+overrides exactly like :func:`stemvla.configs.model.model_config`.
+
+Example:
+    >>> cfg = rl_config("quick", **{"model.actor": "flow", "train.iterations": 3})
+    >>> cfg.model.actor, cfg.train.iterations, cfg.env.kind
+    ('flow', 3, 'toy')
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any
+
+from stemvla.configs.model import apply_override
+
+__all__ = [
+    "AlgoConfig",
+    "EnvConfig",
+    "EvalConfig",
+    "ModelConfig",
+    "RLConfig",
+    "RunConfig",
+    "TrainConfig",
+    "RL_PRESETS",
+    "rl_config",
+]
+
+
+@dataclass
+class ModelConfig:
+    """What to fine-tune. ``init_from``: an offline_bc run dir or checkpoint file; ``None`` builds
+    ``preset`` fresh (with a warning). ``overrides``: extra :func:`make_stemvla` overrides."""
+
+    init_from: str | None = None
+    preset: str = "tiny"
+    actor: str = "dit"
+    overrides: dict[str, Any] = field(default_factory=dict)
+    min_std: float = 0.1  # DPPO std floor, sampling and log-prob
+    rl_eta: float | None = 1.0  # DiT: DDIM eta of the RL transitions (DPPO trains with eta=1)
+    flow_noise_method: str = "fixed"  # flow actor: "fixed" (ReinFlow fixed std) | "sde" (Flow-SDE)
+    flow_noise_std: float = 0.1
+    flow_noise_level: float = 0.5
+    noise_clip: float | None = 3.0  # clamp of the standard-normal draws (DPPO)
+    toy_bc_steps: int = 0  # toy env, fresh policy: BC steps on oracle demos first (imperfect start)
+    toy_bc_lr: float = 1e-3
+    toy_demo_bias: float = 0.0  # offset of the toy demonstrator's actions (suboptimal demos)
+
+
+@dataclass
+class EnvConfig:
+    """Environment. ``kind``: ``"toy"`` (torchrl ``ToyVLAEnv``, tracking mode) or ``"libero"``.
+
+    ``backend``: torchrl ``Collector`` backend, ``"direct"`` (in process; one batched toy env or
+    one LIBERO worker), ``"process"`` (one process per worker, weights synced after every update)
+    or ``"ray"`` (needs ``ray`` and a running cluster, see docs/rl.md).
+    """
+
+    kind: str = "toy"
+    num_workers: int = 1
+    backend: str = "direct"
+    max_decisions: int = 8  # StepCounter limit, in chunk decisions
+    # toy
+    toy_envs: int = 32  # batch size of the vectorized ToyVLAEnv per worker
+    toy_action_dim: int = 2
+    toy_success_steps: int = 2
+    toy_success_tol: float = 0.25
+    # libero
+    task_suite: str = "libero_spatial"
+    task_id: int = 0
+    camera_size: int = 128
+    eval_init_states: int = 10  # the first k init states are held out for evaluation, the rest train
+    settle_steps: int = 10
+    max_env_steps: int = 280
+
+
+@dataclass
+class AlgoConfig:
+    """Loss and advantages (see :class:`stemvla.objectives.rl.DenoisingPPOLoss`)."""
+
+    advantage: str = "gae"  # "gae" (critic) | "grpo" (MCAdvantage, critic-free)
+    gamma: float = 0.99
+    lmbda: float = 0.95
+    bootstrap_truncated: bool = False  # False: a time-out ends the return (failure), no V(s') bootstrap
+    grpo_size: int = 8
+    ft_steps: int | None = None  # fine-tuned last denoising steps (None: all)
+    num_exec_steps: int | None = None  # executed chunk prefix (None: the whole chunk)
+    clip_epsilon: float = 0.01
+    clip_epsilon_base: float | None = None
+    ratio_level: str = "step"
+    log_prob_reduction: str = "mean"
+    gamma_denoising: float = 1.0
+    entropy_coeff: float = 0.0
+    critic_coeff: float = 0.5
+    normalize_advantage: bool = True
+    train_backbone: bool = False
+
+
+@dataclass
+class TrainConfig:
+    iterations: int = 40
+    epochs: int = 4  # PPO epochs per iteration
+    minibatch: int = 128  # decisions per minibatch
+    actor_lr: float = 1e-4
+    critic_lr: float = 1e-3
+    weight_decay: float = 0.0
+    grad_clip: float = 1.0
+    critic_warmup: int = 2  # iterations that train only the critic
+    target_kl: float | None = None  # stop an iteration's epochs early above this approx-KL
+    save_every: int = 10
+
+
+@dataclass
+class EvalConfig:
+    episodes: int = 200  # greedy episodes per evaluation (held-out init states / seeds)
+    every: int = 10
+    train_episodes: int = 0  # also evaluate on training init states (0: use rollout success)
+
+
+@dataclass
+class RunConfig:
+    run_dir: str | None = None  # default runs/online_finetune/<timestamp>
+    seed: int = 0
+    resume: bool = False
+    log: str = "csv"  # "csv" | "wandb" | ""
+    threads: int | None = None
+
+
+@dataclass
+class RLConfig:
+    preset: str = "toy"
+    model: ModelConfig = field(default_factory=ModelConfig)
+    env: EnvConfig = field(default_factory=EnvConfig)
+    algo: AlgoConfig = field(default_factory=AlgoConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+    eval: EvalConfig = field(default_factory=EvalConfig)
+    run: RunConfig = field(default_factory=RunConfig)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+def _toy() -> RLConfig:
+    """The learnability setting: ToyVLAEnv tracking mode, tiny StemVLA, sparse success."""
+    return RLConfig(preset="toy")
+
+
+def _quick() -> RLConfig:
+    """Smoke preset: a few toy iterations, runs in well under 5 minutes on CPU."""
+    cfg = RLConfig(preset="quick")
+    cfg.env.toy_envs = 16
+    cfg.train.iterations = 4
+    cfg.train.epochs = 2
+    cfg.train.critic_warmup = 1
+    cfg.train.save_every = 2
+    cfg.eval.episodes = 32
+    cfg.eval.every = 2
+    return cfg
+
+
+def _libero() -> RLConfig:
+    """LIBERO fine-tuning of an offline_bc checkpoint (set ``model.init_from``)."""
+    cfg = RLConfig(preset="libero")
+    cfg.model.preset = "small"
+    cfg.env.kind = "libero"
+    cfg.env.num_workers = 2
+    cfg.env.backend = "process"
+    cfg.env.max_decisions = 35  # 280 env steps / chunk 8
+    cfg.algo.gamma = 0.999
+    cfg.train.iterations = 20
+    cfg.train.minibatch = 64
+    cfg.train.actor_lr = 3e-5
+    cfg.eval.episodes = 10
+    cfg.eval.every = 5
+    return cfg
+
+
+RL_PRESETS = {"toy": _toy, "quick": _quick, "libero": _libero}
+
+
+def rl_config(preset: str | RLConfig = "toy", **overrides: Any) -> RLConfig:
+    """A preset with dotted overrides applied (``"train.iterations": 10``).
+
+    Example:
+        >>> rl_config("libero").env.backend
+        'process'
+    """
+    if isinstance(preset, RLConfig):
+        cfg = dataclasses.replace(preset)
+    else:
+        if preset not in RL_PRESETS:
+            raise ValueError(f"unknown RL preset {preset!r}; choose one of {sorted(RL_PRESETS)}")
+        cfg = RL_PRESETS[preset]()
+    for key, value in overrides.items():
+        apply_override(cfg, key, value)
+    return cfg

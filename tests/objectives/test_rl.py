@@ -1,0 +1,246 @@
+"""DPPO-style PPO over the denoising chain: invariants of ChainActor, DenoisingPPOLoss and advantages."""
+
+from __future__ import annotations
+
+import argparse
+
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.objectives.llm import MCAdvantage
+from torchrl.objectives.value import GAE
+
+from stemvla import keys, make_stemvla
+from stemvla.modules.actors import DiTActor, FlowMatchingActor
+from stemvla.modules.critic import ValueHead
+from stemvla.objectives.rl import EXEC_MASK, ChainActor, DenoisingPPOLoss, add_values, group_advantage
+
+ACTORS = ["dit", "flow", "flow_sde"]
+
+
+def _actor(kind: str, **kw) -> DiTActor | FlowMatchingActor:
+    common = dict(cond_dim=8, chunk_len=4, action_dim=3, num_cond_tokens=2, hidden_dim=16, depth=1)
+    if kind == "dit":
+        return DiTActor(**common, rl_eta=1.0, clip_sample=1.5, **kw)
+    if kind == "flow_sde":
+        return FlowMatchingActor(**common, noise_method="sde", **kw)
+    return FlowMatchingActor(**common, **kw)
+
+
+class _Holder(torch.nn.Module):
+    """The loss only needs ``policy.actor`` when the latents are given."""
+
+    def __init__(self, actor):
+        super().__init__()
+        self.actor = actor
+
+
+def _batch(actor, chain_actor, b=6, seed=0):
+    torch.manual_seed(seed)
+    td = TensorDict({keys.LATENT_ACTION: torch.randn(b, actor.num_cond_tokens, actor.cond_dim)}, [b])
+    chain_actor(td, seed=seed)
+    td["advantage"] = torch.randn(b, 1)
+    td["value_target"] = torch.rand(b, 1)
+    return td
+
+
+class TestChainActor:
+    @pytest.mark.parametrize("kind", ACTORS)
+    def test_matches_actor_rl_sampling_without_frozen_steps(self, kind):
+        actor = _actor(kind)
+        cond = torch.randn(5, 2, 8)
+        ref = actor.get_new_version(return_chain=True).sample(cond, seed=3)
+        out = ChainActor(actor).sample(cond, seed=3)
+        for k in ("chunk", "chain", "chain_log_prob", "noise"):
+            torch.testing.assert_close(out[k], ref[k], rtol=0, atol=0)
+
+    @pytest.mark.parametrize("kind", ["dit", "flow"])
+    def test_frozen_prefix_and_greedy(self, kind):
+        actor = _actor(kind)
+        ca = ChainActor(actor, ft_steps=4)
+        assert ca.first_ft_step == actor.num_inference_steps - 4
+        assert all(not p.requires_grad for p in ca.frozen.parameters())
+        assert ca.actor is actor
+        g = ca.greedy()
+        td = TensorDict({keys.LATENT_ACTION: torch.randn(3, 2, 8)}, [3])
+        a = g(td.clone())[keys.ACTION_CHUNK]
+        b = g(td.clone())[keys.ACTION_CHUNK]
+        assert torch.equal(a, b) and keys.ACTION_CHAIN not in g(td.clone()).keys(True)
+
+    def test_bad_ft_steps(self):
+        with pytest.raises(ValueError, match="ft_steps"):
+            ChainActor(_actor("dit"), ft_steps=0)
+        with pytest.raises(TypeError):
+            ChainActor(torch.nn.Linear(2, 2))
+
+
+class TestDenoisingPPOLoss:
+    @pytest.mark.parametrize("kind", ACTORS)
+    @pytest.mark.parametrize("ft", [10, 3])
+    def test_first_update_ratio_is_exactly_one(self, kind, ft):
+        actor = _actor(kind)
+        ca = ChainActor(actor, ft_steps=ft)
+        td = _batch(actor, ca)
+        loss = DenoisingPPOLoss(_Holder(actor), ft_steps=ft, clip_epsilon=0.01)
+        out = loss(td)
+        assert float(out["ratio_dev"]) == 0.0
+        assert float(out["clip_fraction"]) == 0.0 and float(out["approx_kl"]) == 0.0
+
+    @pytest.mark.parametrize("kind", ACTORS)
+    def test_log_prob_matches_direct_normal_density(self, kind):
+        actor = _actor(kind)
+        ca = ChainActor(actor, ft_steps=5)
+        td = _batch(actor, ca)
+        chain = td[keys.ACTION_CHAIN]
+        stored = td[keys.ACTION_CHAIN_LOG_PROB]
+        assert torch.isfinite(stored).all()
+        # direct: torch.distributions.Normal over the last 5 transitions, mean over (n, A)
+        dist = actor.chain_dist(td[keys.LATENT_ACTION], chain, steps=slice(5, None))
+        direct = dist.log_prob(chain[:, 6:]).mean(dim=(-1, -2))
+        loss = DenoisingPPOLoss(_Holder(actor), ft_steps=5)
+        new, _ = loss.log_prob(td)
+        torch.testing.assert_close(new, direct, rtol=1e-5, atol=1e-5)
+        torch.testing.assert_close(loss.old_log_prob(td), direct, rtol=1e-5, atol=1e-5)
+        # the std floor holds on every fine-tuned step
+        assert float(dist.scale.min()) >= actor.min_std - 1e-7
+
+    def test_executed_prefix_and_mask(self):
+        actor = _actor("dit")
+        td = _batch(actor, ChainActor(actor))
+        lp = actor.chain_log_prob(td[keys.LATENT_ACTION], td[keys.ACTION_CHAIN])  # [B, K, n]
+        loss = DenoisingPPOLoss(_Holder(actor), num_exec_steps=2)
+        torch.testing.assert_close(loss.old_log_prob(td), lp[..., :2].sum(-1) / (2 * 3))
+        summed = DenoisingPPOLoss(_Holder(actor), num_exec_steps=2, log_prob_reduction="sum")
+        torch.testing.assert_close(summed.old_log_prob(td), lp[..., :2].sum(-1))
+        mask = torch.ones(6, 4, dtype=torch.bool)
+        mask[0, 1:] = False  # episode 0 ended after the first action
+        td[EXEC_MASK] = mask
+        got = loss.old_log_prob(td)
+        torch.testing.assert_close(got[0], lp[0, :, 0] / 3)
+        torch.testing.assert_close(got[1:], lp[1:, :, :2].sum(-1) / 6)
+
+    def test_frozen_copy_unchanged_and_gradients_reach_only_the_actor(self):
+        policy = make_stemvla("tiny", use_history=False, use_fsgwp=False, use_pixel_head=False)
+        from stemvla.synthetic import synthetic_batch
+
+        ca = ChainActor(policy.actor, ft_steps=3)
+        rollout = policy.with_actor(ca)
+        critic = ValueHead.for_policy(policy, hidden_dim=16)
+        td = rollout(synthetic_batch(policy.config, batch_size=8), seed=0)
+        td["advantage"] = torch.randn(8, 1)
+        td["value_target"] = torch.rand(8, 1)
+        loss = DenoisingPPOLoss(policy, critic, ft_steps=3, clip_epsilon=0.2)
+        frozen_before = {k: v.clone() for k, v in ca.frozen.state_dict().items()}
+        actor_before = {k: v.clone() for k, v in policy.actor.state_dict().items()}
+
+        out = loss(td)
+        out["loss_objective"].backward()
+        assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in policy.actor.parameters())
+        assert all(p.grad is None for p in policy.encoder.parameters())
+        assert all(p.grad is None for p in critic.parameters())
+        assert all(p.grad is None for p in ca.frozen.parameters())
+        policy.zero_grad(set_to_none=True)
+        loss(td)["loss_critic"].backward()
+        assert all(p.grad is None for p in policy.parameters())
+        assert any(p.grad is not None for p in critic.parameters())
+
+        ids = {id(p) for p in loss.actor_parameters()}
+        assert ids == {id(p) for p in policy.actor.parameters()}
+        opt = torch.optim.Adam(loss.actor_parameters(), lr=1e-2)
+        for _ in range(3):
+            opt.zero_grad()
+            loss(td)["loss_objective"].backward()
+            opt.step()
+        assert all(torch.equal(v, frozen_before[k]) for k, v in ca.frozen.state_dict().items())
+        assert any(not torch.equal(v, actor_before[k]) for k, v in policy.actor.state_dict().items())
+        # after the update the ratio moved, and the clip bounds the objective's gradient
+        assert float(loss(td)["ratio_dev"]) > 0
+
+    @pytest.mark.parametrize("kind", ["dit", "flow"])
+    def test_positive_advantage_raises_likelihood(self, kind):
+        """The PPO direction: a step on a positive advantage makes the sampled chain more likely."""
+        actor = _actor(kind)
+        ca = ChainActor(actor, ft_steps=4)
+        td = _batch(actor, ca, b=16)
+        td["advantage"] = torch.linspace(-1, 1, 16)[:, None]
+        loss = DenoisingPPOLoss(_Holder(actor), ft_steps=4, clip_epsilon=0.5)
+        opt = torch.optim.SGD(actor.parameters(), lr=0.05)
+        before, _ = loss.log_prob(td)
+        opt.zero_grad()
+        loss(td)["loss_objective"].backward()
+        opt.step()
+        after, _ = loss.log_prob(td)
+        delta = (after - before).detach().mean(-1)
+        assert float(delta[-4:].mean()) > float(delta[:4].mean())
+
+    def test_clip_schedule_ratio_level_and_keys(self):
+        actor = _actor("dit")
+        loss = DenoisingPPOLoss(_Holder(actor), ft_steps=5, clip_epsilon=0.01, clip_epsilon_base=0.001)
+        c = loss.clip_coefs
+        assert c[0] == pytest.approx(0.001) and c[-1] == pytest.approx(0.01) and (c.diff() > 0).all()
+        td = _batch(actor, ChainActor(actor))
+        chain_loss = DenoisingPPOLoss(_Holder(actor), ratio_level="chain")
+        assert float(chain_loss(td)["ratio_dev"]) == 0.0
+        td = td.rename_key_("advantage", "adv")
+        loss.set_keys(advantage="adv")
+        assert "adv" in loss.in_keys and torch.isfinite(loss(td)["loss_objective"])
+        with pytest.raises(ValueError):
+            loss.set_keys(nonsense="x")
+        with pytest.raises(ValueError, match="ratio_level"):
+            DenoisingPPOLoss(_Holder(actor), ratio_level="token")
+        with pytest.raises(ValueError, match="ft_steps"):
+            DenoisingPPOLoss(_Holder(actor), ft_steps=11)
+
+    def test_bad_inputs_name_the_key(self):
+        actor = _actor("dit")
+        td = _batch(actor, ChainActor(actor))
+        loss = DenoisingPPOLoss(_Holder(actor))
+        bad = td.clone()
+        bad[keys.ACTION_CHAIN_LOG_PROB] = bad[keys.ACTION_CHAIN_LOG_PROB][:, :5]
+        with pytest.raises(ValueError, match="chain_log_prob"):
+            loss(bad)
+        bad = td.clone()
+        del bad["advantage"]
+        with pytest.raises(ValueError, match="advantage"):
+            loss(bad)
+
+
+class TestAdvantages:
+    def test_gae_over_decisions_from_add_values(self):
+        policy = make_stemvla("tiny", use_history=False, use_fsgwp=False, use_pixel_head=False)
+        from stemvla.synthetic import synthetic_batch
+
+        obs = synthetic_batch(policy.config, batch_size=6).exclude(keys.ACTION_CHUNK, keys.ACTION_IS_PAD)
+        td = obs.reshape(2, 3)
+        done = torch.tensor([[False, False, True], [False, False, False]]).unsqueeze(-1)
+        td["next"] = obs.reshape(2, 3).clone()
+        td["next", "reward"] = done.float()
+        td["next", "done"] = done
+        td["next", "terminated"] = done
+        critic = ValueHead.for_policy(policy, hidden_dim=8, out_bias_init=0.5)
+        add_values(td, policy, critic)
+        assert td[keys.LATENT_ACTION].shape == (2, 3, 2, 32)
+        assert torch.allclose(td["state_value"], torch.full((2, 3, 1), 0.5))
+        GAE(gamma=0.9, lmbda=1.0, value_network=None)(td)
+        # terminal success: advantage of the last step = r - V = 0.5; no bootstrap through the done
+        assert td["advantage"][0, 2].item() == pytest.approx(0.5)
+        assert td["advantage"][1, 2].item() == pytest.approx(0.9 * 0.5 - 0.5)
+
+    def test_group_advantage_uses_mc_advantage(self):
+        gid = torch.tensor([[1, 1, 1, 1, 1, 1], [2, 2, 2, 2, 2, 2]])[..., None]
+        rew = torch.tensor([[0.0, 1.0, 0.0, 0.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0, 0.0, 0.0]])[..., None]
+        done = torch.tensor(
+            [[False, True, False, True, False, False], [False, False, True, False, True, False]]
+        )
+        batch = TensorDict({"group_id": gid, "next": {"reward": rew, "done": done[..., None]}}, [2, 6])
+        mc = MCAdvantage(grpo_size=2, prompt_key="group_id", trajectory_return="sum")
+        out = group_advantage(batch, mc)
+        # group 1: returns (1, 0) -> +-0.7071; group 2: returns (1, 0) too; unfinished tails dropped
+        assert out.shape[0] == 4 + 5
+        adv = out["advantage"].squeeze(-1)
+        assert torch.allclose(adv.abs(), torch.full_like(adv, 0.7071), atol=1e-4)
+
+
+if __name__ == "__main__":
+    args, unknown = argparse.ArgumentParser().parse_known_args()
+    pytest.main([__file__, "--capture", "no", "--exitfirst"] + unknown)
