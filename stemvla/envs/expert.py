@@ -1,0 +1,760 @@
+"""A scripted pick-and-place expert for LIBERO that reads privileged simulator state.
+
+The expert parses the task's BDDL goal (``(On obj target)``, ``(In obj region)``), reads object poses and
+collision geometry from the MuJoCo model, and drives the OSC_POSE delta controller (7-D actions in
+``[-1, 1]``: 3 position deltas, 3 rotation deltas, gripper ``-1`` open / ``+1`` close) through the phases
+approach, descend, grasp, lift, transport, lower, release and retreat. A failed grasp (the object does not
+rise with the hand) restarts the pick.
+
+Grasps are top-down. An object narrower than the open gripper is grasped across its narrowest horizontal
+axis, just below its top (flat boxes as low as the fingers allow); a wider object (a bowl) is grasped by
+the rim point nearest to the hand, with the fingers closing radially.
+
+Example:
+    >>> from stemvla.envs.expert import make_expert_env, run_expert_episode, load_init_states
+    >>> env = make_expert_env("libero_object", 0)  # doctest: +SKIP
+    >>> result = run_expert_episode(env, load_init_states("libero_object", 0)[0], max_steps=280)  # doctest: +SKIP
+    >>> result.success  # doctest: +SKIP
+    True
+"""
+
+from __future__ import annotations
+
+import enum
+import os
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+SUITE_MAX_STEPS: dict[str, int] = {
+    "libero_spatial": 220,
+    "libero_object": 280,
+    "libero_goal": 300,
+    "libero_10": 520,
+    "libero_90": 400,
+}
+"""Standard LIBERO evaluation step limits per suite (the expert must succeed within them)."""
+
+NUM_SETTLE_STEPS = 10
+_DONE_PATIENCE = 15  # steps an episode waits for success once every sub-goal is carried out
+SETTLE_ACTION = np.array([0.0] * 6 + [-1.0])
+GRIPPER_OPEN, GRIPPER_CLOSE = -1.0, 1.0
+
+# OSC_POSE scales a unit action to 5 cm of position and 0.5 rad of rotation (robosuite default config).
+_POS_SCALE, _ROT_SCALE = 0.05, 0.5
+# Panda hand geometry relative to the grip site (the eef position), measured on the LIBERO model.
+_FINGER_BELOW_EEF = 0.013  # the fingertips reach this far below the eef site
+_MAX_OPEN_WIDTH = 0.068  # largest object width the open fingers (~7.8 cm gap) take with margin
+_GRASP_DEPTH = 0.028  # how far below an object's top the eef goes for a grasp across the object
+_RIM_DEPTH = 0.016  # the same for a rim grasp
+# Top-down orientation of the grip site (the frame OSC controls) at yaw 0; the fingers close along the
+# site's x axis, here world y.
+_FINGER_REACH = 0.045  # distance from the grasp centre to the middle of an open finger
+_MIN_CLEARANCE = 0.015  # an open finger this far from other objects does not touch them
+_R_DOWN = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
+
+
+def _ensure_mujoco_gl() -> None:
+    os.environ.setdefault("MUJOCO_GL", "egl")
+
+
+# --------------------------------------------------------------------------------------------------------
+# Environment helpers
+# --------------------------------------------------------------------------------------------------------
+
+
+def task_bddl_path(suite: str, task_id: int) -> str:
+    """Absolute path of the BDDL file of ``task_id`` in ``suite``.
+
+    Example:
+        >>> task_bddl_path("libero_object", 0).endswith(".bddl")  # doctest: +SKIP
+        True
+    """
+    from libero.libero import get_libero_path
+
+    task = get_benchmark(suite).get_task(task_id)
+    return os.path.normpath(os.path.join(get_libero_path("bddl_files"), task.problem_folder, task.bddl_file))
+
+
+def get_benchmark(suite: str) -> Any:
+    """The LIBERO benchmark object of ``suite`` (e.g. ``"libero_object"``).
+
+    Example:
+        >>> get_benchmark("libero_object").n_tasks  # doctest: +SKIP
+        10
+    """
+    _ensure_mujoco_gl()
+    from libero.libero import benchmark
+
+    suites = benchmark.get_benchmark_dict()
+    if suite not in suites:
+        raise ValueError(f"unknown LIBERO suite {suite!r}; known: {sorted(suites)}")
+    return suites[suite]()
+
+
+def load_init_states(suite: str, task_id: int) -> np.ndarray:
+    """The benchmark's fixed init states of a task, ``(N, D)`` flattened MuJoCo states.
+
+    Example:
+        >>> load_init_states("libero_object", 0).shape  # doctest: +SKIP
+        (50, 110)
+    """
+    return np.asarray(get_benchmark(suite).get_task_init_states(task_id))
+
+
+def make_expert_env(
+    suite: str,
+    task_id: int,
+    camera_size: int | None = None,
+    camera_names: tuple[str, ...] = ("agentview", "robot0_eye_in_hand"),
+    **kwargs: Any,
+) -> Any:
+    """Build a LIBERO ``OffScreenRenderEnv`` for the expert.
+
+    ``camera_size=None`` builds a physics-only env (no camera observations, no offscreen renderer), about
+    10x faster per step; otherwise the cameras render ``camera_size`` x ``camera_size`` images.
+
+    Example:
+        >>> env = make_expert_env("libero_object", 0)  # doctest: +SKIP
+        >>> env.env.action_dim  # doctest: +SKIP
+        7
+    """
+    _ensure_mujoco_gl()
+    from libero.libero.envs import OffScreenRenderEnv
+
+    env_kwargs: dict[str, Any] = dict(bddl_file_name=task_bddl_path(suite, task_id))
+    if camera_size is None:
+        env_kwargs.update(use_camera_obs=False, has_offscreen_renderer=False)
+    else:
+        env_kwargs.update(
+            camera_heights=camera_size, camera_widths=camera_size, camera_names=list(camera_names)
+        )
+    env_kwargs.update(kwargs)
+    return OffScreenRenderEnv(**env_kwargs)
+
+
+# --------------------------------------------------------------------------------------------------------
+# Geometry helpers (pure numpy on a MuJoCo model/data)
+# --------------------------------------------------------------------------------------------------------
+
+
+def _subtree_bodies(model: Any, root: int) -> set[int]:
+    """Ids of ``root`` and every body below it."""
+    out = {root}
+    for b in range(root + 1, model.nbody):
+        if int(model.body_parentid[b]) in out:
+            out.add(b)
+    return out
+
+
+def _collision_geoms(model: Any, bodies: set[int]) -> np.ndarray:
+    """Ids of the colliding geoms that belong to ``bodies``."""
+    ids = [
+        g
+        for g in range(model.ngeom)
+        if int(model.geom_bodyid[g]) in bodies and (model.geom_contype[g] or model.geom_conaffinity[g])
+    ]
+    return np.asarray(ids, dtype=int)
+
+
+_CORNERS = np.array(np.meshgrid([-1, 1], [-1, 1], [-1, 1])).reshape(3, -1).T
+
+
+def _geom_corners(model: Any, data: Any, geoms: np.ndarray) -> np.ndarray:
+    """World corners ``(G, 8, 3)`` of the geoms' local bounding boxes."""
+    center = model.geom_aabb[geoms, :3]
+    half = model.geom_aabb[geoms, 3:]
+    local = center[:, None, :] + _CORNERS[None] * half[:, None, :]
+    rot = data.geom_xmat[geoms].reshape(-1, 3, 3)
+    return data.geom_xpos[geoms][:, None, :] + np.einsum("gij,gkj->gki", rot, local)
+
+
+def _clearance(point: np.ndarray, boxes: np.ndarray) -> float:
+    """Distance in xy from ``point`` to the nearest rectangle of ``boxes`` (0 inside one, inf if none)."""
+    if not len(boxes):
+        return float("inf")
+    dx = np.maximum(np.maximum(boxes[:, 0] - point[0], point[0] - boxes[:, 2]), 0.0)
+    dy = np.maximum(np.maximum(boxes[:, 1] - point[1], point[1] - boxes[:, 3]), 0.0)
+    return float(np.sqrt(dx * dx + dy * dy).min())
+
+
+def _yaw_for_closing_axis(axis_xy: np.ndarray, current_yaw: float) -> float:
+    """Hand yaw whose fingers close along ``axis_xy``, the one of the two nearest to ``current_yaw``."""
+    yaw = float(np.arctan2(-axis_xy[0], axis_xy[1]))
+    candidates = [yaw + k * np.pi for k in (-2, -1, 0, 1)]
+    candidates = [c for c in candidates if -np.pi / 2 - 1e-6 <= c <= np.pi / 2 + 1e-6] or [yaw]
+    return min(candidates, key=lambda c: abs(c - current_yaw))
+
+
+def _rot_z(yaw: float) -> np.ndarray:
+    c, s = np.cos(yaw), np.sin(yaw)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def _mat_to_axis_angle(mat: np.ndarray) -> np.ndarray:
+    """Axis-angle vector of a rotation matrix (angle in ``[0, pi]``)."""
+    cos = np.clip((np.trace(mat) - 1.0) / 2.0, -1.0, 1.0)
+    angle = np.arccos(cos)
+    if angle < 1e-6:
+        return np.zeros(3)
+    axis = np.array([mat[2, 1] - mat[1, 2], mat[0, 2] - mat[2, 0], mat[1, 0] - mat[0, 1]])
+    norm = np.linalg.norm(axis)
+    if norm < 1e-6:  # angle close to pi: axis from the diagonal
+        axis = np.sqrt(np.clip((np.diag(mat) + 1.0) / 2.0, 0.0, None))
+        norm = np.linalg.norm(axis)
+    return axis / norm * angle
+
+
+# --------------------------------------------------------------------------------------------------------
+# Goals
+# --------------------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class PlaceGoal:
+    """One pick-and-place sub-goal parsed from the BDDL goal: put ``obj`` on / in ``target``.
+
+    Example:
+        >>> PlaceGoal("on", "akita_black_bowl_1", "plate_1")
+        PlaceGoal(predicate='on', obj='akita_black_bowl_1', target='plate_1')
+    """
+
+    predicate: str
+    obj: str
+    target: str
+
+
+def parse_place_goals(goal_state: list[list[str]]) -> list[PlaceGoal]:
+    """Pick-and-place sub-goals from a parsed BDDL ``goal_state``; raise on predicates the expert lacks.
+
+    Example:
+        >>> parse_place_goals([["in", "milk_1", "basket_1_contain_region"]])
+        [PlaceGoal(predicate='in', obj='milk_1', target='basket_1_contain_region')]
+    """
+    goals = []
+    for pred in goal_state:
+        name = pred[0].lower()
+        if name in ("on", "in") and len(pred) == 3:
+            goals.append(PlaceGoal(name, pred[1], pred[2]))
+        else:
+            raise NotImplementedError(f"scripted expert: unsupported goal predicate {pred!r}")
+    return goals
+
+
+# --------------------------------------------------------------------------------------------------------
+# The expert
+# --------------------------------------------------------------------------------------------------------
+
+
+class Phase(enum.Enum):
+    """Phases of one pick-and-place."""
+
+    APPROACH = "approach"
+    DESCEND = "descend"
+    GRASP = "grasp"
+    LIFT = "lift"
+    TRANSPORT = "transport"
+    LOWER = "lower"
+    RELEASE = "release"
+    RETREAT = "retreat"
+    DONE = "done"
+
+
+@dataclass
+class ExpertConfig:
+    """Tunables of :class:`ScriptedExpert` (distances in metres, per control step at 20 Hz).
+
+    Example:
+        >>> ExpertConfig(max_speed=0.02).max_speed
+        0.02
+    """
+
+    pos_gain: float = 1.5
+    """Commanded displacement per step as a multiple of the position error (OSC lags: it covers about a
+    quarter of a commanded displacement per step)."""
+    rot_gain: float = 1.0
+    """Fraction of the orientation error commanded per step."""
+    max_speed: float = 0.05
+    """Largest commanded displacement per step with the gripper empty (0.05 = a full unit action)."""
+    carry_speed: float = 0.04
+    """Largest commanded displacement per step while carrying."""
+    fine_speed: float = 0.015
+    """Largest commanded displacement per step in the last centimetres of a descent."""
+    hover: float = 0.06
+    """Height of the pre-grasp pose above the grasp pose."""
+    clearance: float = 0.04
+    """Margin of the carried object's bottom above every obstacle while transporting."""
+    place_clearance: float = 0.015
+    """The carried object's bottom stops this high above the target surface, then the hand opens."""
+    pos_tol: float = 0.008
+    """Position tolerance for reaching a waypoint."""
+    yaw_tol: float = 0.08
+    """Orientation tolerance (rad) before descending."""
+    grasp_steps: int = 6
+    """Least number of steps the gripper closes before lifting; it then waits until the fingers stall."""
+    grasp_max_steps: int = 20
+    """Most steps the gripper closes before lifting."""
+    release_steps: int = 6
+    """Steps the gripper opens before retreating."""
+    phase_timeout: int = 80
+    """A phase that takes longer is considered done (or failed, for a grasp)."""
+    max_retries: int = 2
+    """Re-grasps allowed per object."""
+
+
+@dataclass
+class _Grasp:
+    pos: np.ndarray  # eef target position
+    yaw: float
+
+
+@dataclass
+class ScriptedExpert:
+    """Privileged pick-and-place expert for a LIBERO ``OffScreenRenderEnv`` (or ``ControlEnv``).
+
+    Call :meth:`reset` after the env's init state is set (and the settle steps run), then :meth:`act` each
+    step with nothing else: it reads the simulator directly.
+
+    Example:
+        >>> env = make_expert_env("libero_object", 1)  # doctest: +SKIP
+        >>> env.reset(); env.set_init_state(load_init_states("libero_object", 1)[0])  # doctest: +SKIP
+        >>> expert = ScriptedExpert(env); expert.reset()  # doctest: +SKIP
+        >>> action = expert.act()  # doctest: +SKIP
+        >>> action.shape  # doctest: +SKIP
+        (7,)
+    """
+
+    env: Any
+    config: ExpertConfig = field(default_factory=ExpertConfig)
+
+    def __post_init__(self) -> None:
+        self.goals: list[PlaceGoal] = []
+        self.phase = Phase.DONE
+        self._goal_idx = 0
+
+    @property
+    def gave_up(self) -> bool:
+        """True once a pick failed more than ``max_retries`` times."""
+        return self.phase is Phase.DONE and self._goal_idx < len(self.goals)
+
+    # ---- simulator access ----
+    @property
+    def _base(self) -> Any:
+        return self.env.env if hasattr(self.env, "env") else self.env
+
+    @property
+    def _model(self) -> Any:
+        return self._base.sim.model._model
+
+    @property
+    def _data(self) -> Any:
+        return self._base.sim.data._data
+
+    def _eef(self) -> tuple[np.ndarray, np.ndarray]:
+        """Current eef (grip site) position and rotation matrix."""
+        site = self._eef_site
+        return self._data.site_xpos[site].copy(), self._data.site_xmat[site].reshape(3, 3).copy()
+
+    def _eef_yaw(self) -> float:
+        closing = self._eef()[1][:, 0]
+        return float(np.arctan2(-closing[0], closing[1]))
+
+    def _gripper_width(self) -> float:
+        q = self._data.qpos[self._finger_qpos]
+        return float(abs(q[0]) + abs(q[1]))
+
+    def _points(self, name: str) -> np.ndarray:
+        """World collision-box corners ``(G, 8, 3)`` of object / fixture ``name``."""
+        return _geom_corners(self._model, self._data, self._geoms[name])
+
+    def _body_pos(self, name: str) -> np.ndarray:
+        return self._data.xpos[self._base.obj_body_id[name]].copy()
+
+    # ---- planning ----
+    def reset(self) -> None:
+        """Re-read the task and the scene; call at the start of every episode.
+
+        Example:
+            >>> expert.reset()  # doctest: +SKIP
+        """
+        base, model = self._base, self._model
+        self.goals = parse_place_goals(base.parsed_problem["goal_state"])
+        robot = base.robots[0]
+        self._eef_site = model.site(robot.controller.eef_name).id
+        self._finger_qpos = np.asarray(
+            [model.jnt_qposadr[model.joint(j).id] for j in robot.gripper.joints], dtype=int
+        )
+        robot_root = model.body(robot.robot_model.root_body).id
+        self._robot_bodies = _subtree_bodies(model, robot_root)
+        names = list(base.objects_dict) + list(base.fixtures_dict)
+        self._body_sets = {n: _subtree_bodies(model, base.obj_body_id[n]) for n in names}
+        self._geoms = {n: _collision_geoms(model, b) for n, b in self._body_sets.items()}
+        self._goal_idx = 0
+        self._start_goal()
+
+    def _start_goal(self) -> None:
+        self._retries = 0
+        self._set_phase(Phase.APPROACH if self._goal_idx < len(self.goals) else Phase.DONE)
+        if self.phase is Phase.APPROACH:
+            self._grasp = self._plan_grasp(self.goals[self._goal_idx].obj)
+
+    def _set_phase(self, phase: Phase) -> None:
+        self.phase = phase
+        self._phase_steps = 0
+
+    def _plan_grasp(self, obj: str) -> _Grasp:
+        """Grasp pose for ``obj`` from its current collision geometry."""
+        corners = self._points(obj)
+        pts = corners.reshape(-1, 3)
+        top, bottom = pts[:, 2].max(), pts[:, 2].min()
+        eef_pos, _ = self._eef()
+        z = max(bottom + _FINGER_BELOW_EEF + 0.003, top - _GRASP_DEPTH)
+        band = corners[(corners[..., 2].max(1) > z - 0.005) & (corners[..., 2].min(1) < z + 0.012)]
+        band_pts = band.reshape(-1, 3)[:, :2] if band.size else pts[:, :2]
+        angles = np.linspace(0.0, np.pi, 36, endpoint=False)
+        dirs = np.stack([np.cos(angles), np.sin(angles)], 1)
+        proj = band_pts @ dirs.T  # (N, A)
+        widths = proj.max(0) - proj.min(0)
+        k = int(np.argmin(widths))
+        if widths[k] <= _MAX_OPEN_WIDTH:
+            axis, perp = dirs[k], np.array([-dirs[k][1], dirs[k][0]])
+            mid_a = 0.5 * (proj[:, k].max() + proj[:, k].min())
+            pp = band_pts @ perp
+            mid_p = 0.5 * (pp.max() + pp.min())
+            xy = axis * mid_a + perp * mid_p
+            return _Grasp(np.array([xy[0], xy[1], z]), _yaw_for_closing_axis(axis, self._eef_yaw()))
+        return self._plan_rim_grasp(corners, top, eef_pos, obj)
+
+    def _plan_rim_grasp(self, corners: np.ndarray, top: float, eef_pos: np.ndarray, obj: str) -> _Grasp:
+        """Grasp a wide object by a rim geom, fingers closing radially: the nearest one to the hand whose
+        outer finger stays clear of other objects (else the clearest)."""
+        pts = corners.reshape(-1, 3)
+        center = 0.5 * (pts[:, :2].max(0) + pts[:, :2].min(0))
+        geom_xy = corners[..., :2].mean(1)
+        geom_top = corners[..., 2].max(1)
+        radius = np.linalg.norm(geom_xy - center, axis=1)
+        rim = (geom_top > top - 0.01) & (radius > 0.6 * radius.max())
+        if not rim.any():
+            rim = radius >= radius.max() - 1e-6
+        idx = np.flatnonzero(rim)
+        z = max(top - _RIM_DEPTH, pts[:, 2].min() + _FINGER_BELOW_EEF + 0.003)
+        radial = geom_xy[idx] - center
+        radial /= np.maximum(np.linalg.norm(radial, axis=1, keepdims=True), 1e-9)
+        boxes = self._obstacle_boxes(obj, z - _FINGER_BELOW_EEF)
+        outer = geom_xy[idx] + radial * _FINGER_REACH
+        clearance = np.array([_clearance(p, boxes) for p in outer])
+        dist = np.linalg.norm(geom_xy[idx] - eef_pos[:2], axis=1)
+        free = clearance >= _MIN_CLEARANCE
+        k = int(np.argmin(np.where(free, dist, np.inf))) if free.any() else int(np.argmax(clearance))
+        xy = geom_xy[idx[k]]
+        return _Grasp(np.array([xy[0], xy[1], z]), _yaw_for_closing_axis(radial[k], self._eef_yaw()))
+
+    def _obstacle_boxes(self, skip: str, z_low: float) -> np.ndarray:
+        """World xy rectangles ``(K, 4)`` = ``[xmin, ymin, xmax, ymax]`` of every collision geom of the
+        other objects and fixtures that reaches above ``z_low``."""
+        boxes = []
+        for name in self._geoms:
+            if name == skip or not len(self._geoms[name]):
+                continue
+            c = self._points(name)
+            keep = c[..., 2].max(1) > z_low
+            if keep.any():
+                c = c[keep]
+                boxes.append(np.concatenate([c[..., :2].min(1), c[..., :2].max(1)], axis=1))
+        return np.concatenate(boxes) if boxes else np.zeros((0, 4))
+
+    def _target_xy(self, goal: PlaceGoal) -> np.ndarray:
+        """Where the carried object's centre must go."""
+        base = self._base
+        if goal.target in base.object_sites_dict:
+            return base.sim.data.get_site_xpos(goal.target)[:2].copy()
+        return self._body_pos(goal.target)[:2]
+
+    def _surface_z(self, xy: np.ndarray, exclude: set[int]) -> float:
+        """Height of the first collision surface below ``xy`` that is not in ``exclude`` (a ray cast)."""
+        import mujoco
+
+        model, data = self._model, self._data
+        z = 2.5
+        geomid = np.zeros(1, dtype=np.int32)
+        groups = np.ones(6, dtype=np.uint8)
+        for _ in range(20):
+            dist = mujoco.mj_ray(
+                model, data, np.array([xy[0], xy[1], z]), np.array([0.0, 0.0, -1.0]), groups, 1, -1, geomid
+            )
+            if dist < 0:
+                return 0.0
+            hit = z - dist
+            g = int(geomid[0])
+            collides = model.geom_contype[g] or model.geom_conaffinity[g]
+            if collides and int(model.geom_bodyid[g]) not in exclude:
+                return float(hit)
+            z = hit - 1e-4
+        return float(z)
+
+    def _obstacle_top(self, skip: str) -> float:
+        """Highest point of every movable object except ``skip``, and of the goal target."""
+        goal = self.goals[self._goal_idx]
+        tops = [self._points(n)[..., 2].max() for n in self._base.objects_dict if n != skip]
+        target = goal.target
+        if target in self._geoms:
+            tops.append(self._points(target)[..., 2].max())
+        elif target in self._base.object_sites_dict:
+            site = self._base.object_sites_dict[target]
+            parent = getattr(site, "parent_name", None)
+            if parent in self._geoms:
+                tops.append(self._points(parent)[..., 2].max())
+        return float(max(tops)) if tops else 0.0
+
+    def _held_contacts_other(self, obj: str) -> bool:
+        """Whether the carried object touches anything except the robot."""
+        model, data = self._model, self._data
+        held = self._body_sets[obj]
+        for i in range(data.ncon):
+            c = data.contact[i]
+            b1, b2 = int(model.geom_bodyid[c.geom1]), int(model.geom_bodyid[c.geom2])
+            for a, b in ((b1, b2), (b2, b1)):
+                if a in held and b not in held and b not in self._robot_bodies:
+                    return True
+        return False
+
+    # ---- control ----
+    def _servo(self, target: np.ndarray, yaw: float, gripper: float, max_speed: float) -> np.ndarray:
+        """Action that moves the eef toward ``target`` / ``yaw`` by at most ``max_speed``."""
+        pos, rot = self._eef()
+        delta = self.config.pos_gain * (target - pos)
+        norm = np.linalg.norm(delta)
+        if norm > max_speed:
+            delta = delta * (max_speed / norm)
+        rot_err = _mat_to_axis_angle(_rot_z(yaw) @ _R_DOWN @ rot.T) * self.config.rot_gain
+        action = np.concatenate([delta / _POS_SCALE, rot_err / _ROT_SCALE, [gripper]])
+        return np.clip(action, -1.0, 1.0)
+
+    def _reached(self, target: np.ndarray, yaw: float | None = None, tol: float | None = None) -> bool:
+        pos, _ = self._eef()
+        ok = np.linalg.norm(target - pos) < (tol or self.config.pos_tol)
+        if yaw is not None:
+            ok = ok and abs(self._eef_yaw() - yaw) < self.config.yaw_tol
+        return bool(ok)
+
+    def act(self, obs: Any = None) -> np.ndarray:
+        """The next 7-D action (``obs`` is ignored: the expert reads the simulator).
+
+        Example:
+            >>> expert.act().shape  # doctest: +SKIP
+            (7,)
+        """
+        self._phase_steps += 1
+        if self.phase is Phase.DONE:
+            return SETTLE_ACTION.copy()
+        goal = self.goals[self._goal_idx]
+        return getattr(self, f"_act_{self.phase.value}")(goal)
+
+    def _timed_out(self) -> bool:
+        return self._phase_steps > self.config.phase_timeout
+
+    def _act_approach(self, goal: PlaceGoal) -> np.ndarray:
+        cfg, g = self.config, self._grasp
+        pos, _ = self._eef()
+        safe_z = max(g.pos[2] + cfg.hover, self._obstacle_top(goal.obj) + 0.02)
+        target = np.array([g.pos[0], g.pos[1], safe_z])
+        if np.linalg.norm(target[:2] - pos[:2]) > 0.03 and pos[2] < safe_z - 0.02:
+            target = np.array([pos[0], pos[1], safe_z])  # rise first, then move over
+        if self._reached(np.array([g.pos[0], g.pos[1], safe_z]), g.yaw, tol=0.015) or self._timed_out():
+            self._set_phase(Phase.DESCEND)
+        return self._servo(target, g.yaw, GRIPPER_OPEN, cfg.max_speed)
+
+    def _act_descend(self, goal: PlaceGoal) -> np.ndarray:
+        cfg, g = self.config, self._grasp
+        pos, _ = self._eef()
+        speed = cfg.fine_speed if pos[2] - g.pos[2] < 0.03 else cfg.max_speed
+        if self._reached(g.pos, tol=0.006) or self._timed_out():
+            self._set_phase(Phase.GRASP)
+        return self._servo(g.pos, g.yaw, GRIPPER_OPEN, speed)
+
+    def _act_grasp(self, goal: PlaceGoal) -> np.ndarray:
+        g, cfg = self._grasp, self.config
+        width = self._gripper_width()
+        stalled = abs(width - getattr(self, "_last_width", width + 1.0)) < 3e-4
+        self._last_width = width
+        if (self._phase_steps >= cfg.grasp_steps and stalled) or self._phase_steps >= cfg.grasp_max_steps:
+            self._obj_z0 = self._body_pos(goal.obj)[2]
+            self._eef_z0 = self._eef()[0][2]
+            self._set_phase(Phase.LIFT)
+        return self._servo(g.pos, g.yaw, GRIPPER_CLOSE, self.config.fine_speed)
+
+    def _carry_z(self, goal: PlaceGoal) -> float:
+        """Eef height that keeps the carried object's bottom above every obstacle."""
+        pos, _ = self._eef()
+        obj_bottom = self._points(goal.obj)[..., 2].min()
+        hang = pos[2] - obj_bottom
+        return self._obstacle_top(goal.obj) + hang + self.config.clearance
+
+    def _act_lift(self, goal: PlaceGoal) -> np.ndarray:
+        cfg, g = self.config, self._grasp
+        pos, _ = self._eef()
+        target = np.array([g.pos[0], g.pos[1], self._carry_z(goal)])
+        lifted = pos[2] - self._eef_z0
+        if lifted > 0.03:
+            obj_rise = self._body_pos(goal.obj)[2] - self._obj_z0
+            if obj_rise < 0.5 * lifted or self._gripper_width() < 0.002:
+                return self._regrasp(goal)
+        if self._reached(target, tol=0.02) or self._timed_out():
+            self._set_phase(Phase.TRANSPORT)
+        return self._servo(target, g.yaw, GRIPPER_CLOSE, cfg.carry_speed)
+
+    def _regrasp(self, goal: PlaceGoal) -> np.ndarray:
+        self._retries += 1
+        if self._retries > self.config.max_retries:
+            self._set_phase(Phase.DONE)
+            return SETTLE_ACTION.copy()
+        self._set_phase(Phase.APPROACH)
+        self._grasp = self._plan_grasp(goal.obj)
+        pos, _ = self._eef()
+        return self._servo(pos + np.array([0, 0, 0.02]), self._grasp.yaw, GRIPPER_OPEN, self.config.max_speed)
+
+    def _carry_target(self, goal: PlaceGoal, obj_z_target: float | None) -> np.ndarray:
+        """Eef target that puts the carried object's centre over the goal target."""
+        pos, _ = self._eef()
+        offset = pos[:2] - self._body_pos(goal.obj)[:2]
+        xy = self._target_xy(goal) + offset
+        z = self._carry_z(goal) if obj_z_target is None else obj_z_target
+        return np.array([xy[0], xy[1], z])
+
+    def _act_transport(self, goal: PlaceGoal) -> np.ndarray:
+        cfg, g = self.config, self._grasp
+        target = self._carry_target(goal, None)
+        pos, _ = self._eef()
+        if pos[2] < target[2] - 0.03:  # still too low: finish lifting before moving sideways
+            target = np.array([pos[0], pos[1], target[2]])
+        elif self._reached(target, tol=0.01) or self._timed_out():
+            self._place_z = self._plan_place_z(goal)
+            self._set_phase(Phase.LOWER)
+        return self._servo(target, g.yaw, GRIPPER_CLOSE, cfg.carry_speed)
+
+    def _plan_place_z(self, goal: PlaceGoal) -> float:
+        """Eef height at which the carried object's bottom is ``place_clearance`` above the surface."""
+        pos, _ = self._eef()
+        obj_bottom = self._points(goal.obj)[..., 2].min()
+        exclude = self._robot_bodies | self._body_sets[goal.obj]
+        surface = self._surface_z(self._target_xy(goal), exclude)
+        return surface + self.config.place_clearance + (pos[2] - obj_bottom)
+
+    def _act_lower(self, goal: PlaceGoal) -> np.ndarray:
+        cfg, g = self.config, self._grasp
+        target = self._carry_target(goal, self._place_z)
+        pos, _ = self._eef()
+        speed = cfg.fine_speed if pos[2] - self._place_z < 0.04 else cfg.carry_speed
+        touching = self._phase_steps > 3 and self._held_contacts_other(goal.obj)
+        if self._reached(target, tol=0.008) or touching or self._timed_out():
+            self._set_phase(Phase.RELEASE)
+        return self._servo(target, g.yaw, GRIPPER_CLOSE, speed)
+
+    def _act_release(self, goal: PlaceGoal) -> np.ndarray:
+        pos, _ = self._eef()
+        if self._phase_steps >= self.config.release_steps:
+            self._set_phase(Phase.RETREAT)
+            self._retreat = pos + np.array([0.0, 0.0, 0.08])
+        return self._servo(pos, self._grasp.yaw, GRIPPER_OPEN, 0.0)
+
+    def _act_retreat(self, goal: PlaceGoal) -> np.ndarray:
+        if self._reached(self._retreat, tol=0.02) or self._timed_out():
+            self._goal_idx += 1
+            self._start_goal()
+        return self._servo(self._retreat, self._grasp.yaw, GRIPPER_OPEN, self.config.max_speed)
+
+
+# --------------------------------------------------------------------------------------------------------
+# Episodes
+# --------------------------------------------------------------------------------------------------------
+
+
+@dataclass
+class EpisodeResult:
+    """One expert episode: ``states[t]`` is the flattened MuJoCo state before ``actions[t]``.
+
+    ``states[0]`` is the state after the settle steps (the demo's ``init_state``); ``success_step`` is the
+    index of the action after which ``check_success`` first held (``len(actions) - 1`` on success).
+
+    Example:
+        >>> r = EpisodeResult(success=False, actions=np.zeros((0, 7)), states=np.zeros((0, 110)))
+        >>> r.num_steps
+        0
+    """
+
+    success: bool
+    actions: np.ndarray
+    states: np.ndarray
+    success_step: int | None = None
+    phases: list[str] = field(default_factory=list)
+
+    @property
+    def num_steps(self) -> int:
+        return int(len(self.actions))
+
+
+def settle(
+    env: Any,
+    init_state: np.ndarray | None,
+    num_steps: int = NUM_SETTLE_STEPS,
+    on_reset: Callable[[Any], None] | None = None,
+) -> None:
+    """Reset ``env``, set ``init_state`` and run the standard no-op settle steps (gripper open).
+
+    ``init_state=None`` keeps the placement ``env.reset()`` sampled (seed ``np.random`` before);
+    ``on_reset(env)`` runs right after the reset (e.g. to turn cameras off).
+
+    Example:
+        >>> settle(env, load_init_states("libero_object", 0)[0])  # doctest: +SKIP
+    """
+    env.reset()
+    if on_reset is not None:
+        on_reset(env)
+    if init_state is not None:
+        env.set_init_state(init_state)
+    for _ in range(num_steps):
+        env.step(SETTLE_ACTION.copy())
+
+
+def run_expert_episode(
+    env: Any,
+    init_state: np.ndarray | None,
+    max_steps: int,
+    config: ExpertConfig | None = None,
+    settle_steps: int = NUM_SETTLE_STEPS,
+    on_reset: Callable[[Any], None] | None = None,
+) -> EpisodeResult:
+    """Run the expert from ``init_state`` (``None``: a fresh ``env.reset()`` placement) until success or
+    ``max_steps`` policy steps, after the settle steps.
+
+    Example:
+        >>> r = run_expert_episode(env, load_init_states("libero_object", 0)[0], 280)  # doctest: +SKIP
+        >>> r.success, r.actions.shape[1]  # doctest: +SKIP
+        (True, 7)
+    """
+    settle(env, init_state, settle_steps, on_reset)
+    expert = ScriptedExpert(env, config or ExpertConfig())
+    expert.reset()
+    actions, states, phases = [], [], []
+    success_step, idle = None, 0
+    for t in range(max_steps):
+        states.append(env.sim.get_state().flatten())
+        phases.append(expert.phase.value)
+        action = expert.act()
+        actions.append(action)
+        env.step(action)
+        if env.check_success():
+            success_step = t
+            break
+        idle = idle + 1 if expert.phase is Phase.DONE else 0
+        if expert.gave_up or idle > _DONE_PATIENCE:
+            break
+    return EpisodeResult(
+        success=success_step is not None,
+        actions=np.asarray(actions, dtype=np.float64).reshape(-1, 7),
+        states=np.asarray(states, dtype=np.float64),
+        success_step=success_step,
+        phases=phases,
+    )

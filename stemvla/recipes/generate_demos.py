@@ -1,0 +1,597 @@
+"""Generate LIBERO demonstrations with the scripted expert and write them as original LIBERO HDF5 files.
+
+One file per task, named like the released datasets (``<task_name>_demo.hdf5``). Each episode runs in
+two passes in a worker process: physics with the cameras off (fast), then, for successful episodes only,
+the stored MuJoCo states are replayed (``regenerate_obs_from_state``) to render the cameras and read the
+proprioception. Each finished episode is saved at once as a record under ``<out>/.partial/<task_name>/``;
+when a task has enough demos its HDF5 file is written atomically and the records are removed. Re-running
+the same command resumes: finished tasks are skipped, finished episodes are kept, and a file with fewer
+demos than asked for is extended.
+
+Episodes are numbered "slots". With ``--init-states random`` (default) slot ``j`` starts from the placement
+``env.reset()`` samples with seed ``(seed, task_id, j)``, so the 50 fixed evaluation init states stay
+unseen; ``--init-states benchmark`` uses the benchmark's init state ``j`` instead. Demo ``i`` of a file is
+the ``i``-th successful slot; failed slots are recorded and not retried.
+
+Example:
+    python -m stemvla.recipes.generate_demos --suite libero_object --tasks 0 1 --num-demos 50 \\
+        --out data/libero_expert --workers 2 --image-size 128
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import multiprocessing as mp
+import os
+import shutil
+import sys
+from collections.abc import Iterator, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from stemvla.data.hdf5_writer import (
+    DemoData,
+    FileAttrs,
+    count_demos,
+    iter_hdf5_demos,
+    load_demo_record,
+    save_demo_record,
+    write_libero_hdf5,
+)
+from stemvla.envs.expert import (
+    SUITE_MAX_STEPS,
+    ExpertConfig,
+    get_benchmark,
+    load_init_states,
+    make_expert_env,
+    run_expert_episode,
+    task_bddl_path,
+)
+
+CAMERAS = {"agentview": "agentview_rgb", "robot0_eye_in_hand": "eye_in_hand_rgb"}
+PARTIAL_DIR = ".partial"
+
+
+@dataclass
+class GenerateConfig:
+    """Options of ``generate_demos`` (each is also a ``--flag``, ``_`` spelled ``-``).
+
+    Example:
+        >>> GenerateConfig(suite="libero_object", tasks=[0], num_demos=2).max_slots()
+        4
+    """
+
+    suite: str = "libero_object"
+    """LIBERO suite: libero_object, libero_spatial, libero_goal, libero_10, libero_90."""
+    tasks: list[int] | None = None
+    """Task ids to generate (default: every task of the suite)."""
+    num_demos: int = 50
+    """Successful demos per task."""
+    out: str = "data/libero_expert"
+    """Output directory (one HDF5 file per task)."""
+    workers: int = 2
+    """Worker processes (spawned); 1 runs in this process."""
+    image_size: int = 128
+    """Camera height = width in pixels."""
+    init_states: str = "random"
+    """Where episodes start: "random" (fresh seeded placements) or "benchmark" (the fixed init states)."""
+    seed: int = 0
+    """Base seed of the random placements."""
+    max_attempts: float = 2.0
+    """At most ``ceil(max_attempts * num_demos)`` episodes per task (benchmark: at most its init states)."""
+    max_steps: int | None = None
+    """Episode step limit (default: the suite's standard limit)."""
+    compression: str | None = None
+    """HDF5 compression of the images: None (like the released files), "gzip" or "lzf"."""
+    overwrite: bool = False
+    """Regenerate tasks whose file already exists (the old file is replaced only when the new is done)."""
+    progress: bool = True
+    """Show a tqdm progress bar."""
+    expert: ExpertConfig = field(default_factory=ExpertConfig)
+    """Expert tunables (not on the command line)."""
+
+    def max_slots(self) -> int:
+        return max(self.num_demos, math.ceil(self.max_attempts * self.num_demos))
+
+    def step_limit(self) -> int:
+        return self.max_steps if self.max_steps is not None else SUITE_MAX_STEPS[self.suite]
+
+
+@dataclass(frozen=True)
+class SlotJob:
+    """One episode to run in a worker."""
+
+    suite: str
+    task_id: int
+    slot: int
+    image_size: int
+    init_states: str
+    seed: int
+    max_steps: int
+    record_dir: str
+    expert: ExpertConfig
+
+
+@dataclass(frozen=True)
+class SlotOutcome:
+    """What a worker reports back (the demo itself is in ``record_path``)."""
+
+    task_id: int
+    slot: int
+    success: bool
+    num_steps: int
+    record_path: str | None = None
+    error: str | None = None
+
+
+# --------------------------------------------------------------------------------------------------------
+# File names, attributes, progress records
+# --------------------------------------------------------------------------------------------------------
+
+
+def task_file_name(task_name: str) -> str:
+    """The released datasets' file name of a task.
+
+    Example:
+        >>> task_file_name("pick_up_the_ketchup_and_place_it_in_the_basket")
+        'pick_up_the_ketchup_and_place_it_in_the_basket_demo.hdf5'
+    """
+    return f"{task_name}_demo.hdf5"
+
+
+def slot_seed(seed: int, task_id: int, slot: int) -> int:
+    """The ``np.random`` seed of a random-placement slot.
+
+    Example:
+        >>> slot_seed(0, 1, 2) == slot_seed(0, 1, 2) != slot_seed(0, 1, 3)
+        True
+    """
+    return int(np.random.SeedSequence([seed, task_id, slot]).generate_state(1)[0])
+
+
+def _record_path(record_dir: str | Path, slot: int, success: bool) -> Path:
+    return Path(record_dir) / (f"slot_{slot:05d}.npz" if success else f"slot_{slot:05d}.fail")
+
+
+def scan_records(record_dir: str | Path) -> tuple[dict[int, Path], set[int]]:
+    """Finished slots under ``record_dir``: successes ``{slot: npz path}`` and the failed slots.
+
+    Example:
+        >>> scan_records("/nonexistent")
+        ({}, set())
+    """
+    ok: dict[int, Path] = {}
+    failed: set[int] = set()
+    record_dir = Path(record_dir)
+    if not record_dir.is_dir():
+        return ok, failed
+    for p in record_dir.iterdir():
+        if p.name.startswith("slot_") and p.suffix in (".npz", ".fail"):
+            slot = int(p.stem.split("_")[1])
+            if p.suffix == ".npz":
+                ok[slot] = p
+            else:
+                failed.add(slot)
+    return ok, failed
+
+
+def build_file_attrs(cfg: GenerateConfig, task_id: int, failed_slots: Sequence[int]) -> FileAttrs:
+    """``data`` attributes of one task's file, as in the released files plus our provenance
+    (``stemvla_generator``: the generation settings, ``stemvla_failed_slots``: slots the expert failed).
+
+    Example:
+        >>> build_file_attrs(GenerateConfig(), 0, []).env_name  # doctest: +SKIP
+        'Libero_Floor_Manipulation'
+    """
+    import robosuite
+    import robosuite.macros as macros
+    from libero.libero.envs import TASK_MAPPING, bddl_utils
+
+    bddl = task_bddl_path(cfg.suite, task_id)
+    problem_info = bddl_utils.get_problem_info(bddl)
+    env_name = TASK_MAPPING[problem_info["problem_name"]].__name__
+    env_kwargs = {
+        "bddl_file_name": bddl,
+        "robots": ["Panda"],
+        "controller_configs": robosuite.load_controller_config(default_controller="OSC_POSE"),
+        "camera_names": list(CAMERAS),
+        "camera_heights": cfg.image_size,
+        "camera_widths": cfg.image_size,
+        "control_freq": 20,
+        "use_camera_obs": True,
+        "has_renderer": False,
+        "has_offscreen_renderer": True,
+    }
+    env_args = {
+        "type": 1,
+        "env_name": env_name,
+        "problem_name": problem_info["problem_name"],
+        "bddl_file": bddl,
+        "env_kwargs": env_kwargs,
+    }
+    with open(bddl, encoding="utf-8") as fh:
+        content = fh.read()
+    return FileAttrs(
+        env_name=env_name,
+        problem_info=problem_info,
+        bddl_file_name=bddl,
+        bddl_file_content=content,
+        env_args=env_args,
+        macros_image_convention=macros.IMAGE_CONVENTION,
+        extra_attrs={
+            "stemvla_generator": json.dumps(_provenance(cfg, task_id)),
+            "stemvla_failed_slots": json.dumps(sorted(int(s) for s in failed_slots)),
+        },
+    )
+
+
+def _provenance(cfg: GenerateConfig, task_id: int) -> dict[str, Any]:
+    """Settings that decide which episode a slot is; a resumed file must have been made with the same."""
+    return {
+        "suite": cfg.suite,
+        "task_id": task_id,
+        "init_states": cfg.init_states,
+        "seed": cfg.seed,
+        "max_steps": cfg.step_limit(),
+        "expert": asdict(cfg.expert),
+    }
+
+
+# --------------------------------------------------------------------------------------------------------
+# Worker side
+# --------------------------------------------------------------------------------------------------------
+
+_ENV_CACHE: dict[tuple[str, int, int], Any] = {}
+
+
+def _worker_env(suite: str, task_id: int, image_size: int) -> Any:
+    """This process's env for a task (one at a time: switching tasks closes the previous one)."""
+    key = (suite, task_id, image_size)
+    if key not in _ENV_CACHE:
+        for old in _ENV_CACHE.values():
+            old.close()
+        _ENV_CACHE.clear()
+        _ENV_CACHE[key] = make_expert_env(suite, task_id, camera_size=image_size, camera_names=tuple(CAMERAS))
+    return _ENV_CACHE[key]
+
+
+def set_cameras(env: Any, enabled: bool) -> None:
+    """Turn the camera observables of a LIBERO env on or off (off: the physics pass renders nothing).
+
+    Example:
+        >>> set_cameras(env, False)  # doctest: +SKIP
+    """
+    base = env.env
+    for name in CAMERAS:
+        key = f"{name}_image"
+        if key in base._observables:
+            base.modify_observable(key, "enabled", enabled)
+            base.modify_observable(key, "active", enabled)
+
+
+def render_states(env: Any, states: np.ndarray) -> dict[str, np.ndarray]:
+    """Observations of the LIBERO HDF5 ``obs`` group for each flattened state, by replaying the states.
+
+    Example:
+        >>> obs = render_states(env, result.states)  # doctest: +SKIP
+        >>> obs["agentview_rgb"].dtype  # doctest: +SKIP
+        dtype('uint8')
+    """
+    import torch
+
+    from stemvla.envs.state import quat_to_axis_angle
+
+    set_cameras(env, True)
+    cols: dict[str, list[np.ndarray]] = {k: [] for k in [*CAMERAS.values(), "pos", "quat", "grip", "joints"]}
+    for state in states:
+        obs = env.regenerate_obs_from_state(state)
+        for cam, key in CAMERAS.items():
+            cols[key].append(obs[f"{cam}_image"])
+        cols["pos"].append(obs["robot0_eef_pos"])
+        cols["quat"].append(obs["robot0_eef_quat"])
+        cols["grip"].append(obs["robot0_gripper_qpos"])
+        cols["joints"].append(obs["robot0_joint_pos"])
+    pos, quat = np.asarray(cols["pos"], np.float64), np.asarray(cols["quat"], np.float64)
+    ori = quat_to_axis_angle(torch.from_numpy(quat)).numpy()
+    out = {key: np.asarray(cols[key], dtype=np.uint8) for key in CAMERAS.values()}
+    out.update(
+        ee_states=np.concatenate([pos, ori], axis=1),
+        ee_pos=pos,
+        ee_ori=ori,
+        gripper_states=np.asarray(cols["grip"], np.float64),
+        joint_states=np.asarray(cols["joints"], np.float64),
+        _quat=quat,
+    )
+    return out
+
+
+def collect_slot(job: SlotJob) -> SlotOutcome:
+    """Run one slot: physics pass without cameras, then (on success) render by replaying the states and
+    save the demo record. Runs in a worker process.
+
+    Example:
+        >>> collect_slot(SlotJob("libero_object", 0, 0, 64, "random", 0, 280, "/tmp/r", ExpertConfig()))  # doctest: +SKIP
+        SlotOutcome(task_id=0, slot=0, success=True, ...)
+    """
+    try:
+        env = _worker_env(job.suite, job.task_id, job.image_size)
+        extra: dict[str, Any] = {"slot": job.slot, "init_source": job.init_states}
+        if job.init_states == "benchmark":
+            init = load_init_states(job.suite, job.task_id)[job.slot]
+            extra["init_index"] = job.slot
+        else:
+            np.random.seed(slot_seed(job.seed, job.task_id, job.slot))
+            init = None
+            extra["seed"] = slot_seed(job.seed, job.task_id, job.slot)
+        result = run_expert_episode(
+            env, init, job.max_steps, job.expert, on_reset=lambda e: set_cameras(e, False)
+        )
+        if not result.success:
+            _record_path(job.record_dir, job.slot, False).write_text(
+                json.dumps({"steps": result.num_steps, "last_phase": result.phases[-1:]})
+            )
+            return SlotOutcome(job.task_id, job.slot, False, result.num_steps)
+        obs = render_states(env, result.states)
+        quat = obs.pop("_quat")
+        robot_states = np.concatenate([obs["gripper_states"], obs["ee_pos"], quat], axis=1)
+        demo = DemoData(
+            actions=result.actions,
+            states=result.states,
+            robot_states=robot_states,
+            obs=obs,
+            model_file=env.sim.model.get_xml(),
+            init_state=result.states[0],
+            extra_attrs=extra,
+        )
+        path = save_demo_record(_record_path(job.record_dir, job.slot, True), demo)
+        return SlotOutcome(job.task_id, job.slot, True, result.num_steps, str(path))
+    except Exception as err:  # noqa: BLE001 - one broken episode must not stop the run
+        _record_path(job.record_dir, job.slot, False).write_text(json.dumps({"error": repr(err)}))
+        return SlotOutcome(job.task_id, job.slot, False, 0, error=f"{type(err).__name__}: {err}")
+
+
+# --------------------------------------------------------------------------------------------------------
+# Main side
+# --------------------------------------------------------------------------------------------------------
+
+
+@dataclass
+class _TaskState:
+    task_id: int
+    name: str
+    final: Path
+    record_dir: Path
+    kept: dict[int, Path | int] = field(default_factory=dict)  # slot -> record path, or demo index in `final`
+    failed: set[int] = field(default_factory=set)
+    errors: list[str] = field(default_factory=list)
+
+
+def _existing_file_slots(cfg: GenerateConfig, task_id: int, path: Path) -> tuple[dict[int, int], set[int]]:
+    """Slots already in a finished file, ``{slot: demo index}``, and its recorded failed slots."""
+    import h5py
+
+    with h5py.File(path, "r") as f:
+        data = f["data"]
+        made_with = json.loads(data.attrs.get("stemvla_generator", "{}"))
+        now = json.loads(json.dumps(_provenance(cfg, task_id)))
+        if made_with != now:
+            raise ValueError(
+                f"{path}: data.attrs['stemvla_generator']: the file was made with other settings "
+                f"({made_with}); extend it with those, or pass --overwrite"
+            )
+        failed = set(json.loads(data.attrs.get("stemvla_failed_slots", "[]")))
+        kept = {int(data[f"demo_{i}"].attrs["slot"]): i for i in range(int(data.attrs["num_demos"]))}
+    return kept, failed
+
+
+def _plan_task(cfg: GenerateConfig, task_id: int) -> _TaskState | None:
+    """Load the progress of one task; ``None`` when its file is already complete."""
+    name = get_benchmark(cfg.suite).get_task(task_id).name
+    out = Path(cfg.out)
+    st = _TaskState(task_id, name, out / task_file_name(name), out / PARTIAL_DIR / name)
+    if cfg.overwrite:
+        shutil.rmtree(st.record_dir, ignore_errors=True)
+    else:
+        existing = count_demos(st.final)
+        if existing is not None and existing >= cfg.num_demos:
+            return None
+        if existing is not None:
+            file_slots, st.failed = _existing_file_slots(cfg, task_id, st.final)
+            st.kept.update(file_slots)
+        ok, failed = scan_records(st.record_dir)
+        st.kept.update(ok)
+        st.failed |= failed
+    st.record_dir.mkdir(parents=True, exist_ok=True)
+    return st
+
+
+def _slot_limit(cfg: GenerateConfig, task_id: int) -> int:
+    if cfg.init_states == "benchmark":
+        return min(cfg.max_slots(), len(load_init_states(cfg.suite, task_id)))
+    return cfg.max_slots()
+
+
+def _next_jobs(cfg: GenerateConfig, st: _TaskState, count: int, pending: set[int]) -> list[SlotJob]:
+    """The next ``count`` untried slots of a task."""
+    tried = set(st.kept) | st.failed | pending
+    jobs: list[SlotJob] = []
+    for slot in range(_slot_limit(cfg, st.task_id)):
+        if len(jobs) >= count:
+            break
+        if slot not in tried:
+            jobs.append(
+                SlotJob(
+                    cfg.suite,
+                    st.task_id,
+                    slot,
+                    cfg.image_size,
+                    cfg.init_states,
+                    cfg.seed,
+                    cfg.step_limit(),
+                    str(st.record_dir),
+                    cfg.expert,
+                )
+            )
+    return jobs
+
+
+def _iter_final_demos(st: _TaskState, slots: list[int]) -> Iterator[DemoData]:
+    """Demos of the chosen slots in slot order, from the old file or from the records."""
+    from_file = {st.kept[s]: s for s in slots if isinstance(st.kept[s], int)}
+    old: dict[int, DemoData] = {}
+    if from_file:
+        for i, demo in enumerate(iter_hdf5_demos(st.final)):
+            if i in from_file:
+                old[from_file[i]] = demo
+    for s in slots:
+        src = st.kept[s]
+        yield old.pop(s) if isinstance(src, int) else load_demo_record(src)
+
+
+def _finish_task(cfg: GenerateConfig, st: _TaskState) -> Path | None:
+    """Write the task's HDF5 file atomically from its kept demos, then drop the records."""
+    slots = sorted(st.kept)[: cfg.num_demos]
+    if not slots:
+        return None
+    attrs = build_file_attrs(cfg, st.task_id, st.failed)
+    write_libero_hdf5(st.final, _iter_final_demos(st, slots), attrs, cfg.compression)
+    shutil.rmtree(st.record_dir, ignore_errors=True)
+    partial_root = st.record_dir.parent
+    if partial_root.is_dir() and not any(partial_root.iterdir()):
+        partial_root.rmdir()
+    return st.final
+
+
+def _run_jobs(pool: Any, jobs: list[SlotJob]) -> Iterator[SlotOutcome]:
+    if pool is None:
+        yield from map(collect_slot, jobs)
+    else:
+        yield from pool.imap_unordered(collect_slot, jobs)
+
+
+def generate(cfg: GenerateConfig) -> dict[int, Path | None]:
+    """Generate every requested task; return ``{task_id: file}`` (``None``: no successful demo).
+
+    Example:
+        >>> generate(GenerateConfig(suite="libero_object", tasks=[0], num_demos=2, out="/tmp/d"))  # doctest: +SKIP
+        {0: PosixPath('/tmp/d/pick_up_the_alphabet_soup_and_place_it_in_the_basket_demo.hdf5')}
+    """
+    from tqdm import tqdm
+
+    if cfg.init_states not in ("random", "benchmark"):
+        raise ValueError(f"--init-states must be 'random' or 'benchmark', got {cfg.init_states!r}")
+    bench = get_benchmark(cfg.suite)
+    task_ids = list(range(bench.n_tasks)) if cfg.tasks is None else list(cfg.tasks)
+    results: dict[int, Path | None] = {}
+    todo: list[_TaskState] = []
+    for task_id in task_ids:
+        st = _plan_task(cfg, task_id)
+        if st is None:
+            results[task_id] = Path(cfg.out) / task_file_name(bench.get_task(task_id).name)
+            print(
+                f"[generate_demos] task {task_id}: {results[task_id]} is complete, skipped", file=sys.stderr
+            )
+        else:
+            todo.append(st)
+    if not todo:
+        return results
+    pool = mp.get_context("spawn").Pool(cfg.workers) if cfg.workers > 1 else None
+    try:
+        for st in todo:
+            results[st.task_id] = _generate_task(cfg, st, pool, tqdm)
+    except BaseException:
+        if pool is not None:
+            pool.terminate()  # finished episodes are already saved as records; a re-run resumes
+        raise
+    if pool is not None:
+        pool.close()
+        pool.join()
+    return dict(sorted(results.items()))
+
+
+def _generate_task(cfg: GenerateConfig, st: _TaskState, pool: Any, tqdm: Any) -> Path | None:
+    bar = tqdm(
+        total=cfg.num_demos,
+        initial=min(len(st.kept), cfg.num_demos),
+        desc=f"{cfg.suite} task {st.task_id}",
+        disable=not cfg.progress,
+        file=sys.stderr,
+    )
+    pending: set[int] = set()
+    while len(st.kept) < cfg.num_demos:
+        need = cfg.num_demos - len(st.kept)
+        jobs = _next_jobs(cfg, st, max(need, cfg.workers), pending)
+        if not jobs:
+            break  # slot budget exhausted
+        pending |= {j.slot for j in jobs}
+        for outcome in _run_jobs(pool, jobs):
+            pending.discard(outcome.slot)
+            if outcome.success:
+                st.kept[outcome.slot] = Path(outcome.record_path)
+                bar.update(1 if len(st.kept) <= cfg.num_demos else 0)
+            else:
+                st.failed.add(outcome.slot)
+                if outcome.error:
+                    st.errors.append(f"slot {outcome.slot}: {outcome.error}")
+            bar.set_postfix(failed=len(st.failed))
+    bar.close()
+    for err in st.errors[:5]:
+        print(f"[generate_demos] task {st.task_id} {err}", file=sys.stderr)
+    if len(st.kept) < cfg.num_demos:
+        print(
+            f"[generate_demos] task {st.task_id}: only {len(st.kept)}/{cfg.num_demos} successful demos "
+            f"within {_slot_limit(cfg, st.task_id)} episodes",
+            file=sys.stderr,
+        )
+    return _finish_task(cfg, st)
+
+
+def parse_args(argv: Sequence[str] | None = None) -> GenerateConfig:
+    """Command line -> :class:`GenerateConfig`.
+
+    Example:
+        >>> parse_args(["--suite", "libero_spatial", "--tasks", "0", "1", "--num-demos", "3"]).tasks
+        [0, 1]
+    """
+    d = GenerateConfig()
+    p = argparse.ArgumentParser(
+        prog="python -m stemvla.recipes.generate_demos",
+        description="Scripted-expert LIBERO demos -> original LIBERO HDF5 (one file per task).",
+    )
+    p.add_argument("--suite", default=d.suite, choices=sorted(SUITE_MAX_STEPS))
+    p.add_argument("--tasks", type=int, nargs="*", default=None, help="task ids (default: all)")
+    p.add_argument("--num-demos", type=int, default=d.num_demos, help="successful demos per task")
+    p.add_argument("--out", default=d.out, help="output directory")
+    p.add_argument("--workers", type=int, default=d.workers, help="worker processes")
+    p.add_argument("--image-size", type=int, default=d.image_size, help="camera height = width")
+    p.add_argument("--init-states", default=d.init_states, choices=["random", "benchmark"])
+    p.add_argument("--seed", type=int, default=d.seed)
+    p.add_argument("--max-attempts", type=float, default=d.max_attempts, help="episode budget / num-demos")
+    p.add_argument("--max-steps", type=int, default=None, help="episode step limit (default: suite's)")
+    p.add_argument("--compression", default=None, choices=["gzip", "lzf"], help="image compression")
+    p.add_argument("--overwrite", action="store_true", help="regenerate tasks whose file exists")
+    p.add_argument("--no-progress", dest="progress", action="store_false")
+    a = p.parse_args(argv)
+    return GenerateConfig(
+        suite=a.suite, tasks=a.tasks, num_demos=a.num_demos, out=a.out, workers=a.workers,
+        image_size=a.image_size, init_states=a.init_states, seed=a.seed, max_attempts=a.max_attempts,
+        max_steps=a.max_steps, compression=a.compression, overwrite=a.overwrite, progress=a.progress,
+    )  # fmt: skip
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    """Entry point of ``python -m stemvla.recipes.generate_demos``."""
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    results = generate(parse_args(argv))
+    for task_id, path in results.items():
+        n = count_demos(path) if path is not None else 0
+        print(f"task {task_id}: {n} demos -> {path}")
+
+
+if __name__ == "__main__":
+    main()
