@@ -1,0 +1,333 @@
+"""Typed train / eval configuration for the recipes, with presets and ``key=value`` overrides.
+
+A :class:`TrainConfig` groups :class:`DataConfig`, :class:`OptimConfig`, :class:`EvalConfig` and
+:class:`LogConfig`. Presets: ``quick`` (a smoke run in minutes), ``default`` (the embedded
+``python -m stemvla.recipes.offline_bc`` run: scripted LIBERO-Object demos, ``small`` on the CPU)
+and ``paper`` (Table 1 of the paper: batch 20, 40 epochs, 6e-4 / 1.5e-4, GPU).
+
+Overrides follow the torchrl-recipe / nanoGPT style: ``optim.lr=3e-4 data.num_demos=20
+eval.num_episodes=10``; top-level fields need no prefix (``seed=1 resume=true``). ``model.<dotted>``
+reaches any field of the model config (``model.backbone.num_layers=2``). An unknown key raises a
+:class:`ConfigError` whose one-line message lists the valid keys.
+
+Example:
+    >>> cfg = train_config("quick", **parse_overrides(["optim.lr=1e-3", "eval.num_episodes=2"]))
+    >>> cfg.optim.lr, cfg.eval.num_episodes, cfg.model
+    (0.001, 2, 'tiny')
+    >>> train_config("quick", **{"optim.lrr": 1.0})
+    Traceback (most recent call last):
+    ...
+    stemvla.configs.train.ConfigError: unknown config key 'optim.lrr'; valid keys in optim: ...
+"""
+
+from __future__ import annotations
+
+import ast
+import dataclasses
+import types
+import typing
+from dataclasses import dataclass, field
+from typing import Any
+
+from stemvla._checks import StemVLAInputError
+
+# Standard LIBERO evaluation protocol (DESIGN.md section 5).
+SUITE_MAX_STEPS: dict[str, int] = {
+    "libero_spatial": 220,
+    "libero_object": 280,
+    "libero_goal": 300,
+    "libero_10": 520,
+    "libero_90": 400,
+}
+
+
+class ConfigError(StemVLAInputError):
+    """A config key or value that does not exist or does not parse (one-line message)."""
+
+
+@dataclass
+class DataConfig:
+    """Where the demonstrations come from and how they are windowed.
+
+    ``source``: ``"generated"`` (scripted demos of ``suite``/``tasks``, made once into ``cache_dir``),
+    a file or directory of LIBERO HDF5 files (the released datasets), or ``"lerobot:<root-or-repo>"``.
+    """
+
+    source: str = "generated"
+    suite: str = "libero_object"
+    tasks: tuple[int, ...] = (0,)
+    num_demos: int = 50  # per task, for source="generated"
+    cache_dir: str = "~/.cache/stemvla"  # generated demos, frame stores and feature caches
+    val_fraction: float = 0.1
+    cache_features: bool = True  # precompute the frozen VGGT features once (else recompute per step)
+    feature_dtype: str = "bfloat16"  # storage dtype of the feature cache
+    action_norm: str = "min_max"  # min_max | quantile | mean_std (the gripper stays +-1)
+
+
+@dataclass
+class OptimConfig:
+    """AdamW with two parameter groups (backbone + trainable encoders, action head), cosine + warm-up."""
+
+    lr: float = 6e-4  # backbone, encoders that train, foresight heads
+    head_lr: float = 1.5e-4  # action head (DiT / flow)
+    weight_decay: float = 1e-4
+    betas: tuple[float, float] = (0.9, 0.95)
+    warmup_fraction: float = 0.05
+    min_lr_fraction: float = 0.1
+    grad_clip: float = 1.0
+    batch_size: int = 20
+    epochs: float = 40.0  # passes over the training frames; max_steps wins when > 0
+    max_steps: int = 0
+    action_coeff: float = 1.0
+    geometry_coeff: float = 0.1
+    image_coeff: float = 0.1
+
+
+@dataclass
+class EvalConfig:
+    """The LIBERO evaluation protocol (also used by ``python -m stemvla.recipes.evaluate``)."""
+
+    suite: str = "libero_object"
+    tasks: tuple[int, ...] = (0,)
+    num_episodes: int = 50  # init states per task, in "cycle" order from init_state_offset
+    init_state_offset: int = 0
+    max_steps: int = 0  # 0: the suite's standard limit (SUITE_MAX_STEPS)
+    settle_steps: int = 10
+    hard_reset: bool = False  # rebuild the MuJoCo model at every reset (LIBERO's default; ~5 s each)
+    replan_every: int = 4  # env steps executed from each predicted chunk before replanning
+    num_envs: int = 1  # parallel envs (torchrl ParallelEnv) per task
+    seed: int = 0
+    num_videos: int = 3  # episodes per task saved as MP4
+    video_fps: int = 20
+    amp: bool = True  # bf16 autocast for inference on the CPU
+
+
+@dataclass
+class LogConfig:
+    """Logging: ``backend`` is ``"csv"`` (default) or ``"wandb"`` (offline unless configured)."""
+
+    backend: str = "csv"
+    wandb_project: str = "stemvla"
+    wandb_mode: str = "auto"  # auto: online if the user is logged in (WANDB_API_KEY / netrc), else offline
+    log_every: int = 10
+    progress: bool = True
+
+
+@dataclass
+class TrainConfig:
+    """Everything ``python -m stemvla.recipes.offline_bc`` needs."""
+
+    preset: str = "default"
+    model: str = "small"  # model preset (stemvla.configs.model)
+    actor: str = "dit"  # dit | flow
+    model_overrides: dict[str, Any] = field(default_factory=dict)  # filled from model.* keys
+    seed: int = 0
+    device: str = "auto"  # auto | cpu | cuda | cuda:1
+    amp: bool = True  # bf16 autocast (AMX on these CPUs; bf16 on GPUs)
+    out_dir: str = "runs"
+    run_name: str = ""  # default: <preset>-<model>-<actor>-<time>
+    init_from: str = ""  # checkpoint (dir) to initialise the weights from (fine-tuning)
+    resume: bool = False  # continue run_name's latest checkpoint
+    checkpoint_every: int = 200  # steps; a checkpoint is also written at the end
+    val_every: int = 200  # steps between validation-loss passes (0: only at the end)
+    val_batches: int = 8
+    sim_eval_every: int = 0  # steps between periodic simulator evaluations (0: only at the end)
+    sim_eval_episodes: int = 5  # held-out init states of the periodic evaluation
+    select_by: str = "success"  # success | val_loss: which checkpoint is linked as best/
+    final_eval: bool = True
+    data: DataConfig = field(default_factory=DataConfig)
+    optim: OptimConfig = field(default_factory=OptimConfig)
+    eval: EvalConfig = field(default_factory=EvalConfig)
+    log: LogConfig = field(default_factory=LogConfig)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> TrainConfig:
+        """Inverse of :meth:`to_dict` (reads a checkpoint's ``config.json["train"]``)."""
+        cfg = cls()
+        for key, value in _flatten(data).items():
+            _set(cfg, key, value, parse=False)
+        return cfg
+
+
+def _flatten(data: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+    out = {}
+    for key, value in data.items():
+        name = f"{prefix}{key}"
+        if isinstance(value, dict) and key != "model_overrides":
+            out.update(_flatten(value, name + "."))
+        else:
+            out[name] = value
+    return out
+
+
+# ------------------------------------------------------------------------------------------ presets
+def _quick() -> TrainConfig:
+    cfg = TrainConfig(preset="quick", model="tiny", amp=False)
+    cfg.data.num_demos = 4
+    cfg.optim.max_steps = 30
+    cfg.optim.batch_size = 8
+    cfg.checkpoint_every = 15
+    cfg.val_every = 15
+    cfg.val_batches = 2
+    cfg.eval.num_episodes = 2
+    cfg.eval.max_steps = 40
+    cfg.eval.num_videos = 1
+    cfg.log.log_every = 5
+    cfg.model_overrides = {"camera_size": 128}
+    return cfg
+
+
+def _default() -> TrainConfig:
+    cfg = TrainConfig(preset="default")
+    cfg.data.num_demos = 50
+    cfg.optim.batch_size = 32
+    cfg.optim.epochs = 0.0
+    cfg.optim.max_steps = 1500
+    cfg.optim.lr = 6e-4
+    cfg.optim.head_lr = 6e-4  # the CPU run is short: the head learns at the backbone's rate
+    cfg.checkpoint_every = 250
+    cfg.val_every = 250
+    return cfg
+
+
+def _paper() -> TrainConfig:
+    cfg = TrainConfig(preset="paper", model="paper", data=DataConfig(source="datasets/libero_90"))
+    cfg.optim.batch_size = 20
+    cfg.optim.epochs = 40.0
+    cfg.checkpoint_every = 2000
+    cfg.val_every = 2000
+    cfg.sim_eval_every = 10000
+    cfg.sim_eval_episodes = 10
+    return cfg
+
+
+PRESETS = {"quick": _quick, "default": _default, "paper": _paper}
+
+
+# ------------------------------------------------------------------------------------------ overrides
+def parse_overrides(argv: list[str]) -> dict[str, Any]:
+    """``["a.b=1", "c=x"]`` -> ``{"a.b": "1", "c": "x"}`` (values stay strings; typed on apply).
+
+    Example:
+        >>> parse_overrides(["optim.lr=1e-3", "--seed=2"])
+        {'optim.lr': '1e-3', 'seed': '2'}
+    """
+    out: dict[str, Any] = {}
+    for arg in argv:
+        arg = arg.removeprefix("--")
+        if "=" not in arg:
+            raise ConfigError(f"expected key=value, got {arg!r} (example: optim.lr=3e-4)")
+        key, value = arg.split("=", 1)
+        out[key.strip()] = value
+    return out
+
+
+def train_config(preset: str = "default", **overrides: Any) -> TrainConfig:
+    """A preset with dotted overrides applied (strings are parsed to the field's type)."""
+    if preset not in PRESETS:
+        raise ConfigError(f"unknown train preset {preset!r}; choose one of {sorted(PRESETS)}")
+    cfg = PRESETS[preset]()
+    for key, value in overrides.items():
+        _set(cfg, key, value, parse=True)
+    return cfg
+
+
+def valid_keys(cfg: Any, prefix: str = "") -> list[str]:
+    """Every settable dotted key of a config dataclass.
+
+    Example:
+        >>> "optim.lr" in valid_keys(TrainConfig())
+        True
+    """
+    out = []
+    for f in dataclasses.fields(cfg):
+        value = getattr(cfg, f.name)
+        if dataclasses.is_dataclass(value):
+            out += valid_keys(value, f"{prefix}{f.name}.")
+        elif f.name != "model_overrides":
+            out.append(prefix + f.name)
+    return out
+
+
+def _set(cfg: TrainConfig, key: str, value: Any, *, parse: bool) -> None:
+    if key.startswith("model."):
+        cfg.model_overrides[key.removeprefix("model.")] = _literal(value) if parse else value
+        return
+    if key == "model_overrides":
+        cfg.model_overrides = dict(value)
+        return
+    parts = key.split(".")
+    target: Any = cfg
+    for i, part in enumerate(parts):
+        names = {f.name: f for f in dataclasses.fields(target)}
+        if part not in names or (i < len(parts) - 1 and not dataclasses.is_dataclass(getattr(target, part))):
+            where = ".".join(parts[:i])
+            scope = getattr(cfg, where.split(".")[0]) if where else cfg
+            listed = valid_keys(scope, f"{where}." if where else "")
+            raise ConfigError(
+                f"unknown config key {key!r}; valid keys{' in ' + where if where else ''}: "
+                f"{', '.join(listed)}{'' if where else ', model.<model field>'}"
+            )
+        if i == len(parts) - 1:
+            hint = typing.get_type_hints(type(target))[part]
+            setattr(target, part, _coerce(key, value, hint) if parse else _restore(value, hint))
+        else:
+            target = getattr(target, part)
+
+
+def _literal(text: Any) -> Any:
+    if not isinstance(text, str):
+        return text
+    lowered = text.strip().lower()
+    if lowered in ("true", "false"):
+        return lowered == "true"
+    if lowered in ("none", "null"):
+        return None
+    try:
+        return ast.literal_eval(text)
+    except (ValueError, SyntaxError):
+        return text
+
+
+def _coerce(key: str, value: Any, hint: Any) -> Any:
+    """Parse a CLI string to the annotated type (bool, int, float, str, tuple[int, ...])."""
+    raw = _literal(value)
+    origin = typing.get_origin(hint)
+    try:
+        if hint is bool:
+            if not isinstance(raw, bool | int):
+                raise ValueError
+            return bool(raw)
+        if hint is int:
+            if isinstance(raw, float) and raw.is_integer():
+                raw = int(raw)
+            if isinstance(raw, bool) or not isinstance(raw, int):
+                raise ValueError
+            return raw
+        if hint is float:
+            if isinstance(raw, bool) or not isinstance(raw, int | float):
+                raise ValueError
+            return float(raw)
+        if hint is str:
+            return str(value)
+        if origin is tuple:
+            items = raw if isinstance(raw, tuple | list) else (raw,)
+            inner = typing.get_args(hint)[0]
+            return tuple(inner(x) for x in items)
+        if origin in (types.UnionType, typing.Union):
+            return raw
+    except (ValueError, TypeError):
+        pass
+    else:
+        return raw
+    name = getattr(hint, "__name__", str(hint))
+    raise ConfigError(f"config key {key!r}: cannot read {value!r} as {name}")
+
+
+def _restore(value: Any, hint: Any) -> Any:
+    if typing.get_origin(hint) is tuple and isinstance(value, list):
+        return tuple(value)
+    return value

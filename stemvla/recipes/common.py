@@ -1,0 +1,545 @@
+"""What every recipe shares: CLI error handling, devices and seeds, run directories, checkpoints,
+loggers, plots and distributed set-up.
+
+Checkpoint format (one directory, written atomically: temp directory + ``os.replace``):
+
+- ``model.safetensors``: the policy ``state_dict`` (normalizer buffers included; shared tensors once),
+- ``config.json``: ``{"format": 1, "model": StemVLAConfig.to_dict(), "train": TrainConfig.to_dict()}``,
+- ``stats.json``: the dataset statistics (:class:`~stemvla.data.stats.DatasetStats`),
+- ``optimizer.pt``: optimizer + scheduler state (``torch.save``; read with ``weights_only=True``),
+- ``trainer_state.json``: step, epoch, RNG states, metrics.
+
+A run directory holds ``checkpoints/step_<n>/`` plus two pointer files, ``checkpoints/LATEST`` and
+``checkpoints/BEST``, each naming one checkpoint directory.
+
+Example:
+    >>> import tempfile
+    >>> from stemvla import make_stemvla
+    >>> policy = make_stemvla("tiny")
+    >>> ckpt = save_checkpoint(tempfile.mkdtemp() + "/step_0", policy, trainer_state={"step": 0})
+    >>> type(load_policy(ckpt)).__name__
+    'StemVLAPolicy'
+"""
+
+from __future__ import annotations
+
+import base64
+import dataclasses
+import datetime
+import json
+import os
+import random
+import shutil
+import signal
+import sys
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager, nullcontext
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.distributed as dist
+from torch import nn
+
+from stemvla._checks import StemVLAInputError
+
+FORMAT_VERSION = 1
+MODEL_FILE = "model.safetensors"
+CONFIG_FILE = "config.json"
+STATS_FILE = "stats.json"
+OPTIMIZER_FILE = "optimizer.pt"
+TRAINER_FILE = "trainer_state.json"
+LATEST, BEST = "LATEST", "BEST"
+
+
+class RecipeError(StemVLAInputError):
+    """A user-facing recipe error; the CLI prints its one-line message and exits with status 2."""
+
+
+# ------------------------------------------------------------------------------------------------ CLI
+def run_cli(main: Callable[[list[str]], Any], argv: list[str] | None = None) -> None:
+    """Run ``main(argv)``; user errors (bad config, data, checkpoint) end with one ``error:`` line.
+
+    Example:
+        >>> # if __name__ == "__main__": run_cli(main)
+    """
+    argv = sys.argv[1:] if argv is None else argv
+    try:
+        code = main(argv)
+    except (StemVLAInputError, FileNotFoundError) as exc:
+        text = " ".join(str(exc).split()) or type(exc).__name__
+        print(f"error: {text}", file=sys.stderr)
+        raise SystemExit(2) from None
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        raise SystemExit(130) from None
+    raise SystemExit(int(code or 0))
+
+
+@contextmanager
+def sigterm_as_interrupt() -> Iterator[None]:
+    """Turn SIGTERM (``kill``) into ``KeyboardInterrupt`` inside the block, so the loop can checkpoint."""
+
+    def handler(signum: int, frame: Any) -> None:
+        raise KeyboardInterrupt
+
+    try:
+        previous = signal.signal(signal.SIGTERM, handler)
+    except ValueError:  # not the main thread
+        yield
+        return
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+# ------------------------------------------------------------------------------------------------ device, seeds
+def resolve_device(name: str = "auto") -> torch.device:
+    """``"auto"`` -> ``cuda:<LOCAL_RANK>`` when a GPU exists, else ``cpu``.
+
+    Example:
+        >>> resolve_device("cpu")
+        device(type='cpu')
+    """
+    if name == "auto":
+        if torch.cuda.is_available():
+            return torch.device("cuda", int(os.environ.get("LOCAL_RANK", 0)))
+        return torch.device("cpu")
+    return torch.device(name)
+
+
+def autocast(device: torch.device, enabled: bool) -> Any:
+    """bf16 autocast on CPU (AMX) or GPU when ``enabled``, else a no-op context."""
+    if not enabled:
+        return nullcontext()
+    return torch.autocast(device.type, dtype=torch.bfloat16)
+
+
+def seed_everything(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed % 2**32)
+    torch.manual_seed(seed)
+
+
+def rng_state() -> dict[str, Any]:
+    """JSON-serialisable Python / NumPy / torch RNG states (see :func:`set_rng_state`)."""
+    np_state = np.random.get_state()
+    return {
+        "python": base64.b64encode(json.dumps(random.getstate()).encode()).decode(),
+        "numpy": [np_state[0], np_state[1].tolist(), *np_state[2:]],
+        "torch": _b64(torch.get_rng_state()),
+    }
+
+
+def set_rng_state(state: dict[str, Any]) -> None:
+    py = json.loads(base64.b64decode(state["python"]))
+    random.setstate((py[0], tuple(py[1]), py[2]))
+    np_state = state["numpy"]
+    np.random.set_state((np_state[0], np.asarray(np_state[1], dtype=np.uint32), *np_state[2:]))
+    torch.set_rng_state(_unb64(state["torch"]))
+
+
+def _b64(t: torch.Tensor) -> str:
+    return base64.b64encode(t.numpy().tobytes()).decode()
+
+
+def _unb64(text: str) -> torch.Tensor:
+    return torch.frombuffer(bytearray(base64.b64decode(text)), dtype=torch.uint8).clone()
+
+
+def generator_state(gen: torch.Generator) -> str:
+    return _b64(gen.get_state())
+
+
+def set_generator_state(gen: torch.Generator, text: str) -> None:
+    gen.set_state(_unb64(text))
+
+
+# ------------------------------------------------------------------------------------------------ run dirs
+def make_run_dir(out_dir: str | Path, run_name: str = "", *, prefix: str = "run") -> Path:
+    """``<out_dir>/<run_name>`` (default ``<prefix>-<YYYYmmdd-HHMMSS>``), created with ``checkpoints/``."""
+    name = run_name or f"{prefix}-{datetime.datetime.now().strftime('%Y%m%d-%H%M%S')}"
+    run = Path(out_dir).expanduser() / name
+    (run / "checkpoints").mkdir(parents=True, exist_ok=True)
+    return run
+
+
+def latest_run_dir(out_dir: str | Path) -> Path | None:
+    """The most recently modified run directory under ``out_dir`` that has a checkpoint."""
+    root = Path(out_dir).expanduser()
+    runs = [p for p in root.glob("*") if (p / "checkpoints" / LATEST).is_file()] if root.is_dir() else []
+    return max(runs, key=lambda p: (p / "checkpoints" / LATEST).stat().st_mtime) if runs else None
+
+
+# ------------------------------------------------------------------------------------------------ checkpoints
+def atomic_write_text(path: Path, text: str) -> None:
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    with open(tmp, "w") as f:
+        f.write(text)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def unwrap(module: nn.Module) -> nn.Module:
+    """The module inside a DDP / compiled wrapper."""
+    while (
+        hasattr(module, "module") and isinstance(module.module, nn.Module) and not hasattr(module, "config")
+    ):
+        module = module.module
+    return getattr(module, "_orig_mod", module)
+
+
+def save_checkpoint(
+    path: str | Path,
+    policy: nn.Module,
+    *,
+    train_config: Any = None,
+    stats: Any = None,
+    optimizer: torch.optim.Optimizer | None = None,
+    scheduler: Any = None,
+    trainer_state: dict[str, Any] | None = None,
+) -> Path:
+    """Write a checkpoint directory atomically (see the module docstring); returns its path."""
+    from safetensors.torch import save_model
+
+    path = Path(path)
+    policy = unwrap(policy)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.parent / f".tmp-{path.name}-{os.getpid()}"
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir()
+    try:
+        save_model(policy, str(tmp / MODEL_FILE))
+        config = {
+            "format": FORMAT_VERSION,
+            "model": policy.config.to_dict(),
+            "train": _to_dict(train_config),
+        }
+        (tmp / CONFIG_FILE).write_text(json.dumps(config, indent=1, default=_json_default))
+        if stats is not None:
+            stats.save(tmp / STATS_FILE)
+        if optimizer is not None:
+            torch.save(
+                {
+                    "optimizer": optimizer.state_dict(),
+                    "scheduler": scheduler.state_dict() if scheduler is not None else None,
+                },
+                tmp / OPTIMIZER_FILE,
+            )
+        (tmp / TRAINER_FILE).write_text(json.dumps(trainer_state or {}, indent=1, default=_json_default))
+        for f in tmp.iterdir():
+            with open(f, "rb") as handle:
+                os.fsync(handle.fileno())
+        if path.exists():
+            old = path.parent / f".old-{path.name}-{os.getpid()}"
+            os.replace(path, old)
+            os.replace(tmp, path)
+            shutil.rmtree(old, ignore_errors=True)
+        else:
+            os.replace(tmp, path)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return path
+
+
+def _to_dict(cfg: Any) -> Any:
+    if cfg is None:
+        return None
+    if dataclasses.is_dataclass(cfg):
+        return dataclasses.asdict(cfg)
+    return cfg
+
+
+def _json_default(obj: Any) -> Any:
+    if isinstance(obj, Path):
+        return str(obj)
+    if isinstance(obj, torch.Tensor):
+        return obj.tolist()
+    if isinstance(obj, np.generic):
+        return obj.item()
+    raise TypeError(f"cannot write {type(obj).__name__} to JSON")
+
+
+def set_pointer(run_dir: Path, which: str, checkpoint: Path, **info: Any) -> None:
+    """Point ``checkpoints/LATEST`` or ``checkpoints/BEST`` at ``checkpoint`` (atomic)."""
+    payload = {"checkpoint": checkpoint.name, **info}
+    atomic_write_text(run_dir / "checkpoints" / which, json.dumps(payload, default=_json_default))
+
+
+def read_pointer(run_dir: Path, which: str) -> dict[str, Any] | None:
+    path = Path(run_dir) / "checkpoints" / which
+    if not path.is_file():
+        return None
+    return json.loads(path.read_text())
+
+
+def resolve_checkpoint(path: str | Path, *, prefer: str = BEST) -> Path:
+    """A checkpoint directory from a checkpoint path or a run directory (``BEST``, then ``LATEST``).
+
+    Example:
+        >>> resolve_checkpoint("/nonexistent")
+        Traceback (most recent call last):
+        ...
+        stemvla.recipes.common.RecipeError: checkpoint not found: /nonexistent (give a run directory or a checkpoint directory with model.safetensors)
+    """
+    p = Path(path).expanduser()
+    if (p / MODEL_FILE).is_file():
+        return p
+    for which in (prefer, LATEST) if prefer != LATEST else (LATEST,):
+        pointer = read_pointer(p, which)
+        if pointer is not None and (p / "checkpoints" / pointer["checkpoint"] / MODEL_FILE).is_file():
+            return p / "checkpoints" / pointer["checkpoint"]
+    raise RecipeError(
+        f"checkpoint not found: {p} (give a run directory or a checkpoint directory with {MODEL_FILE})"
+    )
+
+
+def read_checkpoint_config(path: str | Path) -> dict[str, Any]:
+    path = resolve_checkpoint(path)
+    try:
+        return json.loads((path / CONFIG_FILE).read_text())
+    except (OSError, json.JSONDecodeError) as exc:
+        raise RecipeError(f"{path / CONFIG_FILE}: cannot read the checkpoint config: {exc}") from exc
+
+
+def config_differences(saved: dict[str, Any], current: dict[str, Any], prefix: str = "") -> list[str]:
+    """``["hidden_size: 128 vs 32", ...]`` for every leaf that differs between two config dicts.
+
+    Example:
+        >>> config_differences({"a": 1, "b": {"c": 2}}, {"a": 1, "b": {"c": 3}})
+        ['b.c: 2 vs 3']
+    """
+    out = []
+    for key in sorted(set(saved) | set(current)):
+        a, b = saved.get(key, "<missing>"), current.get(key, "<missing>")
+        if isinstance(a, dict) and isinstance(b, dict):
+            out += config_differences(a, b, f"{prefix}{key}.")
+        elif _norm(a) != _norm(b):
+            out.append(f"{prefix}{key}: {a!r} vs {b!r}")
+    return out
+
+
+def _norm(value: Any) -> Any:
+    return json.loads(json.dumps(value, default=_json_default))
+
+
+def check_compatible(checkpoint: Path, saved_model: dict[str, Any], current_model: dict[str, Any]) -> None:
+    """Raise a one-line :class:`RecipeError` when a checkpoint's architecture differs from this run's."""
+    diffs = [d for d in config_differences(saved_model, current_model) if not d.startswith("preset:")]
+    if not diffs:
+        return
+    shown = "; ".join(diffs[:4]) + (f"; and {len(diffs) - 4} more" if len(diffs) > 4 else "")
+    raise RecipeError(
+        f"checkpoint {checkpoint} was trained with model preset {saved_model.get('preset')!r} but this run "
+        f"builds {current_model.get('preset')!r}; they differ in {shown} (checkpoint vs this run); "
+        f"set model={saved_model.get('preset')} or use a matching checkpoint"
+    )
+
+
+def load_policy(
+    path: str | Path, *, device: torch.device | str = "cpu", expect_model: dict[str, Any] | None = None
+) -> nn.Module:
+    """Rebuild a :class:`~stemvla.modules.policy.StemVLAPolicy` from ``config.json`` and load it strictly.
+
+    ``path`` is a checkpoint or run directory. With ``expect_model`` (a model config dict), a
+    checkpoint of another architecture raises a one-line :class:`RecipeError`.
+    """
+    from safetensors.torch import load_model
+
+    from stemvla.configs.model import StemVLAConfig
+    from stemvla.modules.policy import build_stemvla
+
+    ckpt = resolve_checkpoint(path)
+    config = read_checkpoint_config(ckpt)
+    if expect_model is not None:
+        check_compatible(ckpt, config["model"], expect_model)
+    try:
+        model_cfg = StemVLAConfig.from_dict(config["model"])
+    except (KeyError, TypeError) as exc:
+        raise RecipeError(f"{ckpt / CONFIG_FILE}: not a StemVLA model config: {exc}") from exc
+    policy = build_stemvla(model_cfg)
+    _ensure_normalizers(policy, ckpt)
+    try:
+        load_model(policy, str(ckpt / MODEL_FILE), strict=True)
+    except RuntimeError as exc:
+        first = str(exc).strip().splitlines()[0]
+        raise RecipeError(f"{ckpt / MODEL_FILE}: does not match its config.json: {first}") from exc
+    return policy.to(device)
+
+
+def _ensure_normalizers(policy: nn.Module, ckpt: Path) -> None:
+    """Give the policy normalizers of the right modes before the buffers are loaded."""
+    from stemvla.data.stats import DatasetStats
+
+    if (ckpt / STATS_FILE).is_file():
+        stats = DatasetStats.load(ckpt / STATS_FILE)
+        train = read_checkpoint_config(ckpt).get("train") or {}
+        mode = (train.get("data") or {}).get("action_norm", "min_max")
+        policy.set_normalizers(*make_normalizers(stats, action_mode=mode))
+
+
+def make_normalizers(stats: Any, *, action_mode: str = "min_max", state_mode: str = "mean_std") -> tuple:
+    """Action and state :class:`~stemvla.data.normalizer.Normalizer` from dataset statistics."""
+    from stemvla.data.normalizer import Normalizer
+
+    return Normalizer(stats.action, mode=action_mode), Normalizer(stats.state, mode=state_mode)
+
+
+def load_training_state(
+    ckpt: Path, optimizer: torch.optim.Optimizer | None, scheduler: Any = None
+) -> dict[str, Any]:
+    """Load ``optimizer.pt`` (``weights_only=True``) into ``optimizer``/``scheduler``; return ``trainer_state``."""
+    if optimizer is not None and (ckpt / OPTIMIZER_FILE).is_file():
+        state = torch.load(ckpt / OPTIMIZER_FILE, weights_only=True, map_location="cpu")
+        optimizer.load_state_dict(state["optimizer"])
+        if scheduler is not None and state.get("scheduler") is not None:
+            scheduler.load_state_dict(state["scheduler"])
+    path = ckpt / TRAINER_FILE
+    return json.loads(path.read_text()) if path.is_file() else {}
+
+
+def prune_checkpoints(run_dir: Path, keep: int = 2) -> None:
+    """Delete ``step_*`` checkpoints except the newest ``keep`` and the ones LATEST / BEST name."""
+    ckpts = sorted((run_dir / "checkpoints").glob("step_*"))
+    protected = {p["checkpoint"] for p in (read_pointer(run_dir, LATEST), read_pointer(run_dir, BEST)) if p}
+    for old in ckpts[:-keep] if keep > 0 else ckpts:
+        if old.name not in protected:
+            shutil.rmtree(old, ignore_errors=True)
+
+
+# ------------------------------------------------------------------------------------------------ logging
+def make_logger(log_cfg: Any, run_dir: Path, exp_name: str = "logs") -> Any:
+    """torchrl ``CSVLogger`` (``<run>/logs/scalars/*.csv``) or ``WandbLogger`` (offline unless logged in).
+
+    Example:
+        >>> import tempfile
+        >>> from stemvla.configs.train import LogConfig
+        >>> type(make_logger(LogConfig(), Path(tempfile.mkdtemp()))).__name__
+        'CSVLogger'
+    """
+    from torchrl.record.loggers import get_logger
+
+    backend = log_cfg.backend
+    if backend == "csv":
+        return get_logger("csv", logger_name=str(run_dir), experiment_name=exp_name)
+    if backend == "wandb":
+        mode = log_cfg.wandb_mode
+        if mode == "auto":
+            mode = "online" if _wandb_logged_in() else "offline"
+        return get_logger(
+            "wandb",
+            logger_name=str(run_dir),
+            experiment_name=run_dir.name,
+            wandb_kwargs={
+                "project": log_cfg.wandb_project,
+                "offline": mode == "offline",
+                "dir": str(run_dir),
+            },
+        )
+    raise RecipeError(f"log.backend must be 'csv' or 'wandb', got {backend!r}")
+
+
+def _wandb_logged_in() -> bool:
+    if os.environ.get("WANDB_API_KEY") or os.environ.get("WANDB_MODE") == "online":
+        return True
+    netrc = Path.home() / ".netrc"
+    return netrc.is_file() and "api.wandb.ai" in netrc.read_text(errors="ignore")
+
+
+def read_scalars(run_dir: Path, exp_name: str = "logs") -> dict[str, list[tuple[int, float]]]:
+    """Scalars written by the CSV logger: ``{name: [(step, value), ...]}`` (last value per step)."""
+    out: dict[str, list[tuple[int, float]]] = {}
+    root = Path(run_dir) / exp_name / "scalars"
+    for csv in sorted(root.glob("*.csv")) if root.is_dir() else []:
+        rows: dict[int, float] = {}
+        for line in csv.read_text().splitlines():
+            parts = line.split(",")
+            if len(parts) >= 2:
+                try:
+                    rows[int(float(parts[0]))] = float(parts[1])
+                except ValueError:
+                    continue
+        out[csv.stem] = sorted(rows.items())
+    return out
+
+
+def plot_curves(
+    series: dict[str, list[tuple[int, float]]], path: Path, *, title: str, ylabel: str, logy: bool = False
+) -> Path | None:
+    """One PNG with a line per series (skipped when there is nothing to plot)."""
+    series = {k: v for k, v in series.items() if v}
+    if not series:
+        return None
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for name, values in series.items():
+        steps, ys = zip(*values)
+        ax.plot(steps, ys, label=name, marker="o" if len(values) < 12 else None)
+    ax.set_xlabel("step")
+    ax.set_ylabel(ylabel)
+    ax.set_title(title)
+    if logy and all(y > 0 for v in series.values() for _, y in v):
+        ax.set_yscale("log")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
+
+
+# ------------------------------------------------------------------------------------------------ distributed
+@dataclass
+class DistInfo:
+    """Process-group facts: ``rank``/``world_size`` (1 when not launched by torchrun) and the device."""
+
+    rank: int
+    world_size: int
+    local_rank: int
+    device: torch.device
+
+    @property
+    def is_main(self) -> bool:
+        return self.rank == 0
+
+    @property
+    def distributed(self) -> bool:
+        return self.world_size > 1
+
+
+def init_distributed(device: str = "auto") -> DistInfo:
+    """Join the torchrun process group (gloo on CPU, NCCL on GPU) when ``WORLD_SIZE > 1``.
+
+    Example:
+        >>> init_distributed("cpu").world_size  # not under torchrun
+        1
+    """
+    world = int(os.environ.get("WORLD_SIZE", 1))
+    rank = int(os.environ.get("RANK", 0))
+    local = int(os.environ.get("LOCAL_RANK", 0))
+    dev = resolve_device(device)
+    if world > 1 and not dist.is_initialized():
+        if dev.type == "cuda":
+            dev = torch.device("cuda", local)
+            torch.cuda.set_device(dev)
+        dist.init_process_group(backend="nccl" if dev.type == "cuda" else "gloo")
+    return DistInfo(rank, world, local, dev)
+
+
+def barrier(info: DistInfo) -> None:
+    if info.distributed:
+        dist.barrier()
+
+
+def close_distributed(info: DistInfo) -> None:
+    if info.distributed and dist.is_initialized():
+        dist.destroy_process_group()

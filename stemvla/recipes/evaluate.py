@@ -1,0 +1,319 @@
+"""Evaluate a StemVLA checkpoint in LIBERO with the standard protocol.
+
+``python -m stemvla.recipes.evaluate <run dir or checkpoint> [key=value ...]`` runs, per task, the
+fixed init states in ``cycle`` order (default 50), the suite's step limit, 10 no-op settle steps, the
+chunk executor with ``replan_every`` (reported with every result), optional parallel envs
+(``num_envs``), and writes ``eval/results.json``, ``eval/results.md`` (per-task and per-suite success
+with 95% Wilson intervals) and ``eval/videos/*.mp4`` next to the checkpoint's run (or ``out_dir=``).
+Keys are those of :class:`~stemvla.configs.train.EvalConfig` (``suite``, ``tasks``,
+``num_episodes``, ``replan_every``, ``num_envs``, ``seed`` ...); defaults come from the checkpoint's
+training config. The same checkpoint and seed give the same numbers (per-episode seeds).
+
+Example:
+    >>> wilson_interval(40, 50)
+    (0.6696..., 0.8875...)
+    >>> # python -m stemvla.recipes.evaluate runs/default-small-dit num_episodes=50 replan_every=4
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from tqdm.auto import tqdm
+
+from stemvla import keys
+from stemvla.configs.train import SUITE_MAX_STEPS, ConfigError, EvalConfig, _coerce, parse_overrides
+from stemvla.recipes.common import (
+    RecipeError,
+    autocast,
+    load_policy,
+    read_checkpoint_config,
+    resolve_checkpoint,
+    run_cli,
+)
+
+
+def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """95% Wilson score interval of a success rate (``(0, 1)`` when ``n == 0``).
+
+    Example:
+        >>> wilson_interval(0, 10)[0], round(wilson_interval(10, 10)[1], 3)
+        (0.0, 1.0)
+    """
+    if n == 0:
+        return 0.0, 1.0
+    p = successes / n
+    den = 1 + z * z / n
+    centre = (p + z * z / (2 * n)) / den
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / den
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+class InferencePolicy(TensorDictModuleBase):
+    """The policy's inference path for rollouts: no grad, eval mode, optional bf16 autocast, float32 chunk.
+
+    Example:
+        >>> from stemvla import make_stemvla
+        >>> from stemvla.synthetic import synthetic_batch
+        >>> p = make_stemvla("tiny")
+        >>> InferencePolicy(p, amp=False)(synthetic_batch(p.config, 1))["vla_action", "chunk"].shape
+        torch.Size([1, 4, 7])
+    """
+
+    def __init__(self, policy: torch.nn.Module, *, amp: bool = True) -> None:
+        super().__init__()
+        self.policy = policy.eval()
+        self.amp = amp
+        self.in_keys = list(policy.in_keys)
+        self.out_keys = [keys.ACTION_CHUNK]
+
+    def forward(self, td: TensorDictBase) -> TensorDictBase:
+        device = next(self.policy.parameters()).device
+        with torch.no_grad(), autocast(device, self.amp):
+            self.policy(td)
+        td.set(keys.ACTION_CHUNK, td.get(keys.ACTION_CHUNK).float())
+        return td
+
+
+@dataclass
+class EpisodeResult:
+    suite: str
+    task_id: int
+    init_state_id: int
+    success: bool
+    steps: int
+
+
+def max_steps_for(cfg: EvalConfig) -> int:
+    if cfg.max_steps > 0:
+        return cfg.max_steps
+    if cfg.suite not in SUITE_MAX_STEPS:
+        raise ConfigError(f"no standard step limit for suite {cfg.suite!r}; set max_steps=<int>")
+    return SUITE_MAX_STEPS[cfg.suite]
+
+
+def rollout_task(
+    policy: torch.nn.Module,
+    cfg: EvalConfig,
+    task_id: int,
+    *,
+    video_dir: Path | None = None,
+    progress: bool = True,
+) -> list[EpisodeResult]:
+    """Run ``cfg.num_episodes`` episodes of one task (init states ``offset .. offset+N-1``, cycle mode)."""
+    from stemvla.envs.chunking import receding_horizon
+    from stemvla.envs.libero import make_libero_env
+
+    model_cfg = policy.config
+    ids = [(cfg.init_state_offset + i) % 50 for i in range(cfg.num_episodes)]
+    num_envs = max(d for d in range(1, max(1, min(cfg.num_envs, len(ids))) + 1) if len(ids) % d == 0)
+    max_steps = max_steps_for(cfg)
+    env = make_libero_env(
+        cfg.suite,
+        task_id,
+        image_size=model_cfg.camera_size,
+        history=model_cfg.history_len,
+        init_state_mode="cycle",
+        init_state_ids=ids,
+        max_episode_steps=max_steps,
+        settle_steps=cfg.settle_steps,
+        num_workers=num_envs,
+        hard_reset=cfg.hard_reset,
+    )
+    actor = receding_horizon(
+        InferencePolicy(policy, amp=cfg.amp),
+        replan_interval=cfg.replan_every,
+        chunk_size=model_cfg.chunk_size,
+    )
+    results: list[EpisodeResult] = []
+    order = _worker_order(ids, num_envs)
+    bar = tqdm(total=len(order), desc=f"eval {cfg.suite}/{task_id}", unit="ep", disable=not progress)
+    try:
+        for batch_ids in order:
+            torch.manual_seed(_episode_seed(cfg.seed, task_id, batch_ids[0]))
+            with torch.no_grad():
+                traj = env.rollout(
+                    max_steps,
+                    actor,
+                    break_when_any_done=num_envs == 1,
+                    break_when_all_done=num_envs > 1,
+                    auto_reset=True,
+                )
+            if traj.batch_dims == 1:
+                traj = traj.unsqueeze(0)
+            success = traj.get(("next", keys.SUCCESS)).reshape(num_envs, -1)
+            done = traj.get(("next", "done")).reshape(num_envs, -1)
+            for w, init_id in enumerate(batch_ids):
+                first_done = int(done[w].nonzero()[0]) + 1 if done[w].any() else done.shape[1]
+                ok = bool(success[w, :first_done].any())
+                results.append(EpisodeResult(cfg.suite, task_id, init_id, ok, first_done))
+                if video_dir is not None and len(results) <= cfg.num_videos:
+                    frames = traj[w, :first_done].get(("next", *keys.IMAGE))
+                    _write_video(
+                        video_dir
+                        / f"{cfg.suite}_task{task_id}_init{init_id}_{'success' if ok else 'fail'}.mp4",
+                        frames,
+                        cfg.video_fps,
+                    )
+            bar.update(len(batch_ids))
+            bar.set_postfix(success=f"{sum(r.success for r in results)}/{len(results)}")
+    finally:
+        bar.close()
+        env.close()
+    return results[: cfg.num_episodes]
+
+
+def _worker_order(ids: list[int], num_envs: int) -> list[list[int]]:
+    """Which init state each worker runs per batch: worker ``w`` cycles ``ids[w::num_envs]``."""
+    per_worker = [ids[w::num_envs] for w in range(num_envs)]
+    rounds = min(len(p) for p in per_worker)
+    return [[per_worker[w][r] for w in range(num_envs)] for r in range(rounds)]
+
+
+def _episode_seed(seed: int, task_id: int, init_id: int) -> int:
+    return (int(seed) * 1_000_003 + task_id * 1009 + init_id) % 2**31
+
+
+def _write_video(path: Path, frames: torch.Tensor, fps: int) -> None:
+    import imageio.v2 as imageio
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    array = frames.permute(0, 2, 3, 1).contiguous().numpy().astype(np.uint8)
+    imageio.mimwrite(path, list(array), fps=fps, macro_block_size=1)
+
+
+def summarize(results: list[EpisodeResult], cfg: EvalConfig, **extra: Any) -> dict[str, Any]:
+    """Per-task and per-suite success with 95% Wilson intervals, plus the protocol settings."""
+    tasks: dict[str, Any] = {}
+    for r in results:
+        t = tasks.setdefault(str(r.task_id), {"successes": 0, "episodes": 0, "steps": []})
+        t["successes"] += int(r.success)
+        t["episodes"] += 1
+        t["steps"].append(r.steps)
+    for t in tasks.values():
+        t["success_rate"] = t["successes"] / max(t["episodes"], 1)
+        t["ci95"] = list(wilson_interval(t["successes"], t["episodes"]))
+        t["mean_steps"] = float(np.mean(t.pop("steps")))
+    k, n = sum(int(r.success) for r in results), len(results)
+    return {
+        "suite": cfg.suite,
+        "success_rate": k / max(n, 1),
+        "ci95": list(wilson_interval(k, n)),
+        "successes": k,
+        "episodes": n,
+        "tasks": tasks,
+        "protocol": {
+            "replan_every": cfg.replan_every,
+            "max_steps": max_steps_for(cfg),
+            "settle_steps": cfg.settle_steps,
+            "init_states": f"cycle {cfg.init_state_offset}..{cfg.init_state_offset + cfg.num_episodes - 1}",
+            "seed": cfg.seed,
+            "num_envs": cfg.num_envs,
+        },
+        "episodes_detail": [dataclasses.asdict(r) for r in results],
+        **extra,
+    }
+
+
+def markdown_table(summary: dict[str, Any]) -> str:
+    """The success table (one row per task, then the suite) as markdown."""
+    p = summary["protocol"]
+    lines = [
+        f"Replan every {p['replan_every']} steps, max {p['max_steps']} steps, {p['settle_steps']} settle steps, "
+        f"init states {p['init_states']}, seed {p['seed']}.",
+        "",
+        "| suite | task | success | 95% CI | episodes | mean steps |",
+        "|---|---|---|---|---|---|",
+    ]
+    for task, t in summary["tasks"].items():
+        lo, hi = t["ci95"]
+        lines.append(
+            f"| {summary['suite']} | {task} | {100 * t['success_rate']:.1f}% | [{100 * lo:.1f}, {100 * hi:.1f}] "
+            f"| {t['episodes']} | {t['mean_steps']:.0f} |"
+        )
+    lo, hi = summary["ci95"]
+    lines.append(
+        f"| **{summary['suite']}** | all | **{100 * summary['success_rate']:.1f}%** | [{100 * lo:.1f}, {100 * hi:.1f}] "
+        f"| {summary['episodes']} | |"
+    )
+    return "\n".join(lines) + "\n"
+
+
+def evaluate_policy(
+    policy: torch.nn.Module,
+    cfg: EvalConfig,
+    *,
+    out_dir: Path | None = None,
+    progress: bool = True,
+    **extra: Any,
+) -> dict[str, Any]:
+    """Evaluate every task of ``cfg``; writes ``results.json``/``results.md``/``videos/`` under ``out_dir``."""
+    start = time.time()
+    results: list[EpisodeResult] = []
+    for task_id in cfg.tasks:
+        video_dir = out_dir / "videos" if out_dir is not None and cfg.num_videos > 0 else None
+        results += rollout_task(policy, cfg, int(task_id), video_dir=video_dir, progress=progress)
+    summary = summarize(results, cfg, wall_time_s=round(time.time() - start, 1), **extra)
+    if out_dir is not None:
+        out_dir.mkdir(parents=True, exist_ok=True)
+        (out_dir / "results.json").write_text(json.dumps(summary, indent=1))
+        (out_dir / "results.md").write_text(markdown_table(summary))
+    return summary
+
+
+# ------------------------------------------------------------------------------------------------ CLI
+def eval_config_from(base: dict[str, Any] | None, overrides: dict[str, str]) -> EvalConfig:
+    """An :class:`EvalConfig` from a checkpoint's ``train.eval`` dict plus CLI overrides (no prefix)."""
+    cfg = EvalConfig()
+    for key, value in (base or {}).items():
+        if hasattr(cfg, key):
+            setattr(cfg, key, tuple(value) if isinstance(value, list) else value)
+    names = {f.name: f for f in dataclasses.fields(EvalConfig)}
+    hints = __import__("typing").get_type_hints(EvalConfig)
+    for key, value in overrides.items():
+        key = key.removeprefix("eval.")
+        if key not in names:
+            raise ConfigError(f"unknown eval key {key!r}; valid keys: {', '.join(names)}, out_dir, device")
+        setattr(cfg, key, _coerce(key, value, hints[key]))
+    return cfg
+
+
+USAGE = (
+    "usage: python -m stemvla.recipes.evaluate <run dir or checkpoint> [num_episodes=50 replan_every=4 ...]"
+)
+
+
+def main(argv: list[str]) -> int:
+    if not argv or argv[0] in ("-h", "--help") or "=" in argv[0]:
+        print(USAGE)
+        return 0 if argv and argv[0] in ("-h", "--help") else 2
+    target, overrides = argv[0], parse_overrides(argv[1:])
+    out_dir = overrides.pop("out_dir", None)
+    device = overrides.pop("device", "cpu")
+    ckpt = resolve_checkpoint(target)
+    saved = read_checkpoint_config(ckpt)
+    cfg = eval_config_from((saved.get("train") or {}).get("eval"), overrides)
+    policy = load_policy(ckpt, device=device)
+    run_dir = ckpt.parent.parent if ckpt.parent.name == "checkpoints" else ckpt
+    out = Path(out_dir) if out_dir else run_dir / "eval"
+    try:
+        summary = evaluate_policy(policy, cfg, out_dir=out, checkpoint=str(ckpt))
+    except ImportError as exc:
+        raise RecipeError(f"LIBERO is not available: {exc}") from exc
+    print(markdown_table(summary))
+    print(f"wrote {out / 'results.json'} and {out / 'results.md'}")
+    return 0
+
+
+if __name__ == "__main__":
+    run_cli(main)

@@ -1,0 +1,198 @@
+"""Offline BC recipe: config CLI, checkpoint format and round trip, end-to-end training, resume, bad input."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+import torch
+
+from stemvla import keys, make_stemvla
+from stemvla.configs.train import ConfigError, parse_overrides, train_config
+from stemvla.data.stats import DatasetStats, FieldStats
+from stemvla.recipes import offline_bc
+from stemvla.recipes.common import (
+    CONFIG_FILE,
+    MODEL_FILE,
+    OPTIMIZER_FILE,
+    STATS_FILE,
+    TRAINER_FILE,
+    RecipeError,
+    load_policy,
+    make_normalizers,
+    run_cli,
+    save_checkpoint,
+)
+from stemvla.synthetic import synthetic_batch
+
+FAST = ["final_eval=false", "model.camera_size=32", "log.progress=false", "data.cache_features=false"]
+
+
+def write_demo_file(path: Path, lengths=(14, 12, 13, 12), size: int = 32) -> Path:
+    """A small LIBERO-schema HDF5 file (released-dataset layout, OpenGL image convention)."""
+    rng = np.random.default_rng(0)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with h5py.File(path, "w") as f:
+        data = f.create_group("data")
+        data.attrs["problem_info"] = json.dumps({"language_instruction": "pick up the bowl"})
+        data.attrs["macros_image_convention"] = "opengl"
+        for i, n in enumerate(lengths):
+            demo = data.create_group(f"demo_{i}")
+            actions = rng.uniform(-1, 1, (n, 7))
+            actions[:, 6] = np.where(np.arange(n) < n // 2, -1.0, 1.0)
+            demo.create_dataset("actions", data=actions)
+            obs = demo.create_group("obs")
+            for cam in ("agentview_rgb", "eye_in_hand_rgb"):
+                obs.create_dataset(cam, data=rng.integers(0, 256, (n, size, size, 3), dtype=np.uint8))
+            obs.create_dataset("ee_states", data=rng.normal(size=(n, 6)))
+            obs.create_dataset("gripper_states", data=rng.normal(size=(n, 2)))
+            obs.create_dataset("joint_states", data=np.zeros((n, 7)))
+    return path
+
+
+@pytest.fixture
+def demo_dir(tmp_path: Path) -> Path:
+    write_demo_file(tmp_path / "data" / "pick_up_the_bowl_demo.hdf5")
+    return tmp_path / "data"
+
+
+def _stats() -> DatasetStats:
+    x = torch.linspace(-1, 1, 20)[:, None]
+    action = FieldStats.compute(torch.cat([x.repeat(1, 6) * 0.5, x.sign()], dim=1))
+    state = FieldStats.compute(torch.randn(20, 8, generator=torch.Generator().manual_seed(0)))
+    return DatasetStats(action=action, state=state, num_frames=20, data_fingerprint="test")
+
+
+def _cli_error(main, argv, capsys) -> str:
+    with pytest.raises(SystemExit) as exc:
+        run_cli(main, argv)
+    assert exc.value.code == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error: ") and "\n" not in err, err
+    return err
+
+
+# ------------------------------------------------------------------------------------------------ config
+def test_config_presets_and_overrides() -> None:
+    cfg = train_config("quick", **parse_overrides(["optim.lr=1e-3", "data.tasks=[0,2]", "resume=true"]))
+    assert (cfg.optim.lr, cfg.data.tasks, cfg.resume) == (1e-3, (0, 2), True)
+    paper = train_config("paper")
+    assert (paper.optim.batch_size, paper.optim.epochs, paper.optim.lr, paper.optim.head_lr) == (
+        20,
+        40,
+        6e-4,
+        1.5e-4,
+    )
+    assert (paper.optim.weight_decay, paper.optim.warmup_fraction) == (1e-4, 0.05)
+    cfg = offline_bc.parse_cli(["quick", "model.backbone.num_layers=3"])
+    assert cfg.model_overrides["backbone.num_layers"] == 3
+    assert type(cfg).from_dict(cfg.to_dict()) == cfg
+
+
+def test_unknown_key_and_bad_value_are_one_line(capsys) -> None:
+    with pytest.raises(ConfigError, match="valid keys in optim: optim.lr"):
+        train_config("quick", **{"optim.lrr": "1"})
+    with pytest.raises(ConfigError, match="cannot read 'abc' as int"):
+        train_config("quick", seed="abc")
+    err = _cli_error(offline_bc.main, ["quick", "optimm.lr=1"], capsys)
+    assert "unknown config key 'optimm.lr'" in err and "optim.lr" in err
+    err = _cli_error(
+        offline_bc.main, ["quick", "model.backbone.nope=1", *FAST, "data.source=synthetic"], capsys
+    )
+    assert "nope" in err
+
+
+# ------------------------------------------------------------------------------------------------ checkpoints
+def test_checkpoint_round_trip_same_actions(tmp_path: Path) -> None:
+    torch.manual_seed(0)
+    policy = make_stemvla("tiny")
+    stats = _stats()
+    policy.set_normalizers(*make_normalizers(stats))
+    opt = torch.optim.AdamW(policy.parameters(), lr=1e-3)
+    ckpt = save_checkpoint(
+        tmp_path / "ckpt", policy, train_config=train_config("quick"), stats=stats, optimizer=opt,
+        trainer_state={"step": 3},
+    )  # fmt: skip
+    for name in (MODEL_FILE, CONFIG_FILE, STATS_FILE, OPTIMIZER_FILE, TRAINER_FILE):
+        assert (ckpt / name).is_file(), name
+    assert not list(tmp_path.glob(".tmp-*"))
+    assert set(torch.load(ckpt / OPTIMIZER_FILE, weights_only=True)) == {"optimizer", "scheduler"}
+    loaded = load_policy(ckpt)
+    td = synthetic_batch(policy.config, batch_size=2)
+    policy.eval()
+    a = policy(td.clone(), seed=7)[keys.ACTION_CHUNK]
+    b = loaded(td.clone(), seed=7)[keys.ACTION_CHUNK]
+    assert torch.equal(a, b)
+    assert torch.equal(loaded.action_normalizer.scale, policy.action_normalizer.scale)
+    # overwrite in place (atomic replace of an existing checkpoint)
+    save_checkpoint(ckpt, policy, trainer_state={"step": 4})
+    assert json.loads((ckpt / TRAINER_FILE).read_text())["step"] == 4
+
+
+def test_checkpoint_of_another_preset_is_one_line(tmp_path: Path) -> None:
+    ckpt = save_checkpoint(tmp_path / "tiny", make_stemvla("tiny"))
+    small = make_stemvla("small", device="meta").config.to_dict()
+    with pytest.raises(RecipeError) as exc:
+        load_policy(ckpt, expect_model=small)
+    text = str(exc.value)
+    assert "'tiny'" in text and "'small'" in text and "hidden_size: 32 vs 128" in text and "\n" not in text
+    with pytest.raises(RecipeError, match="checkpoint not found"):
+        load_policy(tmp_path / "nothing")
+
+
+# ------------------------------------------------------------------------------------------------ end to end
+def test_end_to_end_writes_run_dir_then_resumes(demo_dir: Path, tmp_path: Path, capsys) -> None:
+    runs = tmp_path / "runs"
+    base = [
+        "quick",
+        f"data.source={demo_dir}",
+        f"out_dir={runs}",
+        "run_name=r",
+        *FAST,
+        "data.val_fraction=0.25",
+    ]
+    assert offline_bc.main([*base, "optim.max_steps=4", "checkpoint_every=2", "val_every=2"]) == 0
+    run = runs / "r"
+    best = json.loads((run / "checkpoints" / "BEST").read_text())["checkpoint"]
+    latest = json.loads((run / "checkpoints" / "LATEST").read_text())["checkpoint"]
+    assert latest == "step_0000004" and (run / "checkpoints" / best / MODEL_FILE).is_file()
+    assert (run / "logs" / "scalars" / "train_loss.csv").is_file()
+    assert (run / "logs" / "scalars" / "val_loss.csv").is_file()
+    assert (run / "loss.png").stat().st_size > 1000
+    state = json.loads((run / "checkpoints" / latest / TRAINER_FILE).read_text())
+    assert state["step"] == 4 and {"python", "numpy", "torch"} <= set(state["rng"])
+    # resume continues from the saved step, with the saved optimizer and schedule
+    assert (
+        offline_bc.main([*base, "optim.max_steps=6", "checkpoint_every=2", "val_every=2", "resume=true"]) == 0
+    )
+    assert "resumed from" in capsys.readouterr().out
+    state = json.loads((run / "checkpoints" / "step_0000006" / TRAINER_FILE).read_text())
+    assert state["step"] == 6
+    steps = [int(line.split(",")[0]) for line in (run / "logs/scalars/train_loss.csv").read_text().split()]
+    assert max(steps) == 6 and steps.count(6) == 1
+    # fine-tuning from that checkpoint; a mismatched architecture is refused in one line
+    out = offline_bc.main([*base[:3], "run_name=ft", *FAST, "optim.max_steps=1", f"init_from={run}"])
+    assert out == 0
+    err = _cli_error(
+        offline_bc.main, [*base[:3], "run_name=x", *FAST, f"init_from={run}", "model.hidden_size=48"], capsys
+    )
+    assert "hidden_size: 32 vs 48" in err
+
+
+def test_bad_data_sources_are_one_line(tmp_path: Path, capsys) -> None:
+    common = ["quick", f"out_dir={tmp_path / 'runs'}", *FAST]
+    err = _cli_error(offline_bc.main, [*common, f"data.source={tmp_path / 'missing'}"], capsys)
+    assert "does not exist" in err
+    (tmp_path / "empty").mkdir()
+    err = _cli_error(offline_bc.main, [*common, f"data.source={tmp_path / 'empty'}"], capsys)
+    assert "empty dataset" in err
+    bad = tmp_path / "bad" / "x_demo.hdf5"
+    bad.parent.mkdir()
+    bad.write_bytes(b"not an hdf5 file")
+    err = _cli_error(offline_bc.main, [*common, f"data.source={bad.parent}"], capsys)
+    assert "cannot open the HDF5 file" in err
+    err = _cli_error(offline_bc.main, [*common, "resume=true", "run_name=nothing"], capsys)
+    assert "has no checkpoint" in err
