@@ -46,6 +46,7 @@ class ModelConfig:
     rl_eta: float | None = 1.0  # DiT: DDIM eta of the RL transitions (DPPO trains with eta=1)
     flow_noise_method: str = "fixed"  # flow actor: "fixed" (ReinFlow fixed std) | "sde" (Flow-SDE)
     flow_noise_std: float = 0.1
+    flow_min_std: float | None = None  # flow actor's std floor (None: min_std)
     flow_noise_level: float = 0.5
     noise_clip: float | None = 3.0  # clamp of the standard-normal draws (DPPO)
     toy_bc_steps: int = 0  # toy env, fresh policy: BC steps on oracle demos first (imperfect start)
@@ -74,10 +75,10 @@ class EnvConfig:
     # libero
     task_suite: str = "libero_spatial"
     task_id: int = 0
-    camera_size: int = 128
     eval_init_states: int = 10  # the first k init states are held out for evaluation, the rest train
     settle_steps: int = 10
-    max_env_steps: int = 280
+    max_env_steps: int | None = None  # None: the suite's standard limit
+    render_mode: str = "default"  # "fast": Mesa CPU rendering without reflections / MSAA
 
 
 @dataclass
@@ -125,10 +126,13 @@ class EvalConfig:
 
 @dataclass
 class RunConfig:
-    run_dir: str | None = None  # default runs/online_finetune/<timestamp>
+    """Run directory, seed, logging: the offline_bc conventions (``out_dir/run_name/checkpoints``)."""
+
+    out_dir: str = "runs/online_finetune"
+    run_name: str = ""  # default: <preset>-<env>-<actor>-<time>
+    resume: bool = False  # continue run_name's (or the newest run's) LATEST checkpoint
     seed: int = 0
-    resume: bool = False
-    log: str = "csv"  # "csv" | "wandb" | ""
+    log: str = "csv"  # "csv" | "wandb" | "" (metrics.jsonl only)
     threads: int | None = None
 
 
@@ -147,13 +151,29 @@ class RLConfig:
 
 
 def _toy() -> RLConfig:
-    """The learnability setting: ToyVLAEnv tracking mode, tiny StemVLA, sparse success."""
-    return RLConfig(preset="toy")
+    """The learnability setting (bench/rl_learnability.py, docs/rl.md): ToyVLAEnv tracking mode with a
+    sparse success reward, a tiny StemVLA behaviour-cloned for 60 steps on demonstrations biased by
+    +0.2 (so greedy success starts near 50%), then DPPO-style PPO."""
+    cfg = RLConfig(preset="toy")
+    cfg.model.toy_bc_steps = 60
+    cfg.model.toy_bc_lr = 2e-3
+    cfg.model.toy_demo_bias = 0.2
+    cfg.model.rl_eta = 0.0  # DDIM eta=0 + the 0.1 std floor: eta=1 over 10 coarse steps explores too wildly
+    cfg.model.flow_noise_std = 0.05  # 10 Euler steps accumulate the noise: a smaller per-step std
+    cfg.model.flow_min_std = 0.05
+    cfg.env.max_decisions = 4
+    cfg.algo.clip_epsilon = 0.05
+    cfg.train.actor_lr = 3e-4
+    cfg.train.iterations = 30
+    cfg.eval.every = 10
+    return cfg
 
 
 def _quick() -> RLConfig:
     """Smoke preset: a few toy iterations, runs in well under 5 minutes on CPU."""
-    cfg = RLConfig(preset="quick")
+    cfg = _toy()
+    cfg.preset = "quick"
+    cfg.model.toy_bc_steps = 20
     cfg.env.toy_envs = 16
     cfg.train.iterations = 4
     cfg.train.epochs = 2
@@ -171,6 +191,7 @@ def _libero() -> RLConfig:
     cfg.env.kind = "libero"
     cfg.env.num_workers = 2
     cfg.env.backend = "process"
+    cfg.env.task_suite = "libero_object"
     cfg.env.max_decisions = 35  # 280 env steps / chunk 8
     cfg.algo.gamma = 0.999
     cfg.train.iterations = 20

@@ -82,9 +82,9 @@ class ChainActor(TensorDictModuleBase):
 
     Always writes the chain entries (``ACTION_CHAIN``, ``ACTION_CHAIN_LOG_PROB``, ``ACTION_NOISE``) with
     the RL transitions (std floored at the actor's ``min_std``), like ``actor.get_new_version(
-    return_chain=True)``; ``deterministic=True`` is the greedy policy: it starts at the prior's mode
-    ``x_K = 0`` and follows the transition means (DDIM ``eta=0`` for the DiT, the Euler ODE for the
-    flow actor), so it is a deterministic function of the observation; it writes only the chunk.
+    return_chain=True)``; ``deterministic=True`` is the greedy policy, the actor's standard inference
+    sampler: ``x_K ~ N(0, I)``, then the transition means (DDIM ``eta=0`` for the DiT, the Euler ODE for
+    the flow actor); it writes only the chunk. Pass ``seed`` for a reproducible draw of ``x_K``.
 
     The frozen copy is a ``deepcopy`` taken at construction (``requires_grad=False``); ``actor`` itself
     is shared, not copied, so the optimizer and the policy see the same parameters.
@@ -176,12 +176,7 @@ class ChainActor(TensorDictModuleBase):
         c = cond.reshape(-1, q, actor.cond_dim)
         m = c.shape[0]
         rl = not deterministic
-        # greedy: start at the prior's mode (x_K = 0) and follow the means, a deterministic policy
-        x = (
-            torch.zeros((m, n, a), device=device, dtype=dtype)
-            if deterministic
-            else actor._randn((m, n, a), generator, device, dtype)
-        )
+        x = actor._randn((m, n, a), generator, device, dtype)
         sources = [actor] if self.frozen is None else [self.frozen, actor]
         grids = {id(src): src._grid(rl, device, dtype) for src in sources}
         chain, log_probs = [x], []
@@ -297,10 +292,12 @@ def group_advantage(
     mc_advantage: nn.Module,
     *,
     done_key: NestedKey = ("next", "done"),
+    step_key: NestedKey = "step_count",
 ) -> TensorDictBase | None:
     """Critic-free (GRPO) advantages: feed each **complete** trajectory of a ``[N, T]`` collector batch
     to a torchrl ``MCAdvantage`` (its group queues persist across calls); returns the flat ``[M]``
-    tensordict of the groups completed so far (``None`` if none). Unfinished tails are dropped.
+    tensordict of the groups completed so far (``None`` if none). Unfinished tails are dropped, and
+    so are heads that started in an earlier batch (``step_key`` > 0 at their first step, if present).
 
     Example:
         >>> import torch
@@ -322,10 +319,13 @@ def group_advantage(
         ends = torch.nonzero(done[i]).flatten().tolist()
         start = 0
         for end in ends:
-            res = mc_advantage.inv(rows[i, start : end + 1])
+            traj = rows[i, start : end + 1]
+            start = end + 1
+            if step_key in traj.keys(include_nested=True) and int(traj.get(step_key)[0].reshape(-1)[0]) > 0:
+                continue  # the episode began before this batch
+            res = mc_advantage.inv(traj)
             if res is not None:
                 out.append(res)
-            start = end + 1
     if not out:
         return None
     return torch.cat([o.reshape(-1) for o in out], 0)

@@ -22,6 +22,7 @@ Example:
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 import os
@@ -35,15 +36,16 @@ from typing import Any
 import torch
 from tensordict import TensorDictBase
 from torch import nn
-from torchrl.envs import Compose, StepCounter, SuccessReward, ToyVLAEnv, TransformedEnv
-from torchrl.envs.transforms import MultiAction
+from torchrl.envs import Compose, SerialEnv, StepCounter, SuccessReward, ToyVLAEnv, TransformedEnv
 from torchrl.objectives.value import GAE
 
 from stemvla import keys, make_stemvla
+from stemvla.configs.model import StemVLAConfig
 from stemvla.configs.rl import RLConfig, rl_config
 from stemvla.modules.actors import DiTActor, FlowMatchingActor
 from stemvla.modules.critic import ValueHead
 from stemvla.objectives.rl import ChainActor, DenoisingPPOLoss, add_values, group_advantage
+from stemvla.recipes import common
 
 __all__ = [
     "build_policy",
@@ -88,14 +90,16 @@ def _configure_actor(actor: nn.Module, cfg: RLConfig) -> None:
     if isinstance(actor, DiTActor):
         actor.rl_eta = m.rl_eta
     elif isinstance(actor, FlowMatchingActor):
+        actor.min_std = float(m.min_std if m.flow_min_std is None else m.flow_min_std)
         actor.noise_method = m.flow_noise_method
         actor.noise_std = float(m.flow_noise_std)
         actor.noise_level = float(m.flow_noise_level)
     actor._validate()
 
 
-def build_policy(cfg: RLConfig) -> nn.Module:
-    """The policy to fine-tune: from ``model.init_from`` (an offline_bc run) or fresh (with a warning)."""
+def build_policy(cfg: RLConfig, *, pretrain: bool = True) -> nn.Module:
+    """The policy to fine-tune: from ``model.init_from`` (an offline_bc run) or fresh (with a warning;
+    on the toy env followed by ``model.toy_bc_steps`` of BC unless ``pretrain=False``)."""
     m = cfg.model
     if m.init_from:
         policy = _load_offline_bc(m.init_from)
@@ -109,7 +113,7 @@ def build_policy(cfg: RLConfig) -> nn.Module:
         if cfg.env.kind == "toy":
             overrides = {**toy_model_overrides(cfg.env.toy_action_dim), **overrides}
         policy = make_stemvla(m.preset, actor=m.actor, **overrides)
-        if cfg.env.kind == "toy" and m.toy_bc_steps:
+        if cfg.env.kind == "toy" and m.toy_bc_steps and pretrain:
             toy_behaviour_cloning(policy, cfg, steps=m.toy_bc_steps)
     _configure_actor(policy.actor, cfg)
     return policy
@@ -177,14 +181,21 @@ def toy_behaviour_cloning(policy: nn.Module, cfg: RLConfig, *, steps: int, batch
 
 
 def _load_offline_bc(path: str) -> nn.Module:
-    try:
-        from stemvla.recipes import common
-    except ImportError as err:  # pragma: no cover - depends on the offline_bc recipe
-        raise ImportError("model.init_from needs stemvla.recipes.common (the offline_bc recipe)") from err
-    loader = getattr(common, "load_policy", None)
-    if loader is None:  # pragma: no cover
-        raise ImportError("stemvla.recipes.common has no load_policy(path)")
-    return loader(path)
+    """The policy of an offline_bc checkpoint or run directory (``BEST``, then ``LATEST``)."""
+    return common.load_policy(path)
+
+
+def policy_model_config(cfg: RLConfig) -> StemVLAConfig:
+    """The model config the run will fine-tune (read from ``init_from``'s ``config.json`` if given)."""
+    from stemvla.configs.model import model_config
+    from stemvla.modules.policy import resolve_config
+
+    if cfg.model.init_from:
+        return StemVLAConfig.from_dict(common.read_checkpoint_config(cfg.model.init_from)["model"])
+    overrides = dict(cfg.model.overrides)
+    if cfg.env.kind == "toy":
+        overrides = {**toy_model_overrides(cfg.env.toy_action_dim), **overrides}
+    return resolve_config(model_config(cfg.model.preset, actor=cfg.model.actor, **overrides))
 
 
 # --------------------------------------------------------------------------------------------------
@@ -192,48 +203,76 @@ def _load_offline_bc(path: str) -> nn.Module:
 # --------------------------------------------------------------------------------------------------
 def _toy_env(cfg: RLConfig, *, seed: int, batch: int) -> TransformedEnv:
     e = cfg.env
-    base = ToyVLAEnv(
+    kw = dict(
         action_dim=e.toy_action_dim,
         state_dim=2 * e.toy_action_dim,
         success_steps=e.toy_success_steps,
         success_tol=e.toy_success_tol,
-        batch_size=[batch],
-        seed=seed,
     )
-    return TransformedEnv(
-        base,
-        Compose(
-            MultiAction.from_vla(stack_rewards=False), SuccessReward(), StepCounter(max_steps=e.max_decisions)
-        ),
-    )
+    if cfg.algo.advantage == "grpo":  # GRPO groups: each env replays its target grpo_size times
+        fns = [
+            functools.partial(
+                ToyVLAEnv,
+                group_repeats=cfg.algo.grpo_size,
+                group_id_offset=(seed + i) * 10**6,
+                seed=seed + i,
+                **kw,
+            )
+            for i in range(batch)
+        ]
+        base = SerialEnv(batch, fns)
+    else:
+        base = ToyVLAEnv(batch_size=[batch], seed=seed, **kw)
+    return TransformedEnv(base, Compose(inner_step_counter(), *decision_transforms(cfg)))
 
 
-def _libero_init_split(cfg: RLConfig, split: str) -> Any:
-    from libero.libero import benchmark
+ENV_STEPS = "env_steps"  # inner (simulator) step counter; next - current = actions run by a decision
 
-    states = benchmark.get_benchmark_dict()[cfg.env.task_suite]().get_task_init_states(cfg.env.task_id)
-    k = cfg.env.eval_init_states
-    if not 0 < k < len(states):
-        raise ValueError(f"env.eval_init_states must be in [1, {len(states) - 1}], got {k}")
-    return states[:k] if split == "eval" else states[k:]
+
+def inner_step_counter() -> StepCounter:
+    """Counts simulator steps inside the chunk macro-step (placed before ``MultiAction``)."""
+    return StepCounter(step_count_key=ENV_STEPS, truncated_key="env_steps_truncated", update_done=False)
+
+
+def decision_transforms(cfg: RLConfig) -> list:
+    """Chunk macro-step, sparse success reward, episode limit in decisions (after the per-step ones)."""
+    from stemvla.envs.chunking import macro_step
+
+    return [macro_step(), SuccessReward(), StepCounter(max_steps=cfg.env.max_decisions)]
+
+
+def libero_init_ids(cfg: RLConfig, split: str) -> list[int]:
+    """Held-out init states: ``eval`` = the task's first ``env.eval_init_states`` ids, ``train`` = the rest.
+
+    Example:
+        >>> libero_init_ids(rl_config("libero"), "eval")
+        [0, 1, 2, 3, 4, 5, 6, 7, 8, 9]
+    """
+    k, total = cfg.env.eval_init_states, 50
+    if not 0 < k < total:
+        raise common.RecipeError(f"env.eval_init_states must be in [1, {total - 1}], got {k}")
+    return list(range(k)) if split == "eval" else list(range(k, total))
 
 
 def _libero_env(cfg: RLConfig, *, split: str, worker: int) -> TransformedEnv:
-    from stemvla.envs import libero as libero_envs
+    from stemvla.envs.libero import make_libero_env
 
     e = cfg.env
-    env = libero_envs.make_libero_env(
+    mcfg = policy_model_config(cfg)
+    return make_libero_env(
         e.task_suite,
         e.task_id,
-        init_states=_libero_init_split(cfg, split),
+        image_size=mcfg.camera_size,
+        wrist_camera=mcfg.image.use_wrist,
+        history=mcfg.history_len if mcfg.use_history else None,
         init_state_mode="cycle" if split == "eval" else "random",
-        camera_size=e.camera_size,
+        init_state_ids=libero_init_ids(cfg, split),
         max_episode_steps=e.max_env_steps,
+        settle_steps=e.settle_steps,
         seed=cfg.run.seed * 1000 + worker + (10**6 if split == "eval" else 0),
+        render_mode=e.render_mode,
+        transforms=[inner_step_counter(), *decision_transforms(cfg)],
     )
-    from stemvla.envs.chunking import macro_step
-
-    return TransformedEnv(env, Compose(macro_step(), SuccessReward(), StepCounter(max_steps=e.max_decisions)))
 
 
 def make_env_factory(
@@ -355,7 +394,9 @@ def evaluate(cfg: RLConfig, policy: nn.Module, *, split: str = "eval", episodes:
     try:
         if cfg.env.kind == "toy":
             env = make_env_factory(cfg, split=split, batch=n)()
-            roll = env.rollout(cfg.env.max_decisions, policy, break_when_any_done=False)
+            with torch.random.fork_rng():  # the same initial noises x_K at every evaluation
+                torch.manual_seed(cfg.run.seed + 999)
+                roll = env.rollout(cfg.env.max_decisions, policy, break_when_any_done=False)
             succ = first_episode_success(roll)
         else:
             env = make_env_factory(cfg, split=split)()
@@ -368,7 +409,7 @@ def evaluate(cfg: RLConfig, policy: nn.Module, *, split: str = "eval", episodes:
     finally:
         policy.train(was_training)
     k = int(succ.sum())
-    return {"success": k / max(n, 1), "n": n, "successes": k, "ci95": wilson_interval(k, n)}
+    return {"success": k / max(n, 1), "n": n, "successes": k, "ci95": list(wilson_interval(k, n))}
 
 
 # --------------------------------------------------------------------------------------------------
@@ -430,53 +471,127 @@ def _update(
     return {f"train/{k}": v / max(count, 1) for k, v in sums.items()}
 
 
-class _Logger:
-    """CSV/JSON-lines metrics in the run dir (and wandb when configured)."""
+class _Metrics:
+    """Scalars to the shared recipe logger (torchrl CSV/wandb, :func:`stemvla.recipes.common.make_logger`)
+    plus a ``metrics.jsonl`` copy in the run dir."""
 
-    def __init__(self, run_dir: Path, kind: str, config: dict) -> None:
+    def __init__(self, run_dir: Path, backend: str) -> None:
+        from stemvla.configs.train import LogConfig
+
         self.path = run_dir / "metrics.jsonl"
-        self.wandb = None
-        if kind == "wandb":  # pragma: no cover - optional
-            import wandb
-
-            self.wandb = wandb.init(project="stemvla", dir=str(run_dir), config=config)
+        self.logger = common.make_logger(LogConfig(backend=backend), run_dir) if backend else None
 
     def log(self, metrics: dict[str, Any], step: int) -> None:
-        row = {"step": step, **{k: v for k, v in metrics.items() if not isinstance(v, tuple)}}
+        row = {k: v for k, v in metrics.items() if isinstance(v, int | float) and not isinstance(v, bool)}
         with self.path.open("a") as f:
-            f.write(json.dumps(row) + "\n")
-        if self.wandb is not None:  # pragma: no cover
-            self.wandb.log(row, step=step)
+            f.write(json.dumps({"step": step, **row}) + "\n")
+        if self.logger is not None:
+            for k, v in row.items():
+                if math.isfinite(v):
+                    self.logger.log_scalar(k.replace("/", "_"), float(v), step=step)
 
 
-def _run_dir(cfg: RLConfig) -> Path:
-    if cfg.run.run_dir:
-        path = Path(cfg.run.run_dir)
-    else:
-        path = Path("runs") / "online_finetune" / time.strftime("%Y%m%d-%H%M%S")
-    path.mkdir(parents=True, exist_ok=True)
+def resolve_run_dir(cfg: RLConfig) -> Path:
+    """``run.out_dir/run.run_name`` (offline_bc's convention); ``resume`` picks the newest run with a
+    checkpoint when no name is given."""
+    r = cfg.run
+    name = r.run_name
+    if r.resume and not name:
+        latest = common.latest_run_dir(r.out_dir)
+        if latest is None:
+            raise common.RecipeError(
+                f"resume=true but no run with a checkpoint under {r.out_dir}; pass run.run_name"
+            )
+        name = latest.name
+    if r.resume and common.read_pointer(Path(r.out_dir).expanduser() / name, common.LATEST) is None:
+        raise common.RecipeError(
+            f"resume=true but {Path(r.out_dir) / name} has no checkpoint (checkpoints/LATEST)"
+        )
+    if not name:
+        name = f"{cfg.preset}-{cfg.env.kind}-{cfg.model.actor}-{time.strftime('%Y%m%d-%H%M%S')}"
+    return common.make_run_dir(r.out_dir, name)
+
+
+RL_STATE_FILE = "rl_state.pt"
+
+
+def _checkpoint(run_dir: Path, it: int, parts: dict[str, Any], cfg: RLConfig, history: dict) -> Path:
+    """offline_bc's checkpoint directory (policy safetensors + config + trainer state) plus
+    ``rl_state.pt`` (critic, frozen copy, both optimizers); ``LATEST`` moves only once both exist."""
+    path = common.save_checkpoint(
+        run_dir / "checkpoints" / f"step_{it:06d}",
+        parts["policy"],
+        train_config=cfg,
+        trainer_state={"step": it, "iteration": it, "history": history, "rng": common.rng_state()},
+    )
+    state = {
+        "critic": None if parts["critic"] is None else parts["critic"].state_dict(),
+        "frozen": None if parts["chain_actor"].frozen is None else parts["chain_actor"].frozen.state_dict(),
+        "opt_actor": parts["opt_actor"].state_dict(),
+        "opt_critic": None if parts["opt_critic"] is None else parts["opt_critic"].state_dict(),
+    }
+    tmp = path / f".{RL_STATE_FILE}.tmp"
+    torch.save(state, tmp)
+    os.replace(tmp, path / RL_STATE_FILE)
+    common.set_pointer(run_dir, common.LATEST, path, step=it)
+    common.prune_checkpoints(run_dir, keep=2)
     return path
 
 
-def _save(path: Path, state: dict) -> None:
-    tmp = path.with_suffix(".tmp")
-    torch.save(state, tmp)
-    os.replace(tmp, path)
+def _resume(run_dir: Path, parts: dict[str, Any]) -> tuple[int, dict]:
+    from safetensors.torch import load_model
+
+    ckpt = common.resolve_checkpoint(run_dir, prefer=common.LATEST)
+    load_model(parts["policy"], str(ckpt / common.MODEL_FILE), strict=True)
+    state = torch.load(ckpt / RL_STATE_FILE, weights_only=True)
+    if parts["critic"] is not None:
+        parts["critic"].load_state_dict(state["critic"])
+        parts["opt_critic"].load_state_dict(state["opt_critic"])
+    if parts["chain_actor"].frozen is not None:
+        parts["chain_actor"].frozen.load_state_dict(state["frozen"])
+    parts["opt_actor"].load_state_dict(state["opt_actor"])
+    trainer = json.loads((ckpt / common.TRAINER_FILE).read_text())
+    if "rng" in trainer:
+        common.set_rng_state(trainer["rng"])
+    print(f"[online_finetune] resumed from {ckpt} at iteration {trainer['iteration']}", flush=True)
+    return int(trainer["iteration"]), dict(trainer.get("history", {}))
+
+
+def _check_config(cfg: RLConfig) -> None:
+    a, e = cfg.algo, cfg.env
+    checks = [
+        (a.advantage in ("gae", "grpo"), f"algo.advantage must be 'gae' or 'grpo', got {a.advantage!r}"),
+        (e.kind in ("toy", "libero"), f"env.kind must be 'toy' or 'libero', got {e.kind!r}"),
+        (
+            e.backend in ("direct", "process", "ray"),
+            f"env.backend must be direct, process or ray, got {e.backend!r}",
+        ),
+        (e.num_workers >= 1, f"env.num_workers must be >= 1, got {e.num_workers}"),
+        (
+            e.backend != "direct" or e.num_workers == 1,
+            "env.backend=direct runs one worker; use process for more",
+        ),
+        (cfg.train.iterations >= 0 and cfg.train.epochs >= 1, "train.iterations >= 0 and train.epochs >= 1"),
+        (cfg.train.minibatch >= 1, f"train.minibatch must be >= 1, got {cfg.train.minibatch}"),
+        (cfg.eval.episodes >= 1, f"eval.episodes must be >= 1, got {cfg.eval.episodes}"),
+    ]
+    for ok, msg in checks:
+        if not ok:
+            raise common.RecipeError(msg)
 
 
 def train(cfg: RLConfig, *, log_fn: Callable[[dict], None] | None = None) -> dict[str, Any]:
     """Run the recipe; returns a summary with held-out (and training) greedy success before/after."""
+    _check_config(cfg)
     if cfg.run.threads:
         torch.set_num_threads(int(cfg.run.threads))
-    torch.manual_seed(cfg.run.seed)
-    run_dir = _run_dir(cfg)
-    (run_dir / "config.json").write_text(json.dumps(cfg.to_dict(), indent=2, default=str))
-    logger = _Logger(run_dir, cfg.run.log, cfg.to_dict())
+    common.seed_everything(cfg.run.seed)
+    run_dir = resolve_run_dir(cfg)
+    common.atomic_write_text(run_dir / "rl_config.json", json.dumps(cfg.to_dict(), indent=2, default=str))
+    metrics = _Metrics(run_dir, cfg.run.log)
     a, t = cfg.algo, cfg.train
-    if a.advantage not in ("gae", "grpo"):
-        raise ValueError(f"algo.advantage must be 'gae' or 'grpo', got {a.advantage!r}")
 
-    policy = build_policy(cfg)
+    policy = build_policy(cfg, pretrain=not cfg.run.resume)  # resume: the weights come from the checkpoint
     critic = ValueHead.for_policy(policy, hidden_dim=128) if a.advantage == "gae" else None
     chain_actor = ChainActor(policy.actor, a.ft_steps)
     rollout_policy = policy.with_actor(chain_actor)
@@ -498,26 +613,19 @@ def train(cfg: RLConfig, *, log_fn: Callable[[dict], None] | None = None) -> dic
     )
     opt_actor = torch.optim.AdamW(loss.actor_parameters(), lr=t.actor_lr, weight_decay=t.weight_decay)
     opt_critic = torch.optim.AdamW(loss.critic_parameters(), lr=t.critic_lr) if critic is not None else None
-    start_it = 0
-    ckpt = run_dir / "last.pt"
-    history: dict[str, Any] = {}
-    if cfg.run.resume and ckpt.exists():
-        state = torch.load(ckpt, weights_only=False)
-        policy.load_state_dict(state["policy"])
-        if chain_actor.frozen is not None:
-            chain_actor.frozen.load_state_dict(state["frozen"])
-        if critic is not None:
-            critic.load_state_dict(state["critic"])
-            opt_critic.load_state_dict(state["opt_critic"])
-        opt_actor.load_state_dict(state["opt_actor"])
-        start_it, history = state["iteration"], state["history"]
+    parts = dict(
+        policy=policy, critic=critic, chain_actor=chain_actor, opt_actor=opt_actor, opt_critic=opt_critic
+    )
+    it, history = (0, {})
+    if cfg.run.resume:
+        it, history = _resume(run_dir, parts)
     if "before" not in history:
         history["before"] = evaluate(cfg, greedy_policy)
         if cfg.eval.train_episodes:
             history["before_train"] = evaluate(
                 cfg, greedy_policy, split="train", episodes=cfg.eval.train_episodes
             )
-        logger.log({f"eval/{k}": v for k, v in history["before"].items()}, start_it)
+        metrics.log({f"eval/{k}": v for k, v in history["before"].items()}, it)
 
     gae = GAE(gamma=a.gamma, lmbda=a.lmbda, value_network=None)
     mc = None
@@ -525,74 +633,76 @@ def train(cfg: RLConfig, *, log_fn: Callable[[dict], None] | None = None) -> dic
         from torchrl.objectives.llm import MCAdvantage
 
         mc = MCAdvantage(a.grpo_size, prompt_key="group_id", trajectory_return="sum")
-    collector = make_collector(cfg, rollout_policy)
-    gen = torch.Generator().manual_seed(cfg.run.seed)
-    it = start_it
+    gen = torch.Generator().manual_seed(cfg.run.seed + it)
     t0 = time.time()
+    collector = make_collector(cfg, rollout_policy) if it < t.iterations else None
     try:
-        for batch in collector:
-            if it >= t.iterations:
-                break
-            stats = _rollout_stats(batch)
-            add_values(batch, policy, critic)
-            if not a.bootstrap_truncated:  # a time-out is a failure of the success-within-budget task
-                batch.set(("next", "terminated"), batch.get(("next", "done")).clone())
-            if mc is None:
-                gae(batch)
-                data = batch.reshape(-1)
-                stats["rollout/value_target_std"] = float(data.get("value_target").std())
-                stats["rollout/value_mean"] = float(data.get("state_value").mean())
-            else:
-                data = group_advantage(batch, mc)
-                if data is None:
-                    it += 1
-                    continue
-            policy.train()
-            stats.update(
-                _update(
-                    loss, data, opt_actor, opt_critic, cfg, actor_step=it >= t.critic_warmup, generator=gen
-                )
-            )
-            collector.update_policy_weights_()
-            it += 1
-            stats["time/elapsed_s"] = time.time() - t0
-            if cfg.eval.every and it % cfg.eval.every == 0 and it < t.iterations:
-                ev = evaluate(cfg, greedy_policy)
-                stats.update({f"eval/{k}": v for k, v in ev.items()})
-            logger.log(stats, it)
-            if log_fn is not None:
-                log_fn({"iteration": it, **stats})
-            if t.save_every and it % t.save_every == 0:
-                _save(ckpt, _state(policy, chain_actor, critic, opt_actor, opt_critic, it, history))
+        with common.sigterm_as_interrupt():
+            for batch in collector if collector is not None else ():
+                stats = _rollout_stats(batch)
+                add_values(batch, policy, critic)
+                if not a.bootstrap_truncated:  # a time-out is a failure of the success-within-budget task
+                    batch.set(("next", "terminated"), batch.get(("next", "done")).clone())
+                data = None
+                if mc is None:
+                    gae(batch)
+                    data = batch.reshape(-1)
+                    stats["rollout/value_target_std"] = float(data.get("value_target").std())
+                    stats["rollout/value_mean"] = float(data.get("state_value").mean())
+                else:
+                    data = group_advantage(batch, mc)
+                if data is not None:
+                    policy.train()
+                    warm = it < t.critic_warmup
+                    stats.update(
+                        _update(loss, data, opt_actor, opt_critic, cfg, actor_step=not warm, generator=gen)
+                    )
+                collector.update_policy_weights_()  # push the new weights to the rollout workers
+                it += 1
+                stats["time/elapsed_s"] = time.time() - t0
+                if cfg.eval.every and it % cfg.eval.every == 0 and it < t.iterations:
+                    stats.update({f"eval/{k}": v for k, v in evaluate(cfg, greedy_policy).items()})
+                metrics.log(stats, it)
+                if log_fn is not None:
+                    log_fn({"iteration": it, **stats})
+                if t.save_every and it % t.save_every == 0 and it < t.iterations:
+                    _checkpoint(run_dir, it, parts, cfg, history)
+                if it >= t.iterations:
+                    break
+    except KeyboardInterrupt:
+        path = _checkpoint(run_dir, it, parts, cfg, history)
+        print(
+            f"\n[online_finetune] interrupted at iteration {it}; saved {path} (run.resume=true)", flush=True
+        )
+        raise
     finally:
-        collector.shutdown()
+        if collector is not None:
+            collector.shutdown()
     history["after"] = evaluate(cfg, greedy_policy)
     if cfg.eval.train_episodes:
         history["after_train"] = evaluate(cfg, greedy_policy, split="train", episodes=cfg.eval.train_episodes)
-    logger.log({f"eval/{k}": v for k, v in history["after"].items()}, it)
-    _save(ckpt, _state(policy, chain_actor, critic, opt_actor, opt_critic, it, history))
-    summary = {"run_dir": str(run_dir), "iterations": it, "train_time_s": time.time() - t0, **history}
-    (run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
-    return summary
-
-
-def _state(policy, chain_actor, critic, opt_actor, opt_critic, it, history) -> dict:
-    return {
-        "policy": policy.state_dict(),
-        "frozen": None if chain_actor.frozen is None else chain_actor.frozen.state_dict(),
-        "critic": None if critic is None else critic.state_dict(),
-        "opt_actor": opt_actor.state_dict(),
-        "opt_critic": None if opt_critic is None else opt_critic.state_dict(),
-        "iteration": it,
-        "history": history,
-        "config": policy.config.to_dict() if policy.config is not None else None,
+    metrics.log({f"eval/{k}": v for k, v in history["after"].items()}, it)
+    path = _checkpoint(run_dir, it, parts, cfg, history)
+    summary = {
+        "run_dir": str(run_dir),
+        "checkpoint": str(path),
+        "iterations": it,
+        "train_time_s": time.time() - t0,
     }
+    summary.update(history)
+    common.atomic_write_text(run_dir / "summary.json", json.dumps(summary, indent=2))
+    return summary
 
 
 # --------------------------------------------------------------------------------------------------
 # CLI
 # --------------------------------------------------------------------------------------------------
 def _parse_value(text: str) -> Any:
+    lowered = text.strip().lower()
+    if lowered in ("none", "null"):
+        return None
+    if lowered in ("true", "false"):
+        return lowered == "true"
     try:
         return json.loads(text)
     except json.JSONDecodeError:
@@ -611,18 +721,21 @@ def parse_args(argv: Sequence[str]) -> RLConfig:
     overrides = {}
     for arg in args:
         if "=" not in arg:
-            raise SystemExit(f"online_finetune: expected key=value, got {arg!r}")
-        key, value = arg.split("=", 1)
-        overrides[key.lstrip("-")] = _parse_value(value)
-    return rl_config(preset, **overrides)
+            raise common.RecipeError(f"expected key=value, got {arg!r} (example: train.iterations=10)")
+        key, value = arg.removeprefix("--").split("=", 1)
+        overrides[key.strip()] = _parse_value(value)
+    try:
+        return rl_config(preset, **overrides)
+    except (KeyError, ValueError) as exc:
+        raise common.RecipeError(" ".join(str(exc).strip("'\"").split())) from exc
 
 
-def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
+def main(argv: Sequence[str] | None = None) -> int:
     cfg = parse_args(sys.argv[1:] if argv is None else argv)
-    summary = train(cfg, log_fn=lambda row: print(json.dumps({k: v for k, v in row.items()}), flush=True))
-    print(json.dumps({k: summary[k] for k in ("run_dir", "before", "after")}, indent=2))
-    return summary
+    summary = train(cfg, log_fn=lambda row: print(json.dumps(row), flush=True))
+    print(json.dumps({k: summary[k] for k in ("run_dir", "before", "after")}, indent=2), flush=True)
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    common.run_cli(main)

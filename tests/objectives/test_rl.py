@@ -63,9 +63,12 @@ class TestChainActor:
         assert ca.actor is actor
         g = ca.greedy()
         td = TensorDict({keys.LATENT_ACTION: torch.randn(3, 2, 8)}, [3])
-        a = g(td.clone())[keys.ACTION_CHUNK]
-        b = g(td.clone())[keys.ACTION_CHUNK]
-        assert torch.equal(a, b) and keys.ACTION_CHAIN not in g(td.clone()).keys(True)
+        a = g(td.clone(), seed=1)[keys.ACTION_CHUNK]
+        assert torch.equal(a, g(td.clone(), seed=1)[keys.ACTION_CHUNK])
+        assert keys.ACTION_CHAIN not in g(td.clone()).keys(True)
+        # without frozen steps, greedy = the actor's own inference sampler (DDIM eta=0 / Euler ODE)
+        ref = actor.sample(td[keys.LATENT_ACTION], seed=1)["chunk"]
+        torch.testing.assert_close(ChainActor(actor).greedy()(td.clone(), seed=1)[keys.ACTION_CHUNK], ref)
 
     def test_bad_ft_steps(self):
         with pytest.raises(ValueError, match="ft_steps"):
