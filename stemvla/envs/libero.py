@@ -38,6 +38,7 @@ from typing import Any, Literal  # noqa: E402
 
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
+from tensordict import TensorDictBase  # noqa: E402
 from tensordict.nn import TensorDictModuleBase  # noqa: E402
 from torchrl.envs import Compose, EnvBase, InitTracker, LiberoEnv, ParallelEnv, TransformedEnv  # noqa: E402
 from torchrl.envs.transforms import Transform  # noqa: E402
@@ -167,9 +168,32 @@ def _fast_render(env: LiberoEnv) -> None:
     mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN, ctx.con)
 
 
+class _LiberoEnv(LiberoEnv):
+    """torchrl's ``LiberoEnv`` that makes its own EGL context current before simulating.
+
+    robosuite renders into whichever GL context was made current last, so with two LIBERO envs in
+    one process (``SerialEnv``, several tasks, tests) the first renders garbage once the second is
+    built (measured: mean abs pixel error 53/255). One ``eglMakeCurrent`` per step fixes it. The
+    subclass is built one per process; :func:`make_libero_env` does the ``ParallelEnv`` dispatch.
+    """
+
+    def _make_current(self) -> None:
+        ctx = getattr(self._env.env.sim, "_render_context_offscreen", None)
+        if ctx is not None:
+            ctx.gl_ctx.make_current()
+
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs: Any) -> TensorDictBase:
+        self._make_current()  # a hard reset makes a new context current itself; a soft one does not
+        return super()._reset(tensordict, **kwargs)
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        self._make_current()
+        return super()._step(tensordict)
+
+
 def _make_worker(render_mode: RenderMode = "default", **kwargs: Any) -> LiberoEnv:
-    """One ``LiberoEnv`` process; a module-level function so ``ParallelEnv`` can pickle it."""
-    env = LiberoEnv(num_workers=1, **kwargs)
+    """One ``LiberoEnv``; a module-level function so ``ParallelEnv`` can pickle it."""
+    env = _LiberoEnv(**kwargs)
     if render_mode == "fast":
         _fast_render(env)
     return env

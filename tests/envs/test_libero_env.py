@@ -177,21 +177,28 @@ def test_receding_horizon_on_libero(env):
 
 @pytest.mark.libero
 @requires_libero
-def test_fast_render_mode():
+def test_fast_render_mode_and_two_envs_in_one_process(env):
     import mujoco
 
-    e = make_libero_env(SUITE, TASK, image_size=SIZE, wrist_camera=False, settle_steps=1, render_mode="fast")
+    before = env.reset()[keys.IMAGE]
+    other = make_libero_env(
+        "libero_object", 0, image_size=SIZE, wrist_camera=False, settle_steps=1, render_mode="fast"
+    )
     try:
-        sim = e.base_env._env.env.sim
+        sim = other.base_env._env.env.sim
         assert sim.model._model.vis.quality.offsamples == 0
         assert sim._render_context_offscreen.scn.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] == 0
         for _ in range(2):  # settings survive resets (no hard reset in fast mode)
-            td = e.reset()
+            td = other.reset()
+        assert sim is other.base_env._env.env.sim
         assert td[keys.IMAGE].shape == (3, SIZE, SIZE) and td[keys.IMAGE].float().std() > 10
         assert keys.WRIST_IMAGE not in td.keys(True)
-        assert sim is e.base_env._env.env.sim
+        # the first env still renders its own scene (robosuite renders into the current GL context)
+        after = env.reset()[keys.IMAGE]
+        assert (after.float() - before.float()).abs().mean() < 10
+        assert (after.float() - td[keys.IMAGE].float()).abs().mean() > 20
     finally:
-        e.close()
+        other.close()
     with pytest.raises(ValueError, match="hard_reset"):
         make_libero_env(SUITE, TASK, render_mode="fast", hard_reset=True)
 
