@@ -181,15 +181,15 @@ def _quick() -> TrainConfig:
 
 
 def _default() -> TrainConfig:
+    """The embedded CPU run: 20 scripted demos of LIBERO-Object task 0, ``small``, ~800 steps."""
     cfg = TrainConfig(preset="default")
-    cfg.data.num_demos = 50
-    cfg.optim.batch_size = 32
+    cfg.data.num_demos = 20
+    cfg.optim.batch_size = 16
     cfg.optim.epochs = 0.0
-    cfg.optim.max_steps = 1500
-    cfg.optim.lr = 6e-4
-    cfg.optim.head_lr = 6e-4  # the CPU run is short: the head learns at the backbone's rate
-    cfg.checkpoint_every = 250
-    cfg.val_every = 250
+    cfg.optim.max_steps = 800
+    cfg.checkpoint_every = 200
+    cfg.val_every = 200
+    cfg.eval.num_envs = 2
     return cfg
 
 

@@ -92,6 +92,7 @@ class EpisodeResult:
     init_state_id: int
     success: bool
     steps: int
+    action_checksum: float  # sum of |executed actions|: same checkpoint + seed => same value
 
 
 def max_steps_for(cfg: EvalConfig) -> int:
@@ -137,7 +138,7 @@ def rollout_task(
     )
     results: list[EpisodeResult] = []
     order = _worker_order(ids, num_envs)
-    bar = tqdm(total=len(order), desc=f"eval {cfg.suite}/{task_id}", unit="ep", disable=not progress)
+    bar = tqdm(total=len(ids), desc=f"eval {cfg.suite}/{task_id}", unit="ep", disable=not progress)
     try:
         for batch_ids in order:
             torch.manual_seed(_episode_seed(cfg.seed, task_id, batch_ids[0]))
@@ -156,7 +157,8 @@ def rollout_task(
             for w, init_id in enumerate(batch_ids):
                 first_done = int(done[w].nonzero()[0]) + 1 if done[w].any() else done.shape[1]
                 ok = bool(success[w, :first_done].any())
-                results.append(EpisodeResult(cfg.suite, task_id, init_id, ok, first_done))
+                checksum = float(traj[w, :first_done].get(keys.ACTION).abs().sum())
+                results.append(EpisodeResult(cfg.suite, task_id, init_id, ok, first_done, round(checksum, 4)))
                 if video_dir is not None and len(results) <= cfg.num_videos:
                     frames = traj[w, :first_done].get(("next", *keys.IMAGE))
                     _write_video(

@@ -1,0 +1,163 @@
+"""Training throughput of StemVLA on this machine: samples/s and FLOP efficiency.
+
+For each preset (``tiny``, ``small``), compute dtype (fp32, bf16 autocast) and frozen-feature mode
+(``cached``: the VGGT features of history and future frames come precomputed in the batch, as the
+offline_bc recipe does; ``recomputed``: the frozen VGGT encoder runs on raw frames every step), time
+full training steps (forward, backward, AdamW) on a synthetic batch. FLOPs per step are counted once
+with ``torch.utils.flop_counter.FlopCounterMode``; the achieved FLOP/s is divided by the dense matmul
+peak measured in the same run for the dtype used (fp32 matmul for fp32, bf16 matmul for bf16).
+
+Example:
+    python bench/train_throughput.py                        # tiny + small, all modes
+    python bench/train_throughput.py --presets small --steps 5 --batch 32 --threads 2
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from contextlib import nullcontext
+
+import torch
+from torch.utils.flop_counter import FlopCounterMode
+
+from stemvla import keys, make_stemvla
+from stemvla.objectives import StemVLALoss, total_loss
+from stemvla.synthetic import synthetic_batch
+
+
+def matmul_peak(dtype: torch.dtype, n: int = 2048, reps: int = 10) -> float:
+    """Best-of dense ``n x n`` matmul FLOP/s for ``dtype`` (the roofline the training steps are compared to).
+
+    Example:
+        >>> matmul_peak(torch.float32, n=256, reps=2) > 0
+        True
+    """
+    a, b = torch.randn(n, n, dtype=dtype), torch.randn(n, n, dtype=dtype)
+    a @ b
+    best = float("inf")
+    for _ in range(reps):
+        t = time.perf_counter()
+        a @ b
+        best = min(best, time.perf_counter() - t)
+    return 2 * n**3 / best
+
+
+class _NoModules:
+    """Stand-in for FlopCounterMode's ModuleTracker (it cannot hash TensorDict modules): global totals only."""
+
+    parents = {"Global"}
+
+    def __enter__(self) -> _NoModules:
+        return self
+
+    def __exit__(self, *args: object) -> None:
+        return None
+
+
+def count_flops(fn) -> int:
+    """Total FLOPs of ``fn()`` (forward and backward) counted by ``FlopCounterMode``."""
+    counter = FlopCounterMode(display=False)
+    counter.mod_tracker = _NoModules()
+    with counter:
+        fn()
+    return counter.get_total_flops()
+
+
+def make_batch(policy, batch: int, cached: bool):
+    td = synthetic_batch(policy.config, batch_size=batch)
+    if cached and policy.geometry_encoder is not None:
+        with torch.no_grad():
+            hist = td[keys.HISTORY_IMAGE]
+            feats = policy.geometry_encoder(hist.flatten(0, 1)).unflatten(0, hist.shape[:2])
+            td[keys.HISTORY_GEOMETRY] = feats.float()
+            td[keys.TARGET_FUTURE_GEOMETRY] = policy.geometry_encoder(td[keys.TARGET_FUTURE_IMAGE]).float()
+        del td[keys.HISTORY_IMAGE]
+    return td
+
+
+def bench_case(preset: str, bf16: bool, cached: bool, batch: int, steps: int, warmup: int) -> dict:
+    torch.manual_seed(0)
+    policy = make_stemvla(preset)
+    loss_fn = StemVLALoss(policy)
+    params = [p for p in policy.parameters() if p.requires_grad]
+    opt = torch.optim.AdamW(params, lr=1e-4)
+    td = make_batch(policy, batch, cached)
+    ctx = (lambda: torch.autocast("cpu", dtype=torch.bfloat16)) if bf16 else nullcontext
+
+    def step() -> None:
+        with ctx():
+            loss = total_loss(loss_fn(td))
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+
+    for _ in range(warmup):
+        step()
+    flops = count_flops(step)
+    times = []
+    for _ in range(steps):
+        t = time.perf_counter()
+        step()
+        times.append(time.perf_counter() - t)
+    best = min(times)
+    median = sorted(times)[len(times) // 2]
+    return {
+        "preset": preset,
+        "dtype": "bf16" if bf16 else "fp32",
+        "features": "cached" if cached else "recomputed",
+        "batch": batch,
+        "samples_per_s": batch / median,
+        "best_samples_per_s": batch / best,
+        "gflop_per_step": flops / 1e9,
+        "achieved_gflops": flops / best / 1e9,
+    }
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--presets", nargs="+", default=["tiny", "small"])
+    p.add_argument("--batch", type=int, default=32)
+    p.add_argument("--steps", type=int, default=5)
+    p.add_argument("--warmup", type=int, default=2)
+    p.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
+    p.add_argument("--dtypes", nargs="+", default=["fp32", "bf16"])
+    p.add_argument("--features", nargs="+", default=["cached", "recomputed"])
+    args = p.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    peaks = {
+        "fp32": matmul_peak(torch.float32),
+        "bf16": matmul_peak(torch.bfloat16),
+    }
+    print(
+        f"threads={torch.get_num_threads()} matmul peak: fp32 {peaks['fp32'] / 1e9:.0f} GFLOP/s, "
+        f"bf16 {peaks['bf16'] / 1e9:.0f} GFLOP/s"
+    )
+    rows = []
+    for preset in args.presets:
+        for dtype in args.dtypes:
+            for feat in args.features:
+                r = bench_case(preset, dtype == "bf16", feat == "cached", args.batch, args.steps, args.warmup)
+                r["peak_fraction"] = r["achieved_gflops"] * 1e9 / peaks[dtype]
+                rows.append(r)
+                print(
+                    f"  {preset:5s} {dtype} {feat:10s}: {r['samples_per_s']:7.1f} samples/s "
+                    f"({r['gflop_per_step']:.1f} GFLOP/step, {r['achieved_gflops']:.0f} GFLOP/s, "
+                    f"{100 * r['peak_fraction']:.0f}% of peak)",
+                    flush=True,
+                )
+    print()
+    print(
+        "| preset | dtype | frozen features | batch | samples/s (median) | GFLOP/step | GFLOP/s (best) | % of matmul peak |"
+    )
+    print("|---|---|---|---|---|---|---|---|")
+    for r in rows:
+        print(
+            f"| {r['preset']} | {r['dtype']} | {r['features']} | {r['batch']} | {r['samples_per_s']:.1f} "
+            f"| {r['gflop_per_step']:.1f} | {r['achieved_gflops']:.0f} | {100 * r['peak_fraction']:.0f}% |"
+        )
+
+
+if __name__ == "__main__":
+    main()
