@@ -431,7 +431,7 @@ def make_logger(log_cfg: Any, run_dir: Path, exp_name: str = "logs") -> Any:
         mode = log_cfg.wandb_mode
         if mode == "auto":
             mode = "online" if _wandb_logged_in() else "offline"
-        return get_logger(
+        wandb = get_logger(
             "wandb",
             logger_name=str(run_dir),
             experiment_name=run_dir.name,
@@ -441,7 +441,27 @@ def make_logger(log_cfg: Any, run_dir: Path, exp_name: str = "logs") -> Any:
                 "dir": str(run_dir),
             },
         )
+        csv = get_logger("csv", logger_name=str(run_dir), experiment_name=exp_name)
+        return FanoutLogger([csv, wandb])  # the CSV copy feeds the PNG plots
     raise RecipeError(f"log.backend must be 'csv' or 'wandb', got {backend!r}")
+
+
+class FanoutLogger:
+    """Sends ``log_scalar`` (and anything else called on it) to several torchrl loggers."""
+
+    def __init__(self, loggers: list[Any]) -> None:
+        self.loggers = loggers
+
+    def log_scalar(self, name: str, value: float, step: int | None = None) -> None:
+        for logger in self.loggers:
+            logger.log_scalar(name, value, step=step)
+
+    def __getattr__(self, name: str) -> Any:
+        def call(*args: Any, **kwargs: Any) -> None:
+            for logger in self.loggers:
+                getattr(logger, name)(*args, **kwargs)
+
+        return call
 
 
 def _wandb_logged_in() -> bool:

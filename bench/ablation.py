@@ -1,0 +1,92 @@
+"""The paper's ablation at small scale, one command: intact vs without 4D history vs without FSGWP,
+each with the DiT and the flow-matching actor, same data and seed, success with 95% Wilson intervals.
+
+Every variant is one ``offline_bc`` run (``<out_dir>/<variant>/``) with the same preset and overrides
+plus its ablation switch; a variant whose run already has ``summary.json`` is not retrained, so an
+interrupted sweep continues where it stopped. The budget is whatever the preset and overrides say
+(``optim.max_steps``, ``eval.num_episodes`` ...): on 2 CPU cores the ``default`` preset takes hours per
+variant, ``quick`` minutes (a smoke table whose numbers mean nothing).
+
+Example:
+    python bench/ablation.py --preset quick                                  # smoke, minutes
+    python bench/ablation.py --preset default optim.max_steps=800 eval.num_episodes=50
+    python bench/ablation.py --preset paper --variants intact no_fsgwp --actors dit device=cuda
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from stemvla.configs.train import parse_overrides, train_config
+from stemvla.recipes.common import init_distributed
+from stemvla.recipes.evaluate import wilson_interval
+from stemvla.recipes.offline_bc import train
+
+VARIANTS = {
+    "intact": {},
+    "no_history": {"model.use_history": "false"},
+    "no_fsgwp": {"model.use_fsgwp": "false"},
+}
+
+
+def run_variant(preset: str, variant: str, actor: str, out_dir: Path, overrides: dict[str, str]) -> dict:
+    """Train + evaluate one variant (or read its finished ``summary.json``)."""
+    name = f"{variant}-{actor}"
+    summary_path = out_dir / name / "summary.json"
+    if summary_path.is_file():
+        return json.loads(summary_path.read_text())
+    cfg = train_config(
+        preset,
+        **{**overrides, **VARIANTS[variant], "actor": actor, "out_dir": str(out_dir), "run_name": name},
+    )
+    train(cfg, init_distributed(cfg.device))
+    return json.loads(summary_path.read_text())
+
+
+def table(rows: list[tuple[str, str, dict]]) -> str:
+    lines = [
+        "| variant | actor | success | 95% CI | episodes | final val loss |",
+        "|---|---|---|---|---|---|",
+    ]
+    for variant, actor, summary in rows:
+        ev = summary.get("eval") or {}
+        k, n = ev.get("successes", 0), ev.get("episodes", 0)
+        lo, hi = wilson_interval(k, n)
+        val = (summary.get("val") or {}).get("loss")
+        val_text = f"{val:.4f}" if val is not None else "-"
+        lines.append(
+            f"| {variant} | {actor} | {100 * k / max(n, 1):.1f}% | [{100 * lo:.1f}, {100 * hi:.1f}] | {n} | {val_text} |"
+        )
+    return "\n".join(lines)
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--preset", default="default")
+    p.add_argument("--out-dir", default="runs/ablation")
+    p.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
+    p.add_argument("--actors", nargs="+", default=["dit", "flow"], choices=["dit", "flow"])
+    args, rest = p.parse_known_args()
+    overrides = parse_overrides(rest)
+    out_dir = Path(args.out_dir).expanduser()
+    rows = []
+    for actor in args.actors:
+        for variant in args.variants:
+            rows.append((variant, actor, run_variant(args.preset, variant, actor, out_dir, overrides)))
+    text = table(rows)
+    first = rows[0][2].get("eval") or {}
+    protocol = first.get("protocol", {})
+    header = (
+        f"Ablation, preset {args.preset} {' '.join(rest)}; {first.get('suite', '?')} tasks "
+        f"{list(first.get('tasks', {}))}, replan every {protocol.get('replan_every')}, seed "
+        f"{protocol.get('seed')}."
+    )
+    (out_dir / "ablation.md").write_text(header + "\n\n" + text + "\n")
+    print(header)
+    print(text)
+
+
+if __name__ == "__main__":
+    main()
