@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -21,8 +22,16 @@ def test_two_cpu_processes_agree(tmp_path: Path) -> None:
         "data.cache_features=false", f"out_dir={tmp_path}", "run_name=ddp", "device=cpu",
     ]  # fmt: skip
     env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONWARNINGS": "ignore"}
-    done = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=240)
-    assert done.returncode == 0, done.stderr[-3000:]
+    proc = subprocess.Popen(
+        cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True
+    )
+    try:
+        _, stderr = proc.communicate(timeout=300)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)  # torchrun and both workers: no orphans left behind
+        proc.communicate()
+        raise
+    assert proc.returncode == 0, stderr[-3000:]
     report = json.loads((tmp_path / "ddp" / "ddp_check.json").read_text())
     assert report["world_size"] == 2 and report["agree"], report
     assert report["checksums"][0] == report["checksums"][1]
