@@ -226,21 +226,56 @@ class PlaceGoal:
     target: str
 
 
+@dataclass(frozen=True)
+class JointGoal:
+    """An articulation sub-goal: ``turnon`` a knob, or ``close`` a drawer (of object / region ``target``).
+
+    Example:
+        >>> JointGoal("close", "white_cabinet_1_bottom_region")
+        JointGoal(predicate='close', target='white_cabinet_1_bottom_region')
+    """
+
+    predicate: str
+    target: str
+
+
+Goal = PlaceGoal | JointGoal
+_FIRST, _LAST = ("turnon",), ("close",)
+
+
+def parse_goals(goal_state: list[list[str]]) -> list[Goal]:
+    """Sub-goals from a parsed BDDL ``goal_state``, in execution order: knobs first, then the
+    pick-and-places, then closing (so a drawer is closed after something was put in it). Raise
+    ``NotImplementedError`` for predicates the expert cannot do (e.g. ``Open``).
+
+    Example:
+        >>> parse_goals([["close", "cab_region"], ["in", "bowl_1", "cab_region"], ["turnon", "stove_1"]])
+        [JointGoal(predicate='turnon', target='stove_1'), PlaceGoal(predicate='in', obj='bowl_1', target='cab_region'), JointGoal(predicate='close', target='cab_region')]
+    """
+    first, places, last = [], [], []
+    for pred in goal_state:
+        name = pred[0].lower()
+        if name in ("on", "in") and len(pred) == 3:
+            places.append(PlaceGoal(name, pred[1], pred[2]))
+        elif name in _FIRST + _LAST and len(pred) == 2:
+            (first if name in _FIRST else last).append(JointGoal(name, pred[1]))
+        else:
+            raise NotImplementedError(f"scripted expert: unsupported goal predicate {pred!r}")
+    return first + places + last
+
+
 def parse_place_goals(goal_state: list[list[str]]) -> list[PlaceGoal]:
-    """Pick-and-place sub-goals from a parsed BDDL ``goal_state``; raise on predicates the expert lacks.
+    """Only pick-and-place sub-goals (raise on any other predicate).
 
     Example:
         >>> parse_place_goals([["in", "milk_1", "basket_1_contain_region"]])
         [PlaceGoal(predicate='in', obj='milk_1', target='basket_1_contain_region')]
     """
-    goals = []
-    for pred in goal_state:
-        name = pred[0].lower()
-        if name in ("on", "in") and len(pred) == 3:
-            goals.append(PlaceGoal(name, pred[1], pred[2]))
-        else:
-            raise NotImplementedError(f"scripted expert: unsupported goal predicate {pred!r}")
-    return goals
+    goals = parse_goals(goal_state)
+    for g in goals:
+        if not isinstance(g, PlaceGoal):
+            raise NotImplementedError(f"scripted expert: not a pick-and-place goal: {g}")
+    return goals  # type: ignore[return-value]
 
 
 # --------------------------------------------------------------------------------------------------------
@@ -249,7 +284,7 @@ def parse_place_goals(goal_state: list[list[str]]) -> list[PlaceGoal]:
 
 
 class Phase(enum.Enum):
-    """Phases of one pick-and-place."""
+    """Phases of one pick-and-place, or of one push (a knob turned, a drawer closed)."""
 
     APPROACH = "approach"
     DESCEND = "descend"
@@ -259,6 +294,12 @@ class Phase(enum.Enum):
     LOWER = "lower"
     RELEASE = "release"
     RETREAT = "retreat"
+    PUSH_APPROACH = "push_approach"
+    PUSH_DESCEND = "push_descend"
+    PUSH_GRASP = "push_grasp"
+    PUSH = "push"
+    PUSH_RELEASE = "push_release"
+    PUSH_RETREAT = "push_retreat"
     DONE = "done"
 
 
@@ -282,10 +323,16 @@ class ExpertConfig:
     """Largest commanded displacement per step while carrying."""
     fine_speed: float = 0.015
     """Largest commanded displacement per step in the last centimetres of a descent."""
+    min_command: float = 0.012
+    """Smallest commanded displacement while more than 2 mm from a waypoint (OSC stalls on tiny ones)."""
     hover: float = 0.06
     """Height of the pre-grasp pose above the grasp pose."""
     clearance: float = 0.04
     """Margin of the carried object's bottom above every obstacle while transporting."""
+    push_speed: float = 0.05
+    """Largest commanded displacement per step while pushing a knob or a drawer."""
+    min_lift: float = 0.05
+    """The eef rises at least this much after a grasp (the grasp check needs 3 cm)."""
     place_clearance: float = 0.015
     """The carried object's bottom stops this high above the target surface, then the hand opens."""
     pos_tol: float = 0.008
@@ -330,7 +377,7 @@ class ScriptedExpert:
     config: ExpertConfig = field(default_factory=ExpertConfig)
 
     def __post_init__(self) -> None:
-        self.goals: list[PlaceGoal] = []
+        self.goals: list[Goal] = []
         self.phase = Phase.DONE
         self._goal_idx = 0
 
@@ -380,7 +427,7 @@ class ScriptedExpert:
             >>> expert.reset()  # doctest: +SKIP
         """
         base, model = self._base, self._model
-        self.goals = parse_place_goals(base.parsed_problem["goal_state"])
+        self.goals = parse_goals(base.parsed_problem["goal_state"])
         robot = base.robots[0]
         self._eef_site = model.site(robot.controller.eef_name).id
         self._finger_qpos = np.asarray(
@@ -396,13 +443,26 @@ class ScriptedExpert:
 
     def _start_goal(self) -> None:
         self._retries = 0
-        self._set_phase(Phase.APPROACH if self._goal_idx < len(self.goals) else Phase.DONE)
-        if self.phase is Phase.APPROACH:
-            self._grasp = self._plan_grasp(self.goals[self._goal_idx].obj)
+        if self._goal_idx >= len(self.goals):
+            self._set_phase(Phase.DONE)
+            return
+        goal = self.goals[self._goal_idx]
+        if isinstance(goal, PlaceGoal):
+            self._set_phase(Phase.APPROACH)
+            self._grasp = self._plan_grasp(goal.obj)
+        else:
+            self._push = self._plan_knob(goal) if goal.predicate == "turnon" else self._plan_close(goal)
+            self._set_phase(Phase.PUSH_APPROACH)
 
     def _set_phase(self, phase: Phase) -> None:
         self.phase = phase
         self._phase_steps = 0
+        self._z_history: list[float] = []
+
+    def _z_stalled(self, z: float, window: int = 6, eps: float = 0.002) -> bool:
+        """Whether the eef went down less than ``eps`` over the last ``window`` steps of this phase."""
+        self._z_history.append(float(z))
+        return len(self._z_history) > window and self._z_history[-window - 1] - z < eps
 
     def _plan_grasp(self, obj: str) -> _Grasp:
         """Grasp pose for ``obj`` from its current collision geometry."""
@@ -494,19 +554,21 @@ class ScriptedExpert:
             z = hit - 1e-4
         return float(z)
 
-    def _obstacle_top(self, skip: str) -> float:
-        """Highest point of every movable object except ``skip``, and of the goal target."""
-        goal = self.goals[self._goal_idx]
-        tops = [self._points(n)[..., 2].max() for n in self._base.objects_dict if n != skip]
-        target = goal.target
-        if target in self._geoms:
-            tops.append(self._points(target)[..., 2].max())
-        elif target in self._base.object_sites_dict:
-            site = self._base.object_sites_dict[target]
-            parent = getattr(site, "parent_name", None)
-            if parent in self._geoms:
-                tops.append(self._points(parent)[..., 2].max())
-        return float(max(tops)) if tops else 0.0
+    def _obstacle_top(self, skip: str, start_xy: np.ndarray, end_xy: np.ndarray, half_width: float) -> float:
+        """Highest collision geom (of every object and fixture but ``skip``) within ``half_width`` of the
+        straight xy path from ``start_xy`` to ``end_xy``; ``-inf`` when the corridor is empty."""
+        path = start_xy[None] + (end_xy - start_xy)[None] * np.linspace(0.0, 1.0, 16)[:, None]
+        top = -np.inf
+        for name, geoms in self._geoms.items():
+            if name == skip or not len(geoms):
+                continue
+            c = self._points(name)
+            lo, hi = c[..., :2].min(1), c[..., :2].max(1)  # (G, 2) xy boxes
+            gap = np.maximum(np.maximum(lo[None] - path[:, None], path[:, None] - hi[None]), 0.0)
+            near = np.linalg.norm(gap, axis=-1).min(0) < half_width
+            if near.any():
+                top = max(top, float(c[near][..., 2].max()))
+        return top
 
     def _held_contacts_other(self, obj: str) -> bool:
         """Whether the carried object touches anything except the robot."""
@@ -524,10 +586,13 @@ class ScriptedExpert:
     def _servo(self, target: np.ndarray, yaw: float, gripper: float, max_speed: float) -> np.ndarray:
         """Action that moves the eef toward ``target`` / ``yaw`` by at most ``max_speed``."""
         pos, rot = self._eef()
-        delta = self.config.pos_gain * (target - pos)
+        err = target - pos
+        delta = self.config.pos_gain * err
         norm = np.linalg.norm(delta)
         if norm > max_speed:
             delta = delta * (max_speed / norm)
+        elif np.linalg.norm(err) > 0.002 and norm < self.config.min_command:
+            delta = delta * (min(self.config.min_command, max_speed) / norm)  # beat friction near the goal
         rot_err = _mat_to_axis_angle(_rot_z(yaw) @ _R_DOWN @ rot.T) * self.config.rot_gain
         action = np.concatenate([delta / _POS_SCALE, rot_err / _ROT_SCALE, [gripper]])
         return np.clip(action, -1.0, 1.0)
@@ -558,7 +623,8 @@ class ScriptedExpert:
     def _act_approach(self, goal: PlaceGoal) -> np.ndarray:
         cfg, g = self.config, self._grasp
         pos, _ = self._eef()
-        safe_z = max(g.pos[2] + cfg.hover, self._obstacle_top(goal.obj) + 0.02)
+        top = self._obstacle_top(goal.obj, pos[:2], g.pos[:2], _FINGER_REACH + 0.015)
+        safe_z = max(g.pos[2] + cfg.hover, top + _FINGER_BELOW_EEF + 0.02)
         target = np.array([g.pos[0], g.pos[1], safe_z])
         if np.linalg.norm(target[:2] - pos[:2]) > 0.03 and pos[2] < safe_z - 0.02:
             target = np.array([pos[0], pos[1], safe_z])  # rise first, then move over
@@ -570,7 +636,8 @@ class ScriptedExpert:
         cfg, g = self.config, self._grasp
         pos, _ = self._eef()
         speed = cfg.fine_speed if pos[2] - g.pos[2] < 0.03 else cfg.max_speed
-        if self._reached(g.pos, tol=0.006) or self._timed_out():
+        stuck = self._z_stalled(pos[2]) and pos[2] - g.pos[2] < 0.02  # close enough: grasp a bit higher
+        if self._reached(g.pos, tol=0.006) or stuck or self._timed_out():
             self._set_phase(Phase.GRASP)
         return self._servo(g.pos, g.yaw, GRIPPER_OPEN, speed)
 
@@ -588,9 +655,12 @@ class ScriptedExpert:
     def _carry_z(self, goal: PlaceGoal) -> float:
         """Eef height that keeps the carried object's bottom above every obstacle."""
         pos, _ = self._eef()
-        obj_bottom = self._points(goal.obj)[..., 2].min()
-        hang = pos[2] - obj_bottom
-        return self._obstacle_top(goal.obj) + hang + self.config.clearance
+        corners = self._points(goal.obj)
+        hang = pos[2] - corners[..., 2].min()
+        obj_xy = self._body_pos(goal.obj)[:2]
+        radius = float(np.linalg.norm(corners[..., :2].reshape(-1, 2) - obj_xy, axis=1).max())
+        top = self._obstacle_top(goal.obj, obj_xy, self._target_xy(goal), radius + 0.02)
+        return max(top + hang + self.config.clearance, self._grasp.pos[2] + self.config.min_lift)
 
     def _act_lift(self, goal: PlaceGoal) -> np.ndarray:
         cfg, g = self.config, self._grasp
@@ -648,7 +718,8 @@ class ScriptedExpert:
         pos, _ = self._eef()
         speed = cfg.fine_speed if pos[2] - self._place_z < 0.04 else cfg.carry_speed
         touching = self._phase_steps > 3 and self._held_contacts_other(goal.obj)
-        if self._reached(target, tol=0.008) or touching or self._timed_out():
+        stalled = self._z_stalled(pos[2])  # blocked, e.g. the fingers on a basket rim
+        if self._reached(target, tol=0.008) or touching or stalled or self._timed_out():
             self._set_phase(Phase.RELEASE)
         return self._servo(target, g.yaw, GRIPPER_CLOSE, speed)
 
@@ -664,6 +735,147 @@ class ScriptedExpert:
             self._goal_idx += 1
             self._start_goal()
         return self._servo(self._retreat, self._grasp.yaw, GRIPPER_OPEN, self.config.max_speed)
+
+    # ---- pushes: turning a knob, closing a drawer ----
+    def _joint_of(self, target: str) -> int:
+        """MuJoCo joint id of an articulated object or of the drawer behind a region site."""
+        base = self._base
+        obj = base.object_sites_dict.get(target) or base.get_object(target)
+        names = list(getattr(obj, "joints", None) or [])
+        if not names:
+            raise NotImplementedError(f"scripted expert: {target!r} has no joint to move")
+        return int(self._model.joint(names[0]).id)
+
+    def _qpos(self, joint: int) -> float:
+        return float(self._data.qpos[self._model.jnt_qposadr[joint]])
+
+    def _body_corners(self, body: int) -> np.ndarray:
+        geoms = _collision_geoms(self._model, {body})
+        return _geom_corners(self._model, self._data, geoms)
+
+    def _plan_knob(self, goal: JointGoal) -> _PushPlan:
+        """Turn a knob (a hinge about the vertical) past its "on" angle: grasp its grip bar at the hinge
+        and twist the hand."""
+        model, data = self._model, self._data
+        j = self._joint_of(goal.target)
+        obj = self._base.get_object(goal.target)
+        on_at = min(obj.object_properties["articulation"]["default_turnon_ranges"])
+        hi = float(model.jnt_range[j][1]) if model.jnt_limited[j] else on_at + 1.0
+        goal_q = min(on_at + 0.3, hi - 0.05)
+        anchor, axis = data.xanchor[j].copy(), data.xaxis[j].copy()
+        if abs(axis[2]) < 0.9:
+            raise NotImplementedError(f"scripted expert: {goal.target!r} does not turn about the vertical")
+        corners = self._body_corners(int(model.jnt_bodyid[j]))
+        tops = corners[..., 2].max(1)
+        bar = corners[tops >= tops.max() - 0.02].reshape(-1, 3)
+        rel = bar[:, :2] - anchor[:2]
+        u = np.linalg.svd(rel - rel.mean(0), full_matrices=False)[2][0]  # the bar's direction in xy
+        z = max(float(bar[:, 2].max()) - 0.015, float(tops.min()) + _FINGER_BELOW_EEF + 0.004)
+        start = np.array([anchor[0], anchor[1], z])
+        yaw0 = _yaw_for_closing_axis(np.array([-u[1], u[0]]), self._eef_yaw())
+        q0, turn = self._qpos(j), float(np.sign(axis[2]))
+
+        def yaw() -> float:
+            return yaw0 + turn * (self._qpos(j) - q0 + 0.35)
+
+        return _PushPlan(start, lambda: start, lambda: self._qpos(j) >= goal_q, yaw0, yaw, grasp=True)
+
+    def _plan_close(self, goal: JointGoal) -> _PushPlan:
+        """Close a drawer (slide joint) by pushing its front face until the joint passes 0."""
+        model, data = self._model, self._data
+        j = self._joint_of(goal.target)
+        if model.jnt_type[j] != 2:  # mjJNT_SLIDE
+            raise NotImplementedError(f"scripted expert: closing {goal.target!r} (not a drawer) is not done")
+        q0 = self._qpos(j)
+        push = data.xaxis[j].copy() * (1.0 if q0 < 0 else -1.0)
+        push[2] = 0.0
+        push /= np.linalg.norm(push)
+        corners = self._body_corners(int(model.jnt_bodyid[j])).reshape(-1, 3)
+        along = corners @ push
+        front = corners[along < along.min() + 0.01]
+        center = 0.5 * (corners.max(0) + corners.min(0))
+        face = center + push * (along.min() - center @ push)
+        z = float(0.5 * (front[:, 2].max() + front[:, 2].min()))
+        start = np.array([face[0], face[1], z]) - push * 0.045
+        done_at = 0.002 if q0 < 0 else -0.002
+
+        def target() -> np.ndarray:
+            pos, _ = self._eef()
+            return start + push * (float((pos - start) @ push) + 0.05)
+
+        def closed() -> bool:
+            q = self._qpos(j)
+            return q > done_at if q0 < 0 else q < done_at
+
+        # fingers side by side across the push: the hand's long side would hit the drawer's top edge
+        yaw = _yaw_for_closing_axis(np.array([-push[1], push[0]]), self._eef_yaw())
+        return _PushPlan(start, target, closed, yaw, lambda: yaw)
+
+    def _push_gripper(self) -> float:
+        return GRIPPER_OPEN if self._push.grasp else GRIPPER_CLOSE
+
+    def _act_push_approach(self, goal: JointGoal) -> np.ndarray:
+        cfg, p = self.config, self._push
+        pos, _ = self._eef()
+        top = self._obstacle_top("", pos[:2], p.start[:2], _FINGER_REACH)
+        safe_z = max(p.start[2] + cfg.hover, top + _FINGER_BELOW_EEF + 0.03)
+        above = np.array([p.start[0], p.start[1], safe_z])
+        target = above
+        if np.linalg.norm(above[:2] - pos[:2]) > 0.03 and pos[2] < safe_z - 0.02:
+            target = np.array([pos[0], pos[1], safe_z])
+        if self._reached(above, p.yaw, tol=0.015) or self._timed_out():
+            self._set_phase(Phase.PUSH_DESCEND)
+        return self._servo(target, p.yaw, self._push_gripper(), cfg.max_speed)
+
+    def _act_push_descend(self, goal: JointGoal) -> np.ndarray:
+        cfg, p = self.config, self._push
+        pos, _ = self._eef()
+        speed = cfg.fine_speed if pos[2] - p.start[2] < 0.03 else cfg.max_speed
+        stuck = self._z_stalled(pos[2]) and pos[2] - p.start[2] < 0.02
+        if self._reached(p.start, tol=0.006) or stuck or self._timed_out():
+            self._set_phase(Phase.PUSH_GRASP if p.grasp else Phase.PUSH)
+        return self._servo(p.start, p.yaw, self._push_gripper(), speed)
+
+    def _act_push_grasp(self, goal: JointGoal) -> np.ndarray:
+        if self._phase_steps >= self.config.grasp_max_steps // 2:
+            self._set_phase(Phase.PUSH)
+        return self._servo(self._push.start, self._push.yaw, GRIPPER_CLOSE, self.config.fine_speed)
+
+    def _act_push(self, goal: JointGoal) -> np.ndarray:
+        p = self._push
+        if p.done() or self._timed_out():
+            self._set_phase(Phase.PUSH_RELEASE if p.grasp else Phase.PUSH_RETREAT)
+            self._retreat = self._eef()[0] + np.array([0.0, 0.0, 0.08])
+        return self._servo(p.target(), p.push_yaw(), GRIPPER_CLOSE, self.config.push_speed)
+
+    def _act_push_release(self, goal: JointGoal) -> np.ndarray:
+        pos, _ = self._eef()
+        if self._phase_steps >= self.config.release_steps:
+            self._set_phase(Phase.PUSH_RETREAT)
+        return self._servo(pos, self._eef_yaw(), GRIPPER_OPEN, 0.0)
+
+    def _act_push_retreat(self, goal: JointGoal) -> np.ndarray:
+        if self._reached(self._retreat, tol=0.02) or self._timed_out():
+            self._goal_idx += 1
+            self._start_goal()
+        return self._servo(self._retreat, self._eef_yaw(), self._push_gripper(), self.config.max_speed)
+
+
+@dataclass
+class _PushPlan:
+    start: np.ndarray  # eef position where the push starts
+    target: Callable[[], np.ndarray]  # live eef target while pushing
+    done: Callable[[], bool]
+    yaw: float  # hand yaw on the way to the start
+    push_yaw: Callable[[], float]  # live hand yaw while pushing (a twist changes it)
+    grasp: bool = False  # grasp at the start, push (twist) holding, then release
+
+
+def _axis_rotation(axis: np.ndarray, angle: float) -> np.ndarray:
+    """Rotation matrix of ``angle`` about unit ``axis`` (Rodrigues)."""
+    k = np.asarray(axis, dtype=float) / np.linalg.norm(axis)
+    kx = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
+    return np.eye(3) + np.sin(angle) * kx + (1.0 - np.cos(angle)) * kx @ kx
 
 
 # --------------------------------------------------------------------------------------------------------

@@ -9,11 +9,13 @@ import pytest
 
 from stemvla.envs.expert import (
     SUITE_MAX_STEPS,
+    JointGoal,
     PlaceGoal,
     _clearance,
     _mat_to_axis_angle,
     _rot_z,
     _yaw_for_closing_axis,
+    parse_goals,
     parse_place_goals,
 )
 
@@ -34,8 +36,19 @@ def test_parse_place_goals():
         PlaceGoal("on", "akita_black_bowl_1", "plate_1"),
         PlaceGoal("in", "milk_1", "basket_1_region"),
     ]
-    with pytest.raises(NotImplementedError, match="Turnon"):
+    with pytest.raises(NotImplementedError, match="turnon"):
         parse_place_goals([["Turnon", "flat_stove_1"]])
+
+
+def test_parse_goals_orders_knobs_first_and_closing_last():
+    goals = parse_goals([["Close", "cab_1_region"], ["In", "bowl_1", "cab_1_region"], ["Turnon", "stove_1"]])
+    assert goals == [
+        JointGoal("turnon", "stove_1"),
+        PlaceGoal("in", "bowl_1", "cab_1_region"),
+        JointGoal("close", "cab_1_region"),
+    ]
+    with pytest.raises(NotImplementedError, match="Open"):
+        parse_goals([["Open", "cab_1_top_region"]])
 
 
 def test_yaw_for_closing_axis_is_symmetric_and_near_current():

@@ -223,13 +223,22 @@ def test_generated_file_reads_with_the_dataset_loader(generated):
     assert episodes[0].frames["observation", "image"].shape[1:] == (3, IMAGE, IMAGE)
 
 
-@needs_libero
-def test_acceptance_replay_from_init_state_reproduces_success_and_images(generated):
-    """ACCEPTANCE: set_init_state(init_state) + the stored actions succeed; stored images re-render."""
+@pytest.fixture(scope="module")
+def camera_env():
+    """One 64x64 camera env of LIBERO-Object task 0, shared by the replay tests (a build takes ~10 s)."""
     from stemvla.envs.expert import make_expert_env
-    from stemvla.recipes.generate_demos import set_cameras
 
     env = make_expert_env("libero_object", 0, camera_size=IMAGE)
+    yield env
+    env.close()
+
+
+@needs_libero
+def test_acceptance_replay_from_init_state_reproduces_success_and_images(generated, camera_env):
+    """ACCEPTANCE: set_init_state(init_state) + the stored actions succeed; stored images re-render."""
+    from stemvla.recipes.generate_demos import set_cameras
+
+    env = camera_env
     try:
         env.reset()  # a never-reset env renders a few pixels differently (robosuite's reset visuals)
         with h5py.File(generated) as f:
@@ -253,31 +262,28 @@ def test_acceptance_replay_from_init_state_reproduces_success_and_images(generat
         assert success_at is not None, "replaying the stored actions did not reproduce success"
         assert success_at >= len(actions) - 3
     finally:
-        env.close()
+        set_cameras(env, True)
 
 
 @needs_libero
-def test_replayed_state_renders_the_online_scene():
+def test_replayed_state_renders_the_online_scene(camera_env):
     """The cheap path's premise: rendering a stored state = rendering the live sim at that state."""
-    from stemvla.envs.expert import ScriptedExpert, load_init_states, make_expert_env, settle
+    from stemvla.envs.expert import ScriptedExpert, load_init_states, settle
 
-    env = make_expert_env("libero_object", 0, camera_size=IMAGE)
-    try:
-        settle(env, load_init_states("libero_object", 0)[0])
-        expert = ScriptedExpert(env)
-        expert.reset()
-        for _ in range(12):
-            env.step(expert.act())
-        state = env.sim.get_state().flatten()
-        env.sim.forward()
-        env.env._update_observables(force=True)
-        live = env.env._get_observations()
-        env.step(expert.act())  # move on, then come back through the stored state
-        replayed = env.regenerate_obs_from_state(state)
-        for key in ("agentview_image", "robot0_eye_in_hand_image"):
-            np.testing.assert_array_equal(replayed[key], live[key])
-    finally:
-        env.close()
+    env = camera_env
+    settle(env, load_init_states("libero_object", 0)[0])
+    expert = ScriptedExpert(env)
+    expert.reset()
+    for _ in range(12):
+        env.step(expert.act())
+    state = env.sim.get_state().flatten()
+    env.sim.forward()
+    env.env._update_observables(force=True)
+    live = env.env._get_observations()
+    env.step(expert.act())  # move on, then come back through the stored state
+    replayed = env.regenerate_obs_from_state(state)
+    for key in ("agentview_image", "robot0_eye_in_hand_image"):
+        np.testing.assert_array_equal(replayed[key], live[key])
 
 
 @needs_libero
