@@ -58,5 +58,7 @@ EPISODE = ("collector", "traj_ids")
 TASK_ID = "task_id"
 FRAME_INDEX = "frame_index"  # int64: index of a frame within its episode (dataset frames)
 DONE = ("next", "done")  # bool [1]: True on the last frame of an episode (torchrl convention)
+STEP_COUNT = "step_count"  # int64 [1]: env steps since reset (torchrl StepCounter's default key)
+IS_INIT = "is_init"  # bool [1]: first step of an episode (torchrl InitTracker's default key)
 
 __all__ = [name for name in dir() if name.isupper()]

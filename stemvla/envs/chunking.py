@@ -74,7 +74,7 @@ def receding_horizon(
     chunk_size: int | None = None,
     chunk_key: NestedKey = keys.ACTION_CHUNK,
     action_key: NestedKey = keys.ACTION,
-    init_key: NestedKey = "is_init",
+    init_key: NestedKey = keys.IS_INIT,
 ) -> ChunkExecutor:
     """Execute the first ``replan_interval`` actions of each chunk, then re-query ``policy``.
 

@@ -51,12 +51,10 @@ __all__ = [
     "frame_history",
     "GRIPPER_OPEN",
     "GRIPPER_CLOSE",
-    "STEP_COUNT_KEY",
 ]
 
 GRIPPER_OPEN = -1.0  # LIBERO / robosuite gripper command: -1 opens
 GRIPPER_CLOSE = 1.0  # +1 closes
-STEP_COUNT_KEY = "step_count"  # torchrl StepCounter's default key, read by HistoryMask
 
 
 class DatasetStateTransform(Transform):
@@ -117,7 +115,7 @@ class HistoryMask(Transform):
         self,
         history: int,
         *,
-        step_count_key: NestedKey = STEP_COUNT_KEY,
+        step_count_key: NestedKey = keys.STEP_COUNT,
         out_key: NestedKey = keys.HISTORY_MASK,
     ) -> None:
         if history < 1:
@@ -178,7 +176,7 @@ def frame_history(
         raise ValueError(f"frame_history: history must be >= 1, got {history}")
     out: list[Transform] = []
     if mask_key is not None and step_counter:
-        out.append(StepCounter(update_done=False))
+        out.append(StepCounter(step_count_key=keys.STEP_COUNT, update_done=False))
     out += [
         UnsqueezeTransform(-4, in_keys=[in_key], out_keys=[out_key]),
         CatFrames(N=history, dim=-4, in_keys=[out_key], out_keys=[out_key], padding=padding),

@@ -125,7 +125,7 @@ def test_reset_schema_and_history_start(env, encoder):
     assert td[keys.HISTORY_MASK].tolist() == [False, False, True]
     assert (td[keys.HISTORY_IMAGE] == td[keys.IMAGE]).all()
     assert td[keys.HISTORY_GEOMETRY].shape == (T, 16, 8)
-    assert td["is_init"].all()
+    assert td[keys.IS_INIT].all()
     gripper = td[keys.STATE][6:]
     assert (gripper.abs() < 0.05).all()  # finger qpos, not the quaternion's w
 

@@ -245,7 +245,7 @@ def test_macro_step_executes_chunk_and_sums_reward():
     check_env_specs(env)
     td = chunk_module(policy)(env.reset())
     out = env.step(td)["next"]
-    assert out["step_count"].item() == 4
+    assert out[keys.STEP_COUNT].item() == 4
     assert (out[keys.STATE][0] * 100).round().item() == 13  # the last action of the chunk ran last
     chunk = td[keys.ACTION_CHUNK].clone()
     chunk[:, -1] = 1.0  # what GripperAction sent
@@ -258,6 +258,6 @@ def test_macro_step_stops_at_done():
         toy(), Compose(StepCounter(max_steps=3), *frame_history(4, step_counter=False), macro_step())
     )
     roll = env.rollout(2, chunk_module(policy), break_when_any_done=False)
-    assert roll["next", "step_count"].flatten().tolist() == [3, 3]
+    assert roll["next", keys.STEP_COUNT].flatten().tolist() == [3, 3]
     assert roll["next", "done"].all()
     assert roll["next", keys.HISTORY_MASK][0].tolist() == [True] * 4  # history saw every inner frame
