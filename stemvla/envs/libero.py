@@ -173,8 +173,9 @@ class _LiberoEnv(LiberoEnv):
 
     robosuite renders into whichever GL context was made current last, so with two LIBERO envs in
     one process (``SerialEnv``, several tasks, tests) the first renders garbage once the second is
-    built (measured: mean abs pixel error 53/255). One ``eglMakeCurrent`` per step fixes it. The
-    subclass is built one per process; :func:`make_libero_env` does the ``ParallelEnv`` dispatch.
+    built (measured: mean abs pixel error 53/255). One ``eglMakeCurrent`` per step fixes it.
+    torchrl's metaclass dispatches ``num_workers`` only for the class named ``LiberoEnv``, so
+    :func:`make_libero_env` builds the ``ParallelEnv`` of these itself.
     """
 
     def _make_current(self) -> None:
