@@ -124,6 +124,7 @@ class TrainConfig:
     seed: int = 0
     device: str = "auto"  # auto | cpu | cuda | cuda:1
     amp: bool = True  # bf16 autocast (AMX on these CPUs; bf16 on GPUs)
+    threads: int = 0  # torch threads per process; 0: auto (1 when the cores are oversubscribed)
     out_dir: str = "runs"
     run_name: str = ""  # default: <preset>-<model>-<actor>-<time>
     init_from: str = ""  # checkpoint (dir) to initialise the weights from (fine-tuning)

@@ -118,6 +118,25 @@ def autocast(device: torch.device, enabled: bool) -> Any:
     return torch.autocast(device.type, dtype=torch.bfloat16)
 
 
+def configure_threads(threads: int = 0, *, world_size: int = 1) -> int:
+    """Set torch's intra-op threads; ``0`` = auto: cores / processes, or 1 when the machine is oversubscribed.
+
+    OpenMP threads spin-wait for each other, so on shared cores (load average above the core count) one
+    thread per process trains several times faster than two (measured here: 2.6 vs 0.3 samples/s).
+
+    Example:
+        >>> configure_threads(1)
+        1
+    """
+    if threads <= 0:
+        cores = os.cpu_count() or 1
+        threads = max(1, cores // max(world_size, 1))
+        if os.getloadavg()[0] > cores:
+            threads = 1
+    torch.set_num_threads(threads)
+    return threads
+
+
 def seed_everything(seed: int) -> None:
     random.seed(seed)
     np.random.seed(seed % 2**32)

@@ -36,6 +36,7 @@ from stemvla.configs.train import SUITE_MAX_STEPS, ConfigError, EvalConfig, _coe
 from stemvla.recipes.common import (
     RecipeError,
     autocast,
+    configure_threads,
     load_policy,
     read_checkpoint_config,
     resolve_checkpoint,
@@ -302,6 +303,7 @@ def main(argv: list[str]) -> int:
     target, overrides = argv[0], parse_overrides(argv[1:])
     out_dir = overrides.pop("out_dir", None)
     device = overrides.pop("device", "cpu")
+    configure_threads(int(overrides.pop("threads", 0)))
     ckpt = resolve_checkpoint(target)
     saved = read_checkpoint_config(ckpt)
     cfg = eval_config_from((saved.get("train") or {}).get("eval"), overrides)

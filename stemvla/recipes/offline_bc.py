@@ -53,6 +53,7 @@ from stemvla.recipes.common import (
     barrier,
     check_compatible,
     close_distributed,
+    configure_threads,
     generator_state,
     init_distributed,
     latest_run_dir,
@@ -378,7 +379,8 @@ def train(cfg: TrainConfig, info: DistInfo) -> dict[str, Any]:
         print(
             f"[offline_bc] run {run_dir} | {cfg.model}/{cfg.actor} {trainable / 1e6:.2f}M trainable | "
             f"{store.num_episodes} episodes ({len(split.split.train)} train), {num_train_frames} train frames | "
-            f"{total_steps} steps x {cfg.optim.batch_size} x {info.world_size} | device {device} amp={cfg.amp}",
+            f"{total_steps} steps x {cfg.optim.batch_size} x {info.world_size} | device {device} amp={cfg.amp} "
+            f"threads={torch.get_num_threads()}",
             flush=True,
         )
 
@@ -661,6 +663,7 @@ def main(argv: list[str]) -> int:
         return 0
     cfg = parse_cli(argv)
     info = init_distributed(cfg.device)
+    configure_threads(cfg.threads, world_size=info.world_size)
     try:
         train(cfg, info)
     finally:
