@@ -43,10 +43,12 @@ class ModelConfig:
     actor: str = "dit"
     overrides: dict[str, Any] = field(default_factory=dict)
     min_std: float = 0.1  # DPPO std floor, sampling and log-prob
+    inference_steps: int | None = None  # denoising steps for RL and evaluation (None: the policy's own)
     rl_eta: float | None = 1.0  # DiT: DDIM eta of the RL transitions (DPPO trains with eta=1)
     flow_noise_method: str = "fixed"  # flow actor: "fixed" (ReinFlow fixed std) | "sde" (Flow-SDE)
     flow_noise_std: float = 0.1
     flow_min_std: float | None = None  # flow actor's std floor (None: min_std)
+    flow_x0_clip: float | None = 1.5  # flow actor: clamp of each step's predicted action (ReinFlow)
     flow_noise_level: float = 0.5
     noise_clip: float | None = 3.0  # clamp of the standard-normal draws (DPPO)
     toy_bc_steps: int = 0  # toy env, fresh policy: BC steps on oracle demos first (imperfect start)

@@ -55,15 +55,17 @@ from torchrl.objectives.common import LossModule
 
 from stemvla import keys as K
 from stemvla._checks import StemVLAInputError, check_tensor
-from stemvla.modules.actors import _ChunkActor, gaussian_log_prob
+from stemvla.modules.actors import FlowMatchingActor, _ChunkActor, gaussian_log_prob
 
 __all__ = [
     "ChainActor",
     "DenoisingPPOLoss",
     "EXEC_MASK",
     "add_values",
+    "chain_dist",
     "encode_latents",
     "group_advantage",
+    "rl_transition",
 ]
 
 NestedKey = str | tuple[str, ...]
@@ -72,6 +74,59 @@ EXEC_MASK = ("vla_action", "executed")  # optional bool [..., n]: True where the
 ADVANTAGE = "advantage"
 VALUE_TARGET = "value_target"
 VALUE = "state_value"
+
+
+# --------------------------------------------------------------------------------------------------
+# RL transitions (the actor's, optionally with ReinFlow/DPPO's clamp of the predicted action)
+# --------------------------------------------------------------------------------------------------
+def rl_transition(
+    actor: _ChunkActor,
+    x: torch.Tensor,
+    k: torch.Tensor,
+    cond: torch.Tensor,
+    grid: dict[str, torch.Tensor],
+    x0_clip: float | None = None,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(loc, scale)`` of transition ``k``: the actor's own, except that with ``x0_clip`` the flow
+    actor's predicted action ``x_t - t v`` is clamped to ``[-x0_clip, x0_clip]`` before the Euler step
+    (the flow counterpart of the DiT's per-step ``x0`` clamp, ReinFlow's ``denoised_clip_value``).
+    Without it, negative advantages push the Gaussian means outwards without bound and the flow
+    policy saturates. Flow-SDE transitions are left as they are.
+    """
+    if x0_clip is None or not isinstance(actor, FlowMatchingActor) or bool(grid["sde"]):
+        return actor._transition(x, k, cond, grid)
+    t = grid["t"][k]
+    v = actor.velocity(x, t, cond)
+    t3, dt = t[:, None, None], grid["dt"][k][:, None, None]
+    x0 = (x - t3 * v).clamp(-x0_clip, x0_clip)
+    loc = x - dt * (x - x0) / t3
+    return loc, grid["scale"][k][:, None, None].expand_as(loc)
+
+
+def chain_dist(
+    actor: _ChunkActor, cond: torch.Tensor, chain: torch.Tensor, steps: slice, x0_clip: float | None = None
+) -> tuple[torch.distributions.Normal, torch.Tensor]:
+    """Per-step RL Gaussians ``[..., K', n, A]`` of a stored chain and the targets ``x_{k+1}``
+    (:meth:`~stemvla.modules.actors.DiTActor.chain_dist` with :func:`rl_transition`)."""
+    if x0_clip is None or not isinstance(actor, FlowMatchingActor):
+        return actor._chain_dist_and_target(cond, chain, steps)
+    cond = actor._check_cond(cond)
+    chain = actor._check_chain(cond, chain)
+    lead = cond.shape[:-2]
+    n, a, q, d = actor.chunk_len, actor.action_dim, actor.num_cond_tokens, actor.cond_dim
+    dtype = chain.dtype if chain.dtype in (torch.float32, torch.float64) else torch.float32
+    chain = chain.to(dtype)
+    idx = actor._step_indices(steps, chain.device)
+    kp = idx.numel()
+    x_in, x_out = chain.index_select(-3, idx), chain.index_select(-3, idx + 1)
+    c = cond.unsqueeze(-3).expand(*lead, kp, q, d).reshape(-1, q, d)
+    kk = idx.expand(*lead, kp).reshape(-1)
+    grid = actor._grid(True, chain.device, dtype)
+    loc, scale = rl_transition(actor, x_in.reshape(-1, n, a), kk, c, grid, x0_clip)
+    dist = torch.distributions.Normal(
+        loc.reshape(*lead, kp, n, a), scale.reshape(*lead, kp, n, a), validate_args=False
+    )
+    return dist, x_out
 
 
 # --------------------------------------------------------------------------------------------------
@@ -93,6 +148,10 @@ class ChainActor(TensorDictModuleBase):
         actor: a :class:`~stemvla.modules.actors.DiTActor` or ``FlowMatchingActor``.
         ft_steps: fine-tuned (last) denoising steps ``K'``; ``None`` or ``K`` = all (no frozen copy).
 
+    Keyword Args:
+        deterministic: default sampling mode (see :meth:`greedy`).
+        x0_clip: flow actor only, see :func:`rl_transition` (pass the same value to the loss).
+
     Example:
         >>> import torch
         >>> from stemvla.modules.actors import DiTActor
@@ -104,10 +163,16 @@ class ChainActor(TensorDictModuleBase):
     """
 
     def __init__(
-        self, actor: _ChunkActor, ft_steps: int | None = None, *, deterministic: bool = False
+        self,
+        actor: _ChunkActor,
+        ft_steps: int | None = None,
+        *,
+        deterministic: bool = False,
+        x0_clip: float | None = None,
     ) -> None:
         super().__init__()
         self.deterministic = bool(deterministic)
+        self.x0_clip = x0_clip
         if not isinstance(actor, _ChunkActor):
             raise TypeError(f"ChainActor needs a DiTActor or FlowMatchingActor, got {type(actor).__name__}")
         total = actor.num_inference_steps
@@ -184,7 +249,7 @@ class ChainActor(TensorDictModuleBase):
         for k in range(steps):
             src = self.frozen if (self.frozen is not None and k < self.first_ft_step) else actor
             kk = torch.full((m,), k, dtype=torch.long, device=device)
-            loc, scale = src._transition(x, kk, c, grids[id(src)])
+            loc, scale = rl_transition(src, x, kk, c, grids[id(src)], self.x0_clip)
             if deterministic:
                 x = loc
             else:
@@ -359,6 +424,8 @@ class DenoisingPPOLoss(LossModule):
         normalize_advantage: standardize advantages over the batch (default True).
         train_backbone: if False (default), the condition is the stored/detached latent and only the
             actor (and critic) get gradients; if True, the latent is recomputed with grad.
+        x0_clip: flow actor: clamp of the predicted action in each transition (see
+            :func:`rl_transition`); must equal the :class:`ChainActor`'s.
 
     Example:
         >>> from stemvla import make_stemvla
@@ -408,8 +475,10 @@ class DenoisingPPOLoss(LossModule):
         clip_value: float | None = None,
         normalize_advantage: bool = True,
         train_backbone: bool = False,
+        x0_clip: float | None = None,
     ) -> None:
         super().__init__()
+        self.x0_clip = x0_clip
         actor = policy.actor
         if isinstance(actor, ChainActor):
             actor = actor.actor
@@ -540,7 +609,7 @@ class DenoisingPPOLoss(LossModule):
         """Differentiable ``[..., K']`` log-probs of the stored chain under the current actor (and dist)."""
         cond = self._condition(td)
         chain = check_tensor(td, self.tensor_keys.chain, floating=True, module=type(self).__name__)
-        dist, x_out = self.actor._chain_dist_and_target(cond, chain, self.fine_tuned_steps)
+        dist, x_out = chain_dist(self.actor, cond, chain, self.fine_tuned_steps, self.x0_clip)
         lp = gaussian_log_prob(x_out, dist.loc, dist.scale).sum(-1)
         return self.reduce_log_prob(lp, td), dist
 

@@ -87,6 +87,8 @@ def _configure_actor(actor: nn.Module, cfg: RLConfig) -> None:
     m = cfg.model
     actor.min_std = float(m.min_std)
     actor.noise_clip = m.noise_clip
+    if m.inference_steps is not None:
+        actor.num_inference_steps = int(m.inference_steps)
     if isinstance(actor, DiTActor):
         actor.rl_eta = m.rl_eta
     elif isinstance(actor, FlowMatchingActor):
@@ -125,7 +127,7 @@ def toy_demos(cfg: RLConfig, batch: int, generator: torch.Generator) -> TensorDi
 
     Example:
         >>> td = toy_demos(rl_config("quick"), 3, torch.Generator().manual_seed(0))
-        >>> bool((td["vla_action", "chunk"][:, 0] == td["observation", "state"][:, 2:]).all())
+        >>> bool(torch.allclose(td["vla_action", "chunk"][:, 0], td["observation", "state"][:, 2:] + 0.2))
         True
     """
     from tensordict import NonTensorStack, TensorDict
@@ -291,20 +293,10 @@ def make_env_factory(
     if cfg.env.kind == "toy":
         seed = cfg.run.seed * 1000 + worker + (10**6 if split == "eval" else 0)
         n = cfg.env.toy_envs if batch is None else batch
-        return _Factory(_toy_env, cfg, seed=seed, batch=n)
+        return functools.partial(_toy_env, cfg, seed=seed, batch=n)
     if cfg.env.kind == "libero":
-        return _Factory(_libero_env, cfg, split=split, worker=worker)
+        return functools.partial(_libero_env, cfg, split=split, worker=worker)
     raise ValueError(f"env.kind must be 'toy' or 'libero', got {cfg.env.kind!r}")
-
-
-class _Factory:
-    """``functools.partial`` with a readable repr (pickled into worker processes)."""
-
-    def __init__(self, fn: Callable, cfg: RLConfig, **kwargs: Any) -> None:
-        self.fn, self.cfg, self.kwargs = fn, cfg, kwargs
-
-    def __call__(self) -> TransformedEnv:
-        return self.fn(self.cfg, **self.kwargs)
 
 
 def make_collector(cfg: RLConfig, policy: nn.Module) -> Any:
@@ -593,7 +585,7 @@ def train(cfg: RLConfig, *, log_fn: Callable[[dict], None] | None = None) -> dic
 
     policy = build_policy(cfg, pretrain=not cfg.run.resume)  # resume: the weights come from the checkpoint
     critic = ValueHead.for_policy(policy, hidden_dim=128) if a.advantage == "gae" else None
-    chain_actor = ChainActor(policy.actor, a.ft_steps)
+    chain_actor = ChainActor(policy.actor, a.ft_steps, x0_clip=cfg.model.flow_x0_clip)
     rollout_policy = policy.with_actor(chain_actor)
     greedy_policy = policy.with_actor(chain_actor.greedy())
     loss = DenoisingPPOLoss(
@@ -610,6 +602,7 @@ def train(cfg: RLConfig, *, log_fn: Callable[[dict], None] | None = None) -> dic
         critic_coeff=a.critic_coeff,
         normalize_advantage=a.normalize_advantage,
         train_backbone=a.train_backbone,
+        x0_clip=cfg.model.flow_x0_clip,
     )
     opt_actor = torch.optim.AdamW(loss.actor_parameters(), lr=t.actor_lr, weight_decay=t.weight_decay)
     opt_critic = torch.optim.AdamW(loss.critic_parameters(), lr=t.critic_lr) if critic is not None else None

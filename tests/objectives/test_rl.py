@@ -13,7 +13,14 @@ from torchrl.objectives.value import GAE
 from stemvla import keys, make_stemvla
 from stemvla.modules.actors import DiTActor, FlowMatchingActor
 from stemvla.modules.critic import ValueHead
-from stemvla.objectives.rl import EXEC_MASK, ChainActor, DenoisingPPOLoss, add_values, group_advantage
+from stemvla.objectives.rl import (
+    EXEC_MASK,
+    ChainActor,
+    DenoisingPPOLoss,
+    add_values,
+    chain_dist,
+    group_advantage,
+)
 
 ACTORS = ["dit", "flow", "flow_sde"]
 
@@ -106,6 +113,23 @@ class TestDenoisingPPOLoss:
         torch.testing.assert_close(loss.old_log_prob(td), direct, rtol=1e-5, atol=1e-5)
         # the std floor holds on every fine-tuned step
         assert float(dist.scale.min()) >= actor.min_std - 1e-7
+
+    def test_flow_x0_clip_is_consistent_and_bounds_the_means(self):
+        actor = _actor("flow")
+        ca = ChainActor(actor, ft_steps=6, x0_clip=0.5)
+        td = _batch(actor, ca)
+        loss = DenoisingPPOLoss(_Holder(actor), ft_steps=6, x0_clip=0.5)
+        assert float(loss(td)["ratio_dev"]) == 0.0
+        cond, chain = td[keys.LATENT_ACTION], td[keys.ACTION_CHAIN]
+        dist, _ = chain_dist(actor, cond, chain, slice(None), x0_clip=0.5)
+        # loc = x - dt (x - x0) / t with |x0| <= 0.5: the implied action of every step is bounded
+        grid = actor._grid(True, chain.device, chain.dtype)
+        t, dt = grid["t"][:, None, None], grid["dt"][:, None, None]
+        x0 = chain[:, :-1] - t * (chain[:, :-1] - dist.loc) / dt
+        assert float(x0.abs().max()) <= 0.5 + 1e-4
+        # without the clip the loss equals the actor's own density
+        plain, _ = chain_dist(actor, cond, chain, slice(None))
+        torch.testing.assert_close(plain.loc, actor.chain_dist(cond, chain).loc)
 
     def test_executed_prefix_and_mask(self):
         actor = _actor("dit")
