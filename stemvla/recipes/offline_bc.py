@@ -158,10 +158,14 @@ def resolve_source(cfg: TrainConfig, info: DistInfo, image_size: int) -> Any:
 
         target = source.removeprefix("lerobot:")
         path = Path(target).expanduser()
+        if target.startswith(("/", ".", "~")) and not path.exists():
+            raise RecipeError(
+                f"data.source={source!r}: {path} does not exist (a torchrl LeRobot memmap dataset)"
+            )
         try:
-            if path.exists():
-                return load_lerobot(path.name, root=path)
-            return load_lerobot(target)
+            if path.exists():  # <root>/<repo_id with '/' -> '_'>, torchrl's LeRobot cache layout
+                return load_lerobot(path.name, root=path.parent)
+            return load_lerobot(target)  # a repo id already in torchrl's cache (no download)
         except Exception as exc:  # torchrl raises many types for a bad dataset
             first = " ".join(str(exc).split())[:300]
             raise RecipeError(f"data.source={source!r}: cannot open the LeRobot dataset: {first}") from exc
