@@ -294,6 +294,7 @@ def evaluate_batches(
 def train(cfg: TrainConfig, info: DistInfo) -> dict[str, Any]:
     """The whole recipe; returns ``{"run_dir", "checkpoint", "step", "val", "eval"}``."""
     t_start = time.time()
+    configure_threads(cfg.threads, world_size=info.world_size)
     run_dir = resolve_run_dir(cfg, info)
     device = info.device
     policy = build_policy(cfg)
@@ -667,7 +668,6 @@ def main(argv: list[str]) -> int:
         return 0
     cfg = parse_cli(argv)
     info = init_distributed(cfg.device)
-    configure_threads(cfg.threads, world_size=info.world_size)
     try:
         train(cfg, info)
     finally:
