@@ -23,6 +23,7 @@ Example:
 from __future__ import annotations
 
 import functools
+import importlib.util
 import json
 import math
 import os
@@ -570,6 +571,10 @@ def _check_config(cfg: RLConfig) -> None:
     for ok, msg in checks:
         if not ok:
             raise common.RecipeError(msg)
+    if e.backend == "ray" and importlib.util.find_spec("ray") is None:
+        raise common.RecipeError(
+            "env.backend=ray needs `pip install ray` and a running cluster (see docs/rl.md)"
+        )
 
 
 def train(cfg: RLConfig, *, log_fn: Callable[[dict], None] | None = None) -> dict[str, Any]:
