@@ -2,13 +2,18 @@
 
 from stemvla.objectives.action import DiffusionActionLoss, FlowMatchingActionLoss
 from stemvla.objectives.foresight import FutureGeometryLoss, FutureImageLoss
+from stemvla.objectives.rl import ChainActor, DenoisingPPOLoss, add_values, group_advantage
 from stemvla.objectives.stemvla_loss import StemVLALoss, total_loss
 
 __all__ = [
+    "ChainActor",
+    "DenoisingPPOLoss",
     "DiffusionActionLoss",
     "FlowMatchingActionLoss",
     "FutureGeometryLoss",
     "FutureImageLoss",
     "StemVLALoss",
+    "add_values",
+    "group_advantage",
     "total_loss",
 ]
