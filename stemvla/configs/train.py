@@ -31,15 +31,6 @@ from typing import Any
 
 from stemvla._checks import StemVLAInputError
 
-# Standard LIBERO evaluation protocol (DESIGN.md section 5).
-SUITE_MAX_STEPS: dict[str, int] = {
-    "libero_spatial": 220,
-    "libero_object": 280,
-    "libero_goal": 300,
-    "libero_10": 520,
-    "libero_90": 400,
-}
-
 
 class ConfigError(StemVLAInputError):
     """A config key or value that does not exist or does not parse (one-line message)."""

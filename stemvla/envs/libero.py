@@ -43,6 +43,7 @@ from tensordict.nn import TensorDictModuleBase  # noqa: E402
 from torchrl.envs import Compose, EnvBase, InitTracker, LiberoEnv, ParallelEnv, TransformedEnv  # noqa: E402
 from torchrl.envs.transforms import Transform  # noqa: E402
 
+from stemvla.envs.suites import SUITE_MAX_STEPS  # noqa: E402
 from stemvla.envs.transforms import (  # noqa: E402
     DatasetStateTransform,
     GripperAction,
@@ -62,13 +63,6 @@ __all__ = [
     "task_names",
 ]
 
-SUITE_MAX_STEPS: dict[str, int] = {
-    "libero_spatial": 220,
-    "libero_object": 280,
-    "libero_goal": 300,
-    "libero_10": 520,
-    "libero_90": 400,
-}
 AGENTVIEW_CAMERA = "agentview"
 WRIST_CAMERA = "robot0_eye_in_hand"
 InitStateMode = Literal["cycle", "random", "fixed"]

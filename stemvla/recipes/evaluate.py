@@ -32,7 +32,8 @@ from tensordict.nn import TensorDictModuleBase
 from tqdm.auto import tqdm
 
 from stemvla import keys
-from stemvla.configs.train import SUITE_MAX_STEPS, ConfigError, EvalConfig, _coerce, parse_overrides
+from stemvla.configs.train import ConfigError, EvalConfig, _coerce, parse_overrides
+from stemvla.envs.suites import SUITE_MAX_STEPS
 from stemvla.recipes.common import (
     RecipeError,
     autocast,
