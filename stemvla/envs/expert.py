@@ -51,6 +51,7 @@ _GRASP_DEPTH = 0.028  # how far below an object's top the eef goes for a grasp a
 _RIM_DEPTH = 0.016  # the same for a rim grasp
 # Top-down orientation of the grip site (the frame OSC controls) at yaw 0; the fingers close along the
 # site's x axis, here world y.
+_PALM_ABOVE_EEF = 0.022  # the palm's collision box starts this far above the eef site
 _FINGER_REACH = 0.045  # distance from the grasp centre to the middle of an open finger
 _MIN_CLEARANCE = 0.015  # an open finger this far from other objects does not touch them
 _R_DOWN = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
@@ -109,12 +110,15 @@ def make_expert_env(
     task_id: int,
     camera_size: int | None = None,
     camera_names: tuple[str, ...] = ("agentview", "robot0_eye_in_hand"),
+    hard_reset: bool = False,
     **kwargs: Any,
 ) -> Any:
     """Build a LIBERO ``OffScreenRenderEnv`` for the expert.
 
-    ``camera_size=None`` builds a physics-only env (no camera observations, no offscreen renderer), about
-    10x faster per step; otherwise the cameras render ``camera_size`` x ``camera_size`` images.
+    ``camera_size=None`` builds a physics-only env (no camera observations), about 10x faster per step;
+    otherwise the cameras render ``camera_size`` x ``camera_size`` images. ``hard_reset=False`` keeps the
+    compiled model across ``reset()`` calls (objects and fixtures are still re-placed): robosuite's hard
+    reset rebuilds the model and a render context, 4-8 s per episode here.
 
     Example:
         >>> env = make_expert_env("libero_object", 0)  # doctest: +SKIP
@@ -124,7 +128,7 @@ def make_expert_env(
     _ensure_mujoco_gl()
     from libero.libero.envs import OffScreenRenderEnv
 
-    env_kwargs: dict[str, Any] = dict(bddl_file_name=task_bddl_path(suite, task_id))
+    env_kwargs: dict[str, Any] = dict(bddl_file_name=task_bddl_path(suite, task_id), hard_reset=hard_reset)
     if camera_size is None:
         env_kwargs.update(use_camera_obs=False, has_offscreen_renderer=False)
     else:
@@ -333,6 +337,8 @@ class ExpertConfig:
     """Largest commanded displacement per step while pushing a knob or a drawer."""
     min_lift: float = 0.05
     """The eef rises at least this much after a grasp (the grasp check needs 3 cm)."""
+    max_lift: float = 0.4
+    """The eef never carries higher than this above the grasp."""
     place_clearance: float = 0.015
     """The carried object's bottom stops this high above the target surface, then the hand opens."""
     pos_tol: float = 0.008
@@ -478,14 +484,51 @@ class ScriptedExpert:
         proj = band_pts @ dirs.T  # (N, A)
         widths = proj.max(0) - proj.min(0)
         k = int(np.argmin(widths))
-        if widths[k] <= _MAX_OPEN_WIDTH:
-            axis, perp = dirs[k], np.array([-dirs[k][1], dirs[k][0]])
-            mid_a = 0.5 * (proj[:, k].max() + proj[:, k].min())
+        if widths[k] > _MAX_OPEN_WIDTH:
+            return self._plan_rim_grasp(corners, top, eef_pos, obj)
+        # the narrowest direction first, then ever more turned ones that still fit the open fingers: the
+        # first whose hand and fingers touch no other object (the palm spans 21 cm along the closing axis)
+        best: tuple[int, _Grasp] | None = None
+        for off in (0, 1, -1, 2, -2, 3, -3, 4, -4, 5, -5, 6, -6):
+            i = (k + off) % len(angles)
+            if widths[i] > _MAX_OPEN_WIDTH:
+                continue
+            axis, perp = dirs[i], np.array([-dirs[i][1], dirs[i][0]])
             pp = band_pts @ perp
-            mid_p = 0.5 * (pp.max() + pp.min())
-            xy = axis * mid_a + perp * mid_p
-            return _Grasp(np.array([xy[0], xy[1], z]), _yaw_for_closing_axis(axis, self._eef_yaw()))
-        return self._plan_rim_grasp(corners, top, eef_pos, obj)
+            xy = axis * 0.5 * (proj[:, i].max() + proj[:, i].min()) + perp * 0.5 * (pp.max() + pp.min())
+            grasp = _Grasp(np.array([xy[0], xy[1], z]), _yaw_for_closing_axis(axis, self._eef_yaw()))
+            hits = self._hand_hits(grasp, obj)
+            if best is None or hits < best[0]:
+                best = (hits, grasp)
+            if hits == 0:
+                break
+        assert best is not None
+        return best[1]
+
+    def _hand_hits(self, grasp: _Grasp, obj: str) -> int:
+        """How many sample points of the open hand at ``grasp`` fall inside other objects' geoms."""
+        close = np.array([-np.sin(grasp.yaw), np.cos(grasp.yaw)])  # the fingers' closing axis in xy
+        side = np.array([close[1], -close[0]])
+        xy, z = grasp.pos[:2], grasp.pos[2]
+        hits = 0
+        for along, across, z_low in (
+            (np.linspace(-0.105, 0.105, 15), np.linspace(-0.04, 0.04, 5), z + _PALM_ABOVE_EEF),  # the palm
+            (np.array([-0.053, -0.045, -0.037, 0.037, 0.045, 0.053]), np.linspace(-0.009, 0.009, 3),
+             z - _FINGER_BELOW_EEF),  # the open fingers
+        ):  # fmt: skip
+            boxes = self._obstacle_boxes(obj, z_low)
+            if not len(boxes):
+                continue
+            pts = xy + along[:, None, None] * close + across[None, :, None] * side
+            pts = pts.reshape(-1, 2)
+            inside = (pts[:, None, 0] > boxes[None, :, 0] - 0.004) & (
+                pts[:, None, 0] < boxes[None, :, 2] + 0.004
+            )
+            inside &= (pts[:, None, 1] > boxes[None, :, 1] - 0.004) & (
+                pts[:, None, 1] < boxes[None, :, 3] + 0.004
+            )
+            hits += int(inside.any(1).sum())
+        return hits
 
     def _plan_rim_grasp(self, corners: np.ndarray, top: float, eef_pos: np.ndarray, obj: str) -> _Grasp:
         """Grasp a wide object by a rim geom, fingers closing radially: the nearest one to the hand whose
@@ -506,21 +549,34 @@ class ScriptedExpert:
         outer = geom_xy[idx] + radial * _FINGER_REACH
         clearance = np.array([_clearance(p, boxes) for p in outer])
         dist = np.linalg.norm(geom_xy[idx] - eef_pos[:2], axis=1)
-        free = clearance >= _MIN_CLEARANCE
+        grasps = [
+            _Grasp(np.array([*geom_xy[i], z]), _yaw_for_closing_axis(radial[n], self._eef_yaw()))
+            for n, i in enumerate(idx)
+        ]
+        palm = np.array([self._hand_hits(g, obj) > 0 for g in grasps])
+        free = (clearance >= _MIN_CLEARANCE) & ~palm
+        if not free.any():
+            free = clearance >= _MIN_CLEARANCE
         k = int(np.argmin(np.where(free, dist, np.inf))) if free.any() else int(np.argmax(clearance))
-        xy = geom_xy[idx[k]]
-        return _Grasp(np.array([xy[0], xy[1], z]), _yaw_for_closing_axis(radial[k], self._eef_yaw()))
+        return grasps[k]
 
     def _obstacle_boxes(self, skip: str, z_low: float) -> np.ndarray:
-        """World xy rectangles ``(K, 4)`` = ``[xmin, ymin, xmax, ymax]`` of every collision geom of the
-        other objects and fixtures that reaches above ``z_low``."""
+        """World xy rectangles ``(K, 4)`` = ``[xmin, ymin, xmax, ymax]`` of what reaches above ``z_low``:
+        one per movable object (its whole footprint: bowls and ramekins are hollow boxes of walls, and a
+        finger must not go inside one), one per collision geom of a fixture (a finger may enter a drawer).
+        """
         boxes = []
         for name in self._geoms:
             if name == skip or not len(self._geoms[name]):
                 continue
             c = self._points(name)
             keep = c[..., 2].max(1) > z_low
-            if keep.any():
+            if not keep.any():
+                continue
+            if name in self._base.objects_dict:
+                flat = c.reshape(-1, 3)[:, :2]
+                boxes.append(np.concatenate([flat.min(0), flat.max(0)])[None])
+            else:
                 c = c[keep]
                 boxes.append(np.concatenate([c[..., :2].min(1), c[..., :2].max(1)], axis=1))
         return np.concatenate(boxes) if boxes else np.zeros((0, 4))
@@ -660,7 +716,8 @@ class ScriptedExpert:
         obj_xy = self._body_pos(goal.obj)[:2]
         radius = float(np.linalg.norm(corners[..., :2].reshape(-1, 2) - obj_xy, axis=1).max())
         top = self._obstacle_top(goal.obj, obj_xy, self._target_xy(goal), radius + 0.02)
-        return max(top + hang + self.config.clearance, self._grasp.pos[2] + self.config.min_lift)
+        z = max(top + hang + self.config.clearance, self._grasp.pos[2] + self.config.min_lift)
+        return min(z, self._grasp.pos[2] + self.config.max_lift)  # something lifted along must not run away
 
     def _act_lift(self, goal: PlaceGoal) -> np.ndarray:
         cfg, g = self.config, self._grasp
@@ -907,6 +964,45 @@ class EpisodeResult:
         return int(len(self.actions))
 
 
+def fixture_poses(env: Any) -> dict[str, list[float]]:
+    """Poses of the scene's fixtures (cabinet, stove, ...), ``{name: [x, y, z, qw, qx, qy, qz]}``.
+
+    ``env.reset()`` re-places fixtures by changing the *model* (``body_pos`` / ``body_quat``), which the
+    flattened MuJoCo state does not hold: replaying a stored state exactly needs these too.
+
+    Example:
+        >>> poses = fixture_poses(env)  # doctest: +SKIP
+        >>> restore_fixtures(other_env, poses)  # doctest: +SKIP
+    """
+    base = env.env
+    model = base.sim.model._model
+    out = {}
+    for name in base.fixtures_dict:
+        b = base.obj_body_id[name]
+        out[name] = [float(v) for v in (*model.body_pos[b], *model.body_quat[b])]
+    return out
+
+
+def restore_fixtures(env: Any, poses: dict[str, list[float]]) -> None:
+    """Put the fixtures back where :func:`fixture_poses` found them (call after ``env.reset()``, before
+    ``env.set_init_state``).
+
+    Example:
+        >>> env.reset(); restore_fixtures(env, poses); env.set_init_state(init_state)  # doctest: +SKIP
+    """
+    base = env.env
+    model = base.sim.model._model
+    for name, pose in poses.items():
+        if name not in base.obj_body_id:
+            raise KeyError(
+                f"restore_fixtures: no fixture {name!r} in this env (has {sorted(base.fixtures_dict)})"
+            )
+        b = base.obj_body_id[name]
+        model.body_pos[b] = pose[:3]
+        model.body_quat[b] = pose[3:]
+    base.sim.forward()
+
+
 def settle(
     env: Any,
     init_state: np.ndarray | None,
@@ -921,6 +1017,11 @@ def settle(
     Example:
         >>> settle(env, load_init_states("libero_object", 0)[0])  # doctest: +SKIP
     """
+    if init_state is None and not getattr(env.env, "hard_reset", True):
+        raise ValueError(
+            "settle: init_state=None needs an env built with hard_reset=True: a soft reset places objects "
+            "that stand on others (e.g. a bowl on a cabinet) from stale positions"
+        )
     env.reset()
     if on_reset is not None:
         on_reset(env)

@@ -46,6 +46,7 @@ from stemvla.data.hdf5_writer import (
 from stemvla.envs.expert import (
     SUITE_MAX_STEPS,
     ExpertConfig,
+    fixture_poses,
     get_benchmark,
     load_init_states,
     make_expert_env,
@@ -246,17 +247,23 @@ def _provenance(cfg: GenerateConfig, task_id: int) -> dict[str, Any]:
 # Worker side
 # --------------------------------------------------------------------------------------------------------
 
-_ENV_CACHE: dict[tuple[str, int, int], Any] = {}
+_ENV_CACHE: dict[tuple[str, int, int, bool], Any] = {}
 
 
-def _worker_env(suite: str, task_id: int, image_size: int) -> Any:
-    """This process's env for a task (one at a time: switching tasks closes the previous one)."""
-    key = (suite, task_id, image_size)
+def _worker_env(suite: str, task_id: int, image_size: int, hard_reset: bool) -> Any:
+    """This process's env for a task (one at a time: switching tasks closes the previous one).
+
+    Random placements need robosuite's hard reset (a soft one places objects that stand on others from
+    stale positions); from benchmark init states a soft reset is equivalent and 4-8 s faster.
+    """
+    key = (suite, task_id, image_size, hard_reset)
     if key not in _ENV_CACHE:
         for old in _ENV_CACHE.values():
             old.close()
         _ENV_CACHE.clear()
-        _ENV_CACHE[key] = make_expert_env(suite, task_id, camera_size=image_size, camera_names=tuple(CAMERAS))
+        _ENV_CACHE[key] = make_expert_env(
+            suite, task_id, camera_size=image_size, camera_names=tuple(CAMERAS), hard_reset=hard_reset
+        )
     return _ENV_CACHE[key]
 
 
@@ -319,7 +326,7 @@ def collect_slot(job: SlotJob) -> SlotOutcome:
         SlotOutcome(task_id=0, slot=0, success=True, ...)
     """
     try:
-        env = _worker_env(job.suite, job.task_id, job.image_size)
+        env = _worker_env(job.suite, job.task_id, job.image_size, hard_reset=job.init_states == "random")
         extra: dict[str, Any] = {"slot": job.slot, "init_source": job.init_states}
         if job.init_states == "benchmark":
             init = load_init_states(job.suite, job.task_id)[job.slot]
@@ -336,6 +343,7 @@ def collect_slot(job: SlotJob) -> SlotOutcome:
                 json.dumps({"steps": result.num_steps, "last_phase": result.phases[-1:]})
             )
             return SlotOutcome(job.task_id, job.slot, False, result.num_steps)
+        extra["fixture_poses"] = json.dumps(fixture_poses(env))
         obs = render_states(env, result.states)
         quat = obs.pop("_quat")
         robot_states = np.concatenate([obs["gripper_states"], obs["ee_pos"], quat], axis=1)

@@ -64,6 +64,16 @@ def test_mat_to_axis_angle_roundtrip():
         assert _mat_to_axis_angle(_rot_z(yaw)) == pytest.approx([0, 0, yaw], abs=1e-6)
 
 
+def test_settle_refuses_fresh_placements_without_hard_reset():
+    from types import SimpleNamespace
+
+    from stemvla.envs.expert import settle
+
+    env = SimpleNamespace(env=SimpleNamespace(hard_reset=False))
+    with pytest.raises(ValueError, match="hard_reset=True"):
+        settle(env, None)
+
+
 def test_clearance_to_boxes():
     boxes = np.array([[0.0, 0.0, 1.0, 1.0]])
     assert _clearance(np.array([0.5, 0.5]), boxes) == 0.0

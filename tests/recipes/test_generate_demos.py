@@ -236,6 +236,7 @@ def camera_env():
 @needs_libero
 def test_acceptance_replay_from_init_state_reproduces_success_and_images(generated, camera_env):
     """ACCEPTANCE: set_init_state(init_state) + the stored actions succeed; stored images re-render."""
+    from stemvla.envs.expert import restore_fixtures
     from stemvla.recipes.generate_demos import set_cameras
 
     env = camera_env
@@ -250,7 +251,9 @@ def test_acceptance_replay_from_init_state_reproduces_success_and_images(generat
             np.testing.assert_array_equal(obs["robot0_eye_in_hand_image"], g["obs/eye_in_hand_rgb"][k])
             np.testing.assert_allclose(obs["robot0_joint_pos"], g["obs/joint_states"][k])
             init_state = g.attrs["init_state"]
+            poses = json.loads(g.attrs["fixture_poses"])
         env.reset()
+        restore_fixtures(env, poses)  # reset() re-places fixtures; the flattened state does not hold them
         set_cameras(env, False)
         env.set_init_state(init_state)
         success_at = None
