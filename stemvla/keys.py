@@ -49,7 +49,10 @@ TARGET_FUTURE_IMAGE = ("target", "future_image")
 
 # --- actor extras (on-policy RL) ---------------------------------------------------------------
 ACTION_CHAIN = ("vla_action", "chain")  # float [K+1, n, A]: the sampled denoising chain x_K..x_0
-ACTION_CHAIN_LOG_PROB = ("vla_action", "chain_log_prob")  # float [K, n]: per-step, per-chunk-step Gaussian log-prob
+ACTION_CHAIN_LOG_PROB = (
+    "vla_action",
+    "chain_log_prob",
+)  # float [K, n]: per-step, per-chunk-step Gaussian log-prob
 ACTION_NOISE = ("vla_action", "noise")  # float [n, A]: the initial noise x_K (for replay)
 
 # --- bookkeeping ---------------------------------------------------------------------------------

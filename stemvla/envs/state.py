@@ -28,7 +28,9 @@ def quat_to_axis_angle(quat: torch.Tensor) -> torch.Tensor:
     rotation angle close to zero maps to the zero vector.
     """
     if quat.shape[-1] != 4:
-        raise ValueError(f"quat_to_axis_angle: expected quaternions of shape [..., 4], got {list(quat.shape)}")
+        raise ValueError(
+            f"quat_to_axis_angle: expected quaternions of shape [..., 4], got {list(quat.shape)}"
+        )
     xyz = quat[..., :3]
     w = quat[..., 3].clamp(-1.0, 1.0)
     den = torch.sqrt((1.0 - w * w).clamp_min(0.0))

@@ -68,9 +68,7 @@ class _ForesightLoss(LossModule):
             mse = torch.where(valid, err, torch.zeros_like(err)).sum() / valid.sum().clamp_min(1)
         else:
             mse = err.mean()
-        return TensorDict(
-            {self.loss_name: self.coeff * mse, "mse": mse.detach()}, []
-        )
+        return TensorDict({self.loss_name: self.coeff * mse, "mse": mse.detach()}, [])
 
 
 class FutureGeometryLoss(_ForesightLoss):
