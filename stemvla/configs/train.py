@@ -90,7 +90,7 @@ class EvalConfig:
     seed: int = 0
     num_videos: int = 3  # episodes per task saved as MP4
     video_fps: int = 20
-    amp: bool = True  # bf16 autocast for inference on the CPU
+    amp: bool = False  # bf16 autocast for inference (slower than fp32 for small models on these CPUs)
 
 
 @dataclass
@@ -114,7 +114,9 @@ class TrainConfig:
     model_overrides: dict[str, Any] = field(default_factory=dict)  # filled from model.* keys
     seed: int = 0
     device: str = "auto"  # auto | cpu | cuda | cuda:1
-    amp: bool = True  # bf16 autocast (AMX on these CPUs; bf16 on GPUs)
+    amp: bool = (
+        False  # bf16 autocast; on these CPUs fp32 trains `small` 1.35x faster (bench/train_throughput.py)
+    )
     threads: int = 0  # torch threads per process; 0: auto (1 when the cores are oversubscribed)
     out_dir: str = "runs"
     run_name: str = ""  # default: <preset>-<model>-<actor>-<time>
@@ -157,7 +159,7 @@ def _flatten(data: dict[str, Any], prefix: str = "") -> dict[str, Any]:
 
 # ------------------------------------------------------------------------------------------ presets
 def _quick() -> TrainConfig:
-    cfg = TrainConfig(preset="quick", model="tiny", amp=False)
+    cfg = TrainConfig(preset="quick", model="tiny")
     cfg.data.num_demos = 4
     cfg.optim.max_steps = 30
     cfg.optim.batch_size = 8
@@ -186,7 +188,8 @@ def _default() -> TrainConfig:
 
 
 def _paper() -> TrainConfig:
-    cfg = TrainConfig(preset="paper", model="paper", data=DataConfig(source="datasets/libero_90"))
+    cfg = TrainConfig(preset="paper", model="paper", amp=True, data=DataConfig(source="datasets/libero_90"))
+    cfg.eval.amp = True
     cfg.optim.batch_size = 20
     cfg.optim.epochs = 40.0
     cfg.checkpoint_every = 2000
