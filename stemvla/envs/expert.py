@@ -383,6 +383,7 @@ class ScriptedExpert:
     config: ExpertConfig = field(default_factory=ExpertConfig)
 
     def __post_init__(self) -> None:
+        self._offsets: dict[PlaceGoal, np.ndarray] = {}
         self.goals: list[Goal] = []
         self.phase = Phase.DONE
         self._goal_idx = 0
@@ -444,8 +445,30 @@ class ScriptedExpert:
         names = list(base.objects_dict) + list(base.fixtures_dict)
         self._body_sets = {n: _subtree_bodies(model, base.obj_body_id[n]) for n in names}
         self._geoms = {n: _collision_geoms(model, b) for n, b in self._body_sets.items()}
+        self._offsets = self._spread_shared_targets()
         self._goal_idx = 0
         self._start_goal()
+
+    def _spread_shared_targets(self) -> dict[PlaceGoal, np.ndarray]:
+        """Side-by-side spots for objects that go to the same region (two moka pots on one stove
+        burner): evenly spaced along the region's long axis, at most one object width + 1.5 cm apart."""
+        base, out = self._base, {}
+        groups: dict[str, list[PlaceGoal]] = {}
+        for g in self.goals:
+            if isinstance(g, PlaceGoal) and g.target in base.object_sites_dict:
+                groups.setdefault(g.target, []).append(g)
+        for region, goals in groups.items():
+            if len(goals) < 2:
+                continue
+            half = np.asarray(base.object_sites_dict[region].size, dtype=float)[:2]
+            i = int(np.argmax(half))
+            axis = base.sim.data.get_site_xmat(region)[:2, i]
+            axis = axis / max(float(np.linalg.norm(axis)), 1e-9)
+            width = max(float(np.ptp(self._points(g.obj).reshape(-1, 3)[:, :2] @ axis)) for g in goals)
+            step = min(2.0 * max(half[i] - 0.02, 0.0) / (len(goals) - 1), width + 0.015)
+            for k, g in enumerate(goals):
+                out[g] = axis * step * (k - (len(goals) - 1) / 2.0)
+        return out
 
     def _start_goal(self) -> None:
         self._retries = 0
@@ -458,6 +481,10 @@ class ScriptedExpert:
             self._grasp = self._plan_grasp(goal.obj)
         else:
             self._push = self._plan_knob(goal) if goal.predicate == "turnon" else self._plan_close(goal)
+            if self._push.done():  # already so (the stove starts on in some LIBERO-10 scenes)
+                self._goal_idx += 1
+                self._start_goal()
+                return
             self._set_phase(Phase.PUSH_APPROACH)
 
     def _set_phase(self, phase: Phase) -> None:
@@ -539,8 +566,8 @@ class ScriptedExpert:
         geom_top = corners[..., 2].max(1)
         radius = np.linalg.norm(geom_xy - center, axis=1)
         rim = (geom_top > top - 0.01) & (radius > 0.6 * radius.max())
-        if not rim.any():
-            rim = radius >= radius.max() - 1e-6
+        if not rim.any():  # the top is a knob or a lid handle near the middle (a moka pot): grasp that
+            return self._plan_part_grasp(corners, top, obj)
         idx = np.flatnonzero(rim)
         z = max(top - _RIM_DEPTH, pts[:, 2].min() + _FINGER_BELOW_EEF + 0.003)
         radial = geom_xy[idx] - center
@@ -559,6 +586,24 @@ class ScriptedExpert:
             free = clearance >= _MIN_CLEARANCE
         k = int(np.argmin(np.where(free, dist, np.inf))) if free.any() else int(np.argmax(clearance))
         return grasps[k]
+
+    def _plan_part_grasp(self, corners: np.ndarray, top: float, obj: str) -> _Grasp:
+        """Grasp the topmost part of an object (e.g. a lid knob) across its narrowest axis, as low as the
+        fingertips stay above the object's other geoms."""
+        geom_top = corners[..., 2].max(1)
+        part = corners[geom_top > top - 0.01].reshape(-1, 3)
+        others = corners[geom_top <= top - 0.01]
+        angles = np.linspace(0.0, np.pi, 36, endpoint=False)
+        dirs = np.stack([np.cos(angles), np.sin(angles)], 1)
+        proj = part[:, :2] @ dirs.T
+        k = int(np.argmin(proj.max(0) - proj.min(0)))
+        axis, perp = dirs[k], np.array([-dirs[k][1], dirs[k][0]])
+        pp = part[:, :2] @ perp
+        xy = axis * 0.5 * (proj[:, k].max() + proj[:, k].min()) + perp * 0.5 * (pp.max() + pp.min())
+        near = np.linalg.norm(others[..., :2].mean(1) - xy, axis=1) < 0.06 if len(others) else []
+        below = float(others[near][..., 2].max()) if np.any(near) else -np.inf
+        z = max(top - 0.012, below + _FINGER_BELOW_EEF + 0.003)
+        return _Grasp(np.array([xy[0], xy[1], z]), _yaw_for_closing_axis(axis, self._eef_yaw()))
 
     def _obstacle_boxes(self, skip: str, z_low: float) -> np.ndarray:
         """World xy rectangles ``(K, 4)`` = ``[xmin, ymin, xmax, ymax]`` of what reaches above ``z_low``:
@@ -585,7 +630,7 @@ class ScriptedExpert:
         """Where the carried object's centre must go."""
         base = self._base
         if goal.target in base.object_sites_dict:
-            return base.sim.data.get_site_xpos(goal.target)[:2].copy()
+            return base.sim.data.get_site_xpos(goal.target)[:2] + self._offsets.get(goal, 0.0)
         return self._body_pos(goal.target)[:2]
 
     def _surface_z(self, xy: np.ndarray, exclude: set[int]) -> float:
