@@ -1,6 +1,7 @@
 """Success rate of the scripted LIBERO expert per task over the benchmark's fixed init states.
 
-Physics only (no cameras), within the standard per-suite step limits; prints a markdown table.
+Physics only (no cameras), within the standard per-suite step limits; prints a markdown table. Episode
+``i`` seeds ``np.random`` with ``i`` before its reset (LIBERO re-places fixtures at every reset).
 
 Example:
     nice -n 10 /work/venv/bin/python bench/expert_success.py --suites libero_object libero_spatial
@@ -36,6 +37,8 @@ def task_success(suite: str, task_id: int, num_inits: int, verbose: bool = False
     successes, lengths, failed_phases = 0, [], Counter()
     try:
         for i, state in enumerate(inits):
+            # reset() re-places fixtures (cabinet, stove) from np.random: seed it so each row is reproducible
+            np.random.seed(i)
             result = run_expert_episode(env, state, SUITE_MAX_STEPS[suite])
             successes += result.success
             if result.success:

@@ -353,7 +353,7 @@ class ExpertConfig:
     """Steps the gripper opens before retreating."""
     phase_timeout: int = 80
     """A phase that takes longer is considered done (or failed, for a grasp)."""
-    max_retries: int = 2
+    max_retries: int = 4
     """Re-grasps allowed per object."""
 
 
@@ -387,6 +387,7 @@ class ScriptedExpert:
         self.goals: list[Goal] = []
         self.phase = Phase.DONE
         self._goal_idx = 0
+        self._bad_grasps: list[np.ndarray] = []
 
     @property
     def gave_up(self) -> bool:
@@ -472,6 +473,7 @@ class ScriptedExpert:
 
     def _start_goal(self) -> None:
         self._retries = 0
+        self._bad_grasps = []
         if self._goal_idx >= len(self.goals):
             self._set_phase(Phase.DONE)
             return
@@ -581,11 +583,17 @@ class ScriptedExpert:
             for n, i in enumerate(idx)
         ]
         palm = np.array([self._hand_hits(g, obj) > 0 for g in grasps])
-        free = (clearance >= _MIN_CLEARANCE) & ~palm
+        tried = np.array(
+            [any(np.linalg.norm(g.pos[:2] - b) < 0.015 for b in self._bad_grasps) for g in grasps]
+        )
+        if tried.all():
+            tried[:] = False
+        free = (clearance >= _MIN_CLEARANCE) & ~palm & ~tried
         if not free.any():
-            free = clearance >= _MIN_CLEARANCE
-        k = int(np.argmin(np.where(free, dist, np.inf))) if free.any() else int(np.argmax(clearance))
-        return grasps[k]
+            free = (clearance >= _MIN_CLEARANCE) & ~tried
+        if free.any():
+            return grasps[int(np.argmin(np.where(free, dist, np.inf)))]
+        return grasps[int(np.argmax(np.where(tried, -np.inf, clearance)))]
 
     def _plan_part_grasp(self, corners: np.ndarray, top: float, obj: str) -> _Grasp:
         """Grasp the topmost part of an object (e.g. a lid knob) across its narrowest axis, as low as the
@@ -737,7 +745,10 @@ class ScriptedExpert:
         cfg, g = self.config, self._grasp
         pos, _ = self._eef()
         speed = cfg.fine_speed if pos[2] - g.pos[2] < 0.03 else cfg.max_speed
-        stuck = self._z_stalled(pos[2]) and pos[2] - g.pos[2] < 0.02  # close enough: grasp a bit higher
+        stalled = self._z_stalled(pos[2])
+        if stalled and pos[2] - g.pos[2] >= 0.02:  # blocked high above the grasp: try another one
+            return self._regrasp(goal)
+        stuck = stalled and pos[2] - g.pos[2] < 0.02  # close enough: grasp a bit higher
         if self._reached(g.pos, tol=0.006) or stuck or self._timed_out():
             self._set_phase(Phase.GRASP)
         return self._servo(g.pos, g.yaw, GRIPPER_OPEN, speed)
@@ -778,6 +789,8 @@ class ScriptedExpert:
         return self._servo(target, g.yaw, GRIPPER_CLOSE, cfg.carry_speed)
 
     def _regrasp(self, goal: PlaceGoal) -> np.ndarray:
+        """Give up the current grasp (it is not planned again) and plan another, up to ``max_retries``."""
+        self._bad_grasps.append(self._grasp.pos[:2].copy())
         self._retries += 1
         if self._retries > self.config.max_retries:
             self._set_phase(Phase.DONE)

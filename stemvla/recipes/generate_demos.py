@@ -328,13 +328,13 @@ def collect_slot(job: SlotJob) -> SlotOutcome:
     try:
         env = _worker_env(job.suite, job.task_id, job.image_size, hard_reset=job.init_states == "random")
         extra: dict[str, Any] = {"slot": job.slot, "init_source": job.init_states}
+        seed = slot_seed(job.seed, job.task_id, job.slot)
+        np.random.seed(seed)  # reset() places fixtures (and, for "random", objects) from np.random
+        extra["seed"] = seed
+        init = None
         if job.init_states == "benchmark":
             init = load_init_states(job.suite, job.task_id)[job.slot]
             extra["init_index"] = job.slot
-        else:
-            np.random.seed(slot_seed(job.seed, job.task_id, job.slot))
-            init = None
-            extra["seed"] = slot_seed(job.seed, job.task_id, job.slot)
         result = run_expert_episode(
             env, init, job.max_steps, job.expert, on_reset=lambda e: set_cameras(e, False)
         )
