@@ -447,6 +447,13 @@ class ScriptedExpert:
         self._body_sets = {n: _subtree_bodies(model, base.obj_body_id[n]) for n in names}
         self._geoms = {n: _collision_geoms(model, b) for n, b in self._body_sets.items()}
         self._offsets = self._spread_shared_targets()
+        for g in self.goals:  # fail now, not halfway through the episode
+            if isinstance(g, JointGoal):
+                j = self._joint_of(g.target)
+                if g.predicate == "close" and model.jnt_type[j] != 2:  # mjJNT_SLIDE
+                    raise NotImplementedError(
+                        f"scripted expert: closing {g.target!r} (not a drawer) is not done"
+                    )
         self._goal_idx = 0
         self._start_goal()
 
