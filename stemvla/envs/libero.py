@@ -149,9 +149,17 @@ def _resolve_ids(init_state_ids: Sequence[int] | None, mode: InitStateMode, n_st
 
 def _fast_render(env: LiberoEnv) -> None:
     """Turn off planar reflections and MSAA in the env's offscreen MuJoCo context (see docs/envs.md)."""
+    fast_render(env._env.env.sim)
+
+
+def fast_render(sim: Any) -> None:
+    """Turn off planar reflections and MSAA in a robosuite ``MjSim``'s offscreen context (docs/envs.md).
+
+    Example:
+        >>> fast_render(make_expert_env("libero_object", 0, camera_size=128).sim)  # doctest: +SKIP
+    """
     import mujoco
 
-    sim = env._env.env.sim
     ctx = sim._render_context_offscreen
     ctx.scn.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
     model = sim.model._model
@@ -186,12 +194,31 @@ class _LiberoEnv(LiberoEnv):
         return super()._step(tensordict)
 
 
-def _make_worker(render_mode: RenderMode = "default", **kwargs: Any) -> LiberoEnv:
-    """One ``LiberoEnv``; a module-level function so ``ParallelEnv`` can pickle it."""
+def _make_worker(
+    render_mode: RenderMode = "default",
+    dataset_state: bool = False,
+    binarize_gripper: bool = False,
+    **kwargs: Any,
+) -> EnvBase:
+    """One ``LiberoEnv``; a module-level function so ``ParallelEnv`` can pickle it.
+
+    ``dataset_state`` / ``binarize_gripper`` add those transforms inside the worker (used under
+    ``ParallelEnv``: see :func:`make_libero_env`).
+    """
     env = _LiberoEnv(**kwargs)
     if render_mode == "fast":
         _fast_render(env)
-    return env
+    stack = _per_env_transforms(dataset_state, binarize_gripper)
+    return TransformedEnv(env, Compose(*stack)) if stack else env
+
+
+def _per_env_transforms(dataset_state: bool, binarize_gripper: bool) -> list[Transform]:
+    stack: list[Transform] = []
+    if dataset_state:
+        stack.append(DatasetStateTransform())
+    if binarize_gripper:
+        stack.append(GripperAction())
+    return stack
 
 
 def make_libero_env(
@@ -278,20 +305,29 @@ def make_libero_env(
         render_mode=render_mode,
     )
     per_worker = _worker_init_states(states, ids, init_state_mode, num_workers)
+    stack: list[Transform] = []
     if num_workers == 1:
         base: EnvBase = _make_worker(init_states=per_worker[0], **common)
+        stack += _per_env_transforms(dataset_state, binarize_gripper)
     else:
+        # The 9 -> 8 state transform rewrites a key in place with a new shape. Above a ParallelEnv that
+        # breaks torchrl's partial steps (once one worker is done, rollout steps only the others and
+        # merges their raw 9-D state into the parent's 8-D one: "shape mismatch"), so it runs in the
+        # workers, which then already emit the dataset convention.
         base = ParallelEnv(
             num_workers,
-            [functools.partial(_make_worker, init_states=s, **common) for s in per_worker],
+            [
+                functools.partial(
+                    _make_worker,
+                    init_states=s,
+                    dataset_state=dataset_state,
+                    binarize_gripper=binarize_gripper,
+                    **common,
+                )
+                for s in per_worker
+            ],
             metadata_from_workers=True,  # no LIBERO env built in the parent process
         )
-
-    stack: list[Transform] = []
-    if dataset_state:
-        stack.append(DatasetStateTransform())
-    if binarize_gripper:
-        stack.append(GripperAction())
     stack.append(InitTracker())
     if history is not None:
         stack += frame_history(history)

@@ -226,5 +226,12 @@ def test_parallel_env_two_workers():
         assert roll["next", keys.HISTORY_MASK][:, 0].tolist() == [[True, True], [True, True]]
         assert roll["next", keys.SUCCESS].dtype == torch.bool
         assert roll["next", keys.STATE].shape == (2, 2, 8)
+        # a partial step (one worker done, as in an evaluation where one episode succeeds early):
+        # torchrl steps only the other worker and merges its output into the parent's tensordict
+        td = e.reset()
+        td.set("_step", torch.tensor([True, False]))
+        out = e.step(e.rand_action(td))
+        assert out["next", keys.STATE].shape == (2, 8)
+        assert torch.equal(out["next", keys.STATE][1], td[keys.STATE][1])  # the idle worker's row kept
     finally:
         e.close()
