@@ -12,7 +12,8 @@ Conversions at load:
   torchrl's ``LiberoEnv(flip_image=True)``; ``"opencv"`` means already upright; then HWC -> CHW;
 - state = ``dataset_state(ee_states[:, :3], ee_states[:, 3:], gripper_states)`` (8-D; falls back to
   ``ee_pos`` + ``ee_ori`` when ``ee_states`` is absent);
-- instruction = ``problem_info["language_instruction"]``, else derived from the file name like LIBERO.
+- instruction = derived from the file name like LIBERO's ``Task.language`` for task-named files
+  (``<task>_demo.hdf5``; what evaluation envs prompt with), else ``problem_info["language_instruction"]``.
 
 Example:
     >>> instruction_from_filename("KITCHEN_SCENE3_turn_on_the_stove_demo.hdf5")
@@ -231,6 +232,13 @@ def _attr_text(value: object) -> str:
 
 
 def _instruction(data: h5py.Group, path: Path) -> str:
+    # A task-named file (``<task>_demo.hdf5``, the released layout) takes its instruction from the
+    # name, as LIBERO's ``Task.language`` does: the evaluation envs (torchrl's LiberoEnv, LIBERO's own
+    # scripts) prompt with that string. The BDDL text in ``problem_info`` can differ ("pick the
+    # alphabet soup ..." vs the task's "pick up the alphabet soup ..."), which would hand a policy an
+    # instruction at evaluation that it never saw in training.
+    if path.name.endswith("_demo.hdf5"):
+        return instruction_from_filename(path.name)
     raw = data.attrs.get("problem_info")
     if raw is not None:
         try:

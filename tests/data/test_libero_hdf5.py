@@ -111,4 +111,8 @@ def test_reads_files_of_our_hdf5_writer(tmp_path):
     assert [len(e) for e in episodes] == [4, 3]
     assert episodes[0].frames[keys.IMAGE].shape == (4, 3, 8, 8)
     assert episodes[0].frames[keys.STATE].shape == (4, STATE_DIM)
-    assert episodes[0].instruction == writer.FileAttrs.dummy().problem_info["language_instruction"]
+    # a task-named file: the instruction is the task's (what the eval env prompts), not the BDDL text
+    assert episodes[0].instruction == "open the drawer"
+    other = tmp_path / "my_demos.hdf5"
+    writer.write_libero_hdf5(other, demos, writer.FileAttrs.dummy())
+    assert read_libero_hdf5(other)[0].instruction == "do nothing"  # problem_info otherwise
