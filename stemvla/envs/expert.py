@@ -28,16 +28,9 @@ from typing import Any
 
 import numpy as np
 
-SUITE_MAX_STEPS: dict[str, int] = {
-    "libero_spatial": 220,
-    "libero_object": 280,
-    "libero_goal": 300,
-    "libero_10": 520,
-    "libero_90": 400,
-}
-"""Standard LIBERO evaluation step limits per suite (the expert must succeed within them)."""
+from stemvla.envs.suites import SETTLE_STEPS as NUM_SETTLE_STEPS
+from stemvla.envs.suites import SUITE_MAX_STEPS  # noqa: F401  (re-exported: the expert's step limits)
 
-NUM_SETTLE_STEPS = 10
 _DONE_PATIENCE = 15  # steps an episode waits for success once every sub-goal is carried out
 SETTLE_ACTION = np.array([0.0] * 6 + [-1.0])
 GRIPPER_OPEN, GRIPPER_CLOSE = -1.0, 1.0
@@ -1011,6 +1004,8 @@ class EpisodeResult:
 
     ``states[0]`` is the state after the settle steps (the demo's ``init_state``); ``success_step`` is the
     index of the action after which ``check_success`` first held (``len(actions) - 1`` on success).
+    ``actions`` are the expert's commands (the labels); with ``action_noise`` the env executed
+    ``executed_actions`` instead (``None`` when they are the same).
 
     Example:
         >>> r = EpisodeResult(success=False, actions=np.zeros((0, 7)), states=np.zeros((0, 110)))
@@ -1021,6 +1016,7 @@ class EpisodeResult:
     success: bool
     actions: np.ndarray
     states: np.ndarray
+    executed_actions: np.ndarray | None = None
     success_step: int | None = None
     phases: list[str] = field(default_factory=list)
 
@@ -1103,9 +1099,17 @@ def run_expert_episode(
     config: ExpertConfig | None = None,
     settle_steps: int = NUM_SETTLE_STEPS,
     on_reset: Callable[[Any], None] | None = None,
+    action_noise: float = 0.0,
+    noise_seed: int | None = None,
 ) -> EpisodeResult:
     """Run the expert from ``init_state`` (``None``: a fresh ``env.reset()`` placement) until success or
     ``max_steps`` policy steps, after the settle steps.
+
+    ``action_noise > 0`` perturbs the *executed* arm command with temporally correlated Gaussian noise
+    (:func:`correlated_noise`: std ``action_noise`` on x/y/z, half on the rotations, the gripper
+    untouched) while ``actions`` keep the expert's clean commands: DART-style demonstrations
+    (Laskey et al. 2017). The closed-loop expert corrects the drift, so the demos show recoveries from
+    the off-trajectory states a cloned policy drifts into.
 
     Example:
         >>> r = run_expert_episode(env, load_init_states("libero_object", 0)[0], 280)  # doctest: +SKIP
@@ -1115,13 +1119,18 @@ def run_expert_episode(
     settle(env, init_state, settle_steps, on_reset)
     expert = ScriptedExpert(env, config or ExpertConfig())
     expert.reset()
-    actions, states, phases = [], [], []
+    noise = correlated_noise(max_steps, action_noise, noise_seed) if action_noise > 0 else None
+    actions, executed, states, phases = [], [], [], []
     success_step, idle = None, 0
     for t in range(max_steps):
         states.append(env.sim.get_state().flatten())
         phases.append(expert.phase.value)
         action = expert.act()
         actions.append(action)
+        if noise is not None:
+            action = action.copy()
+            action[:6] = np.clip(action[:6] + noise[t], -1.0, 1.0)
+            executed.append(action)
         env.step(action)
         if env.check_success():
             success_step = t
@@ -1135,4 +1144,29 @@ def run_expert_episode(
         states=np.asarray(states, dtype=np.float64),
         success_step=success_step,
         phases=phases,
+        executed_actions=np.asarray(executed, dtype=np.float64).reshape(-1, 7) if noise is not None else None,
     )
+
+
+def correlated_noise(
+    num_steps: int, std: float, seed: int | None = None, correlation: float = 0.9
+) -> np.ndarray:
+    """``[num_steps, 6]`` AR(1) noise for the arm command: stationary std ``std`` on x/y/z and ``std / 2``
+    on the rotations, step-to-step correlation ``correlation`` (about 10 steps = 0.5 s at 0.9).
+
+    Independent noise would average out in the OSC controller's lag; correlated noise moves the arm
+    off the expert's path by a few centimetres before the expert pulls it back.
+
+    Example:
+        >>> correlated_noise(500, 0.2, seed=0)[:, :3].std().round(1)
+        np.float64(0.2)
+    """
+    rng = np.random.default_rng(seed)
+    scale = np.array([1.0, 1.0, 1.0, 0.5, 0.5, 0.5]) * std
+    innovation = rng.standard_normal((num_steps, 6)) * scale * np.sqrt(1 - correlation**2)
+    out = np.empty((num_steps, 6))
+    current = rng.standard_normal(6) * scale
+    for t in range(num_steps):
+        current = correlation * current + innovation[t]
+        out[t] = current
+    return out

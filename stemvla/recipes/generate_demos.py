@@ -53,6 +53,7 @@ from stemvla.envs.expert import (
     run_expert_episode,
     task_bddl_path,
 )
+from stemvla.envs.libero import fast_render
 
 CAMERAS = {"agentview": "agentview_rgb", "robot0_eye_in_hand": "eye_in_hand_rgb"}
 PARTIAL_DIR = ".partial"
@@ -87,6 +88,13 @@ class GenerateConfig:
     """At most ``ceil(max_attempts * num_demos)`` episodes per task (benchmark: at most its init states)."""
     max_steps: int | None = None
     """Episode step limit (default: the suite's standard limit)."""
+    action_noise: float = 0.0
+    """DART-style demos: std of the correlated noise added to the *executed* arm command (0: none). The
+    stored ``actions`` stay the expert's clean commands, the states and images follow the noisy
+    execution, so the demos show recoveries (replaying ``actions`` then does not reproduce the states)."""
+    render_mode: str = "default"
+    """Camera rendering: "default" (LIBERO's) or "fast" (no MSAA or reflections, ~3.5x cheaper per frame;
+    train and evaluate with the same mode, see docs/envs.md)."""
     compression: str | None = None
     """HDF5 compression of the images: None (like the released files), "gzip" or "lzf"."""
     overwrite: bool = False
@@ -116,6 +124,8 @@ class SlotJob:
     max_steps: int
     record_dir: str
     expert: ExpertConfig
+    render_mode: str = "default"
+    action_noise: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -240,6 +250,10 @@ def _provenance(cfg: GenerateConfig, task_id: int) -> dict[str, Any]:
         "seed": cfg.seed,
         "max_steps": cfg.step_limit(),
         "expert": asdict(cfg.expert),
+        # images differ between render modes: a file is extended only in its own mode ("default" is
+        # left out so files made before the option existed still resume)
+        **({"render_mode": cfg.render_mode} if cfg.render_mode != "default" else {}),
+        **({"action_noise": cfg.action_noise} if cfg.action_noise > 0 else {}),
     }
 
 
@@ -336,14 +350,24 @@ def collect_slot(job: SlotJob) -> SlotOutcome:
             init = load_init_states(job.suite, job.task_id)[job.slot]
             extra["init_index"] = job.slot
         result = run_expert_episode(
-            env, init, job.max_steps, job.expert, on_reset=lambda e: set_cameras(e, False)
+            env,
+            init,
+            job.max_steps,
+            job.expert,
+            on_reset=lambda e: set_cameras(e, False),
+            action_noise=job.action_noise,
+            noise_seed=seed,
         )
+        if job.action_noise > 0:
+            extra["action_noise"] = job.action_noise
         if not result.success:
             _record_path(job.record_dir, job.slot, False).write_text(
                 json.dumps({"steps": result.num_steps, "last_phase": result.phases[-1:]})
             )
             return SlotOutcome(job.task_id, job.slot, False, result.num_steps)
         extra["fixture_poses"] = json.dumps(fixture_poses(env))
+        if job.render_mode == "fast":
+            fast_render(env.sim)  # a hard reset rebuilt the render context: set it up again each time
         obs = render_states(env, result.states)
         quat = obs.pop("_quat")
         robot_states = np.concatenate([obs["gripper_states"], obs["ee_pos"], quat], axis=1)
@@ -443,6 +467,8 @@ def _next_jobs(cfg: GenerateConfig, st: _TaskState, count: int, pending: set[int
                     cfg.step_limit(),
                     str(st.record_dir),
                     cfg.expert,
+                    cfg.render_mode,
+                    cfg.action_noise,
                 )
             )
     return jobs
@@ -493,6 +519,10 @@ def generate(cfg: GenerateConfig) -> dict[int, Path | None]:
 
     if cfg.init_states not in ("random", "benchmark"):
         raise ValueError(f"--init-states must be 'random' or 'benchmark', got {cfg.init_states!r}")
+    if not 0.0 <= cfg.action_noise <= 1.0:
+        raise ValueError(f"--action-noise must be in [0, 1] (action units), got {cfg.action_noise}")
+    if cfg.render_mode not in ("default", "fast"):
+        raise ValueError(f"--render-mode must be 'default' or 'fast', got {cfg.render_mode!r}")
     bench = get_benchmark(cfg.suite)
     task_ids = list(range(bench.n_tasks)) if cfg.tasks is None else list(cfg.tasks)
     results: dict[int, Path | None] = {}
@@ -581,6 +611,8 @@ def parse_args(argv: Sequence[str] | None = None) -> GenerateConfig:
     p.add_argument("--seed", type=int, default=d.seed)
     p.add_argument("--max-attempts", type=float, default=d.max_attempts, help="episode budget / num-demos")
     p.add_argument("--max-steps", type=int, default=None, help="episode step limit (default: suite's)")
+    p.add_argument("--action-noise", type=float, default=d.action_noise, help="DART noise std (0: none)")
+    p.add_argument("--render-mode", default=d.render_mode, choices=["default", "fast"])
     p.add_argument("--compression", default=None, choices=["gzip", "lzf"], help="image compression")
     p.add_argument("--overwrite", action="store_true", help="regenerate tasks whose file exists")
     p.add_argument("--no-progress", dest="progress", action="store_false")
@@ -588,7 +620,8 @@ def parse_args(argv: Sequence[str] | None = None) -> GenerateConfig:
     return GenerateConfig(
         suite=a.suite, tasks=a.tasks, num_demos=a.num_demos, out=a.out, workers=a.workers,
         image_size=a.image_size, init_states=a.init_states, seed=a.seed, max_attempts=a.max_attempts,
-        max_steps=a.max_steps, compression=a.compression, overwrite=a.overwrite, progress=a.progress,
+        max_steps=a.max_steps, render_mode=a.render_mode, action_noise=a.action_noise, compression=a.compression,
+        overwrite=a.overwrite, progress=a.progress,
     )  # fmt: skip
 
 

@@ -100,3 +100,40 @@ def test_expert_succeeds_on_libero_object(task_id):
     assert np.abs(result.actions).max() <= 1.0
     assert result.states.shape[0] == result.num_steps
     assert result.success_step == result.num_steps - 1
+
+
+def test_correlated_noise_is_seeded_with_the_asked_std():
+    from stemvla.envs.expert import correlated_noise
+
+    a, b = correlated_noise(4000, 0.2, seed=1), correlated_noise(4000, 0.2, seed=1)
+    np.testing.assert_array_equal(a, b)
+    assert a.shape == (4000, 6)
+    np.testing.assert_allclose(a[:, :3].std(0), 0.2, rtol=0.25)
+    np.testing.assert_allclose(a[:, 3:].std(0), 0.1, rtol=0.25)
+    lag1 = np.corrcoef(a[:-1, 0], a[1:, 0])[0, 1]
+    assert 0.8 < lag1 < 0.97  # correlated over ~10 steps, so it survives the controller's lag
+
+
+@needs_libero
+def test_dart_noise_perturbs_execution_and_keeps_clean_labels():
+    from stemvla.envs.expert import load_init_states, make_expert_env, run_expert_episode
+
+    env = make_expert_env("libero_object", 0)
+    try:
+        init = load_init_states("libero_object", 0)[0]
+        clean = run_expert_episode(env, init, SUITE_MAX_STEPS["libero_object"])
+        noisy = run_expert_episode(
+            env, init, SUITE_MAX_STEPS["libero_object"], action_noise=0.2, noise_seed=0
+        )
+    finally:
+        env.close()
+    assert clean.executed_actions is None
+    assert noisy.success  # the closed-loop expert corrects the drift
+    executed, labels = noisy.executed_actions, noisy.actions
+    assert executed.shape == labels.shape
+    np.testing.assert_array_equal(executed[:, 6], labels[:, 6])  # the gripper is not perturbed
+    assert np.abs(executed[:, :3] - labels[:, :3]).mean() > 0.05
+    assert np.abs(executed).max() <= 1.0
+    # the states follow the noisy execution: they leave the clean trajectory
+    n = min(len(clean.states), len(noisy.states))
+    assert np.abs(noisy.states[:n] - clean.states[:n]).max() > 1e-3

@@ -298,3 +298,43 @@ def test_second_run_skips_finished_work(generated):
           "--image-size", str(IMAGE), "--out", str(generated.parent), "--no-progress"])  # fmt: skip
     assert generated.stat().st_mtime_ns == before
     assert count_demos(generated) == 2
+
+
+@needs_libero
+def test_fast_rendered_demo_frames_match_the_fast_eval_env():
+    """Train/eval consistency of render_mode="fast": a demo frame rendered the way collect_slot does
+    (fast_render + render_states) equals the frame make_libero_env(render_mode="fast") shows at that state."""
+    from stemvla.data.libero_hdf5 import _to_chw
+    from stemvla.envs.expert import ScriptedExpert, load_init_states, make_expert_env, settle
+    from stemvla.envs.libero import fast_render, make_libero_env
+    from stemvla.recipes.generate_demos import CAMERAS, render_states
+
+    expert_env = make_expert_env("libero_object", 0, camera_size=IMAGE, camera_names=tuple(CAMERAS))
+    eval_env = make_libero_env("libero_object", 0, image_size=IMAGE, render_mode="fast", init_state_ids=[0])
+    try:
+        settle(expert_env, load_init_states("libero_object", 0)[0])
+        expert = ScriptedExpert(expert_env)
+        expert.reset()
+        for _ in range(8):
+            expert_env.step(expert.act())
+        state = expert_env.sim.get_state().flatten()
+        expert_env.sim._render_context_offscreen.gl_ctx.make_current()
+        default = render_states(expert_env, state[None])
+        fast_render(expert_env.sim)
+        fast = render_states(expert_env, state[None])
+
+        eval_env.reset()
+        lib = eval_env.base_env
+        lib._make_current()
+        shown = lib._read_obs(lib._env.regenerate_obs_from_state(state), success=False)
+        for cam, key in (("agentview_rgb", "image"), ("eye_in_hand_rgb", "wrist_image")):
+            demo_frame = _to_chw(fast[cam], flip=True)[0]  # how the HDF5 reader loads it
+            assert torch_equal(demo_frame, shown["observation", key]), cam
+            assert not np.array_equal(default[cam], fast[cam])  # the mode really changed the pixels
+    finally:
+        eval_env.close()
+        expert_env.close()
+
+
+def torch_equal(a, b) -> bool:
+    return bool((a == b).all())
