@@ -26,6 +26,7 @@ from typing import Any, Literal, NamedTuple
 import torch
 from torchrl.data import TensorDictReplayBuffer
 from torchrl.data.replay_buffers import ImmutableDatasetWriter
+from torchrl.envs.transforms import Compose, Transform
 
 from stemvla.data.sampler import FrameSampler
 from stemvla.data.split import EpisodeSplit, split_episodes
@@ -49,13 +50,15 @@ def make_replay_buffer(
     text_embeddings: Any = None,
     feature_dtype: torch.dtype | None = None,
     prefetch: int | None = None,
+    augment: Transform | None = None,
 ) -> TensorDictReplayBuffer:
     """A replay buffer sampling frames of ``episodes`` (all when ``None``) from ``source``.
 
     ``source`` is a :class:`FrameStore` or anything :func:`build_frame_store` accepts (then written
     under ``scratch_dir``). ``future`` defaults to ``chunk`` (target frame t+n). ``features`` /
     ``text_embeddings`` are :class:`~stemvla.data.feature_cache.FeatureCache` objects (or tensors).
-    The store is reachable as ``rb.frame_store``.
+    ``augment`` (e.g. :class:`~stemvla.data.augment.RandomShift`) runs on each sampled batch after the
+    windows are gathered. The store is reachable as ``rb.frame_store``.
     """
     store = source if isinstance(source, FrameStore) else build_frame_store(source, scratch_dir)
     indices = None if episodes is None else store.frame_indices(episodes)
@@ -69,6 +72,8 @@ def make_replay_buffer(
         text_embeddings=text_embeddings,
         feature_dtype=feature_dtype,
     )
+    if augment is not None:
+        transform = Compose(transform, augment)
     rb = TensorDictReplayBuffer(
         storage=store.storage,
         sampler=FrameSampler(indices, seed=seed, replacement=replacement),
