@@ -53,6 +53,9 @@ class DataConfig:
     cache_features: bool = True  # precompute the frozen VGGT features once (else recompute per step)
     feature_dtype: str = "bfloat16"  # storage dtype of the feature cache
     action_norm: str = "min_max"  # min_max | quantile | mean_std (the gripper stays +-1)
+    image_shift: int = 0  # training-time random shift of the camera images, in pixels (0: off)
+    render_mode: str = "default"  # generated demos: "default" (LIBERO's) or "fast" (no MSAA/reflections)
+    action_noise: float = 0.0  # generated demos: DART noise on the executed arm command (labels stay clean)
 
 
 @dataclass
@@ -84,6 +87,7 @@ class EvalConfig:
     init_state_offset: int = 0
     max_steps: int = 0  # 0: the suite's standard limit (SUITE_MAX_STEPS)
     settle_steps: int = 10
+    render_mode: str = "default"  # "fast" for policies trained on fast-rendered demos (docs/envs.md)
     hard_reset: bool = False  # rebuild the MuJoCo model at every reset (LIBERO's default; ~5 s each)
     replan_every: int = 4  # env steps executed from each predicted chunk before replanning
     num_envs: int = 1  # parallel envs (torchrl ParallelEnv) per task
@@ -127,7 +131,7 @@ class TrainConfig:
     val_batches: int = 8
     sim_eval_every: int = 0  # steps between periodic simulator evaluations (0: only at the end)
     sim_eval_episodes: int = 5  # held-out init states of the periodic evaluation
-    select_by: str = "success"  # success | val_loss: which checkpoint is linked as best/
+    select_by: str = "success"  # success | val_loss | last: which checkpoint BEST links
     final_eval: bool = True
     data: DataConfig = field(default_factory=DataConfig)
     optim: OptimConfig = field(default_factory=OptimConfig)
@@ -175,15 +179,21 @@ def _quick() -> TrainConfig:
 
 
 def _default() -> TrainConfig:
-    """The embedded CPU run: 20 scripted demos of LIBERO-Object task 0, ``small``, ~800 steps."""
+    """The embedded CPU run: 50 scripted DART demos of LIBERO-Object task 0, ``small``, fast rendering."""
     cfg = TrainConfig(preset="default")
-    cfg.data.num_demos = 20
-    cfg.optim.batch_size = 16
+    cfg.data.num_demos = 50
+    cfg.data.render_mode = "fast"  # demos and evaluation: ~3.5x cheaper frames (docs/envs.md)
+    cfg.data.action_noise = 0.2  # DART: 0/10 -> 6/10 on the first init states (docs/training.md)
+    cfg.data.image_shift = 6
+    cfg.optim.batch_size = 32
     cfg.optim.epochs = 0.0
-    cfg.optim.max_steps = 800
-    cfg.checkpoint_every = 200
-    cfg.val_every = 200
+    cfg.optim.max_steps = 2500
+    cfg.checkpoint_every = 500
+    cfg.val_every = 500
+    cfg.select_by = "last"
     cfg.eval.num_envs = 2
+    cfg.eval.render_mode = "fast"
+    cfg.eval.replan_every = 2  # 2/10, 6/10, 8/10 success at 8, 4, 2 on the same checkpoint
     return cfg
 
 

@@ -132,6 +132,7 @@ def rollout_task(
         settle_steps=cfg.settle_steps,
         num_workers=num_envs,
         hard_reset=cfg.hard_reset,
+        render_mode=cfg.render_mode,
     )
     actor = receding_horizon(
         InferencePolicy(policy, amp=cfg.amp),
@@ -223,6 +224,7 @@ def summarize(results: list[EpisodeResult], cfg: EvalConfig, **extra: Any) -> di
             "init_states": f"cycle {cfg.init_state_offset}..{cfg.init_state_offset + cfg.num_episodes - 1}",
             "seed": cfg.seed,
             "num_envs": cfg.num_envs,
+            "render_mode": cfg.render_mode,
         },
         "episodes_detail": [dataclasses.asdict(r) for r in results],
         **extra,
@@ -234,7 +236,7 @@ def markdown_table(summary: dict[str, Any]) -> str:
     p = summary["protocol"]
     lines = [
         f"Replan every {p['replan_every']} steps, max {p['max_steps']} steps, {p['settle_steps']} settle steps, "
-        f"init states {p['init_states']}, seed {p['seed']}.",
+        f"init states {p['init_states']}, seed {p['seed']}, render mode {p.get('render_mode', 'default')}.",
         "",
         "| suite | task | success | 95% CI | episodes | mean steps |",
         "|---|---|---|---|---|---|",

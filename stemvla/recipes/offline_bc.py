@@ -40,6 +40,7 @@ from tqdm.auto import tqdm
 
 from stemvla import keys, make_stemvla
 from stemvla.configs.train import ConfigError, TrainConfig, parse_overrides, train_config
+from stemvla.data.augment import RandomShift
 from stemvla.data.feature_cache import precompute_frame_features
 from stemvla.data.replay_buffer import make_replay_buffer, make_train_val_buffers
 from stemvla.data.stats import load_or_compute_stats
@@ -84,7 +85,9 @@ _DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16, "float16": torc
 def demo_dir(cfg: TrainConfig, image_size: int) -> Path:
     """Where the generated demos of this config live (one directory per suite / count / image size)."""
     d = cfg.data
-    return Path(d.cache_dir).expanduser() / "demos" / f"{d.suite}-n{d.num_demos}-{image_size}px"
+    suffix = "" if d.render_mode == "default" else f"-{d.render_mode}"
+    suffix += f"-noise{d.action_noise:g}" if d.action_noise > 0 else ""
+    return Path(d.cache_dir).expanduser() / "demos" / f"{d.suite}-n{d.num_demos}-{image_size}px{suffix}"
 
 
 def generate_demos(cfg: TrainConfig, image_size: int, *, progress: bool = True) -> list[Path]:
@@ -99,7 +102,8 @@ def generate_demos(cfg: TrainConfig, image_size: int, *, progress: bool = True) 
     cmd = [
         sys.executable, "-m", "stemvla.recipes.generate_demos", "--suite", cfg.data.suite,
         "--tasks", *map(str, cfg.data.tasks), "--num-demos", str(cfg.data.num_demos),
-        "--out", str(out), "--image-size", str(image_size),
+        "--out", str(out), "--image-size", str(image_size), "--render-mode", cfg.data.render_mode,
+        "--action-noise", str(cfg.data.action_noise),
     ]  # fmt: skip
     if not progress:
         cmd.append("--no-progress")
@@ -333,6 +337,9 @@ def train(cfg: TrainConfig, info: DistInfo) -> dict[str, Any]:
         store,
         episodes=split.split.train,
         seed=cfg.seed * 1000 + info.rank,
+        augment=RandomShift(cfg.data.image_shift, seed=cfg.seed * 1000 + info.rank)
+        if cfg.data.image_shift > 0
+        else None,
         **buffers_kwargs,
         **feature_kwargs,
     )
@@ -551,8 +558,10 @@ def _resume(
 def _update_best(
     run_dir: Path, path: Path, step: int, best: Any, cfg: TrainConfig, val: dict | None, sim: dict | None
 ) -> Any:
-    """Point BEST at ``path`` if it improves the selection metric (success, then -val loss)."""
-    if cfg.select_by == "success" and sim is not None:
+    """Point BEST at ``path`` if it improves the selection metric (success, then -val loss; or newest)."""
+    if cfg.select_by == "last":
+        score = [0.0, float(step)]
+    elif cfg.select_by == "success" and sim is not None:
         score = [sim["success_rate"], -(val or {}).get("loss", 0.0)]
     elif val is not None:
         score = [-1.0, -val["loss"]] if cfg.select_by == "success" else [0.0, -val["loss"]]

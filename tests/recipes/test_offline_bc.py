@@ -87,6 +87,9 @@ def test_config_presets_and_overrides() -> None:
         1.5e-4,
     )
     assert (paper.optim.weight_decay, paper.optim.warmup_fraction) == (1e-4, 0.05)
+    default = train_config("default")  # trained and evaluated on frames rendered the same way
+    assert default.data.render_mode == default.eval.render_mode == "fast"
+    assert offline_bc.demo_dir(default, 128).name == "libero_object-n50-128px-fast-noise0.2"
     cfg = offline_bc.parse_cli(["quick", "model.backbone.num_layers=3"])
     assert cfg.model_overrides["backbone.num_layers"] == 3
     assert type(cfg).from_dict(cfg.to_dict()) == cfg
@@ -153,6 +156,7 @@ def test_end_to_end_writes_run_dir_then_resumes(demo_dir: Path, tmp_path: Path, 
         "run_name=r",
         *FAST,
         "data.val_fraction=0.25",
+        "data.image_shift=4",
     ]
     assert offline_bc.main([*base, "optim.max_steps=4", "checkpoint_every=2", "val_every=2"]) == 0
     run = runs / "r"
