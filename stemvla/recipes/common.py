@@ -32,6 +32,7 @@ import random
 import shutil
 import signal
 import sys
+import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager, nullcontext
 from dataclasses import dataclass
@@ -119,10 +120,12 @@ def autocast(device: torch.device, enabled: bool) -> Any:
 
 
 def configure_threads(threads: int = 0, *, world_size: int = 1) -> int:
-    """Set torch's intra-op threads; ``0`` = auto: cores / processes, or 1 when the machine is oversubscribed.
+    """Set torch's intra-op threads; ``0`` = auto: the cores free right now, shared by the processes.
 
-    OpenMP threads spin-wait for each other, so on shared cores (load average above the core count) one
-    thread per process trains several times faster than two (measured here: 2.6 vs 0.3 samples/s).
+    OpenMP threads spin-wait for each other, so on shared cores one thread per process trains several
+    times faster than two (measured here: 2.6 vs 0.3 samples/s), while on an idle machine two threads
+    train 1.4x faster than one. "Free" is measured over a short window (:func:`busy_cores`), not the
+    1-minute load average, which still counts the demo generation that just finished.
 
     Example:
         >>> configure_threads(1)
@@ -130,11 +133,40 @@ def configure_threads(threads: int = 0, *, world_size: int = 1) -> int:
     """
     if threads <= 0:
         cores = os.cpu_count() or 1
-        threads = max(1, cores // max(world_size, 1))
-        if os.getloadavg()[0] > cores:
-            threads = 1
+        free = max(1.0, cores - busy_cores())
+        threads = max(1, int(free + 0.5) // max(world_size, 1))
     torch.set_num_threads(threads)
     return threads
+
+
+def busy_cores(window_s: float = 0.5) -> float:
+    """Cores busy with other work, from two ``/proc/stat`` reads ``window_s`` apart (load average
+    where ``/proc/stat`` is missing).
+
+    Example:
+        >>> 0.0 <= busy_cores(0.05) <= (os.cpu_count() or 1)
+        True
+    """
+
+    def read() -> tuple[int, int] | None:
+        try:
+            with open("/proc/stat") as f:
+                fields = [int(x) for x in f.readline().split()[1:]]
+        except (OSError, ValueError):
+            return None
+        idle = fields[3] + (fields[4] if len(fields) > 4 else 0)  # idle + iowait
+        return sum(fields), idle
+
+    cores = os.cpu_count() or 1
+    first = read()
+    if first is None:
+        return min(float(cores), os.getloadavg()[0])
+    time.sleep(window_s)
+    second = read()
+    total, idle = second[0] - first[0], second[1] - first[1]
+    if total <= 0:
+        return 0.0
+    return cores * (total - idle) / total
 
 
 def seed_everything(seed: int) -> None:

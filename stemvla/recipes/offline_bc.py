@@ -298,7 +298,6 @@ def evaluate_batches(
 def train(cfg: TrainConfig, info: DistInfo) -> dict[str, Any]:
     """The whole recipe; returns ``{"run_dir", "checkpoint", "step", "val", "eval"}``."""
     t_start = time.time()
-    configure_threads(cfg.threads, world_size=info.world_size)
     run_dir = resolve_run_dir(cfg, info)
     device = info.device
     policy = build_policy(cfg)
@@ -333,6 +332,8 @@ def train(cfg: TrainConfig, info: DistInfo) -> dict[str, Any]:
         if not info.is_main:
             features = precompute_frame_features(store, wrapped, cache_root, progress=False, **kwargs)
     feature_kwargs = dict(features=features, feature_dtype=torch.float32) if features is not None else {}
+    # after the demo generation and feature precompute, so "auto" sees the cores free for training
+    configure_threads(cfg.threads, world_size=info.world_size)
     train_rb = make_replay_buffer(
         store,
         episodes=split.split.train,

@@ -200,3 +200,19 @@ def test_bad_data_sources_are_one_line(tmp_path: Path, capsys) -> None:
     assert "cannot open the HDF5 file" in err
     err = _cli_error(offline_bc.main, [*common, "resume=true", "run_name=nothing"], capsys)
     assert "has no checkpoint" in err
+
+
+def test_busy_cores_sees_a_spinning_process() -> None:
+    import subprocess
+    import sys
+    import time
+
+    from stemvla.recipes.common import busy_cores
+
+    spinner = subprocess.Popen([sys.executable, "-c", "while True: pass"])
+    try:
+        time.sleep(0.3)
+        assert busy_cores(0.5) >= 0.7  # one core spins (plus whatever else runs)
+    finally:
+        spinner.kill()
+        spinner.wait()
