@@ -165,6 +165,8 @@ def _flatten(data: dict[str, Any], prefix: str = "") -> dict[str, Any]:
 def _quick() -> TrainConfig:
     cfg = TrainConfig(preset="quick", model="tiny")
     cfg.data.num_demos = 4
+    cfg.data.render_mode = "fast"
+    cfg.eval.render_mode = "fast"
     cfg.optim.max_steps = 30
     cfg.optim.batch_size = 8
     cfg.checkpoint_every = 15
