@@ -44,7 +44,7 @@ from __future__ import annotations
 import copy
 import dataclasses
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 
 import torch
@@ -393,8 +393,11 @@ class _ChunkActor(TensorDictModuleBase):
         return dist
 
     def _chain_dist_and_target(
-        self, cond: torch.Tensor, chain: torch.Tensor, steps: Steps
+        self, cond: torch.Tensor, chain: torch.Tensor, steps: Steps, transition: Callable | None = None
     ) -> tuple[torch.distributions.Normal, torch.Tensor]:
+        """``transition(x, k, cond, grid) -> (loc, scale)`` replaces :meth:`_transition` (the RL
+        objectives pass their clamped one)."""
+        transition = self._transition if transition is None else transition
         cond = self._check_cond(cond)
         chain = self._check_chain(cond, chain)
         lead = cond.shape[:-2]
@@ -408,7 +411,7 @@ class _ChunkActor(TensorDictModuleBase):
         c = cond.unsqueeze(-3).expand(*lead, kp, q, d).reshape(-1, q, d)
         kk = idx.expand(*lead, kp).reshape(-1)
         grid = self._grid(True, chain.device, dtype)
-        loc, scale = self._transition(x_in.reshape(-1, n, a), kk, c, grid)
+        loc, scale = transition(x_in.reshape(-1, n, a), kk, c, grid)
         loc = loc.reshape(*lead, kp, n, a)
         scale = scale.reshape(*lead, kp, n, a)
         return torch.distributions.Normal(loc, scale, validate_args=False), x_out

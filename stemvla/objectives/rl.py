@@ -110,23 +110,11 @@ def chain_dist(
     (:meth:`~stemvla.modules.actors.DiTActor.chain_dist` with :func:`rl_transition`)."""
     if x0_clip is None or not isinstance(actor, FlowMatchingActor):
         return actor._chain_dist_and_target(cond, chain, steps)
-    cond = actor._check_cond(cond)
-    chain = actor._check_chain(cond, chain)
-    lead = cond.shape[:-2]
-    n, a, q, d = actor.chunk_len, actor.action_dim, actor.num_cond_tokens, actor.cond_dim
-    dtype = chain.dtype if chain.dtype in (torch.float32, torch.float64) else torch.float32
-    chain = chain.to(dtype)
-    idx = actor._step_indices(steps, chain.device)
-    kp = idx.numel()
-    x_in, x_out = chain.index_select(-3, idx), chain.index_select(-3, idx + 1)
-    c = cond.unsqueeze(-3).expand(*lead, kp, q, d).reshape(-1, q, d)
-    kk = idx.expand(*lead, kp).reshape(-1)
-    grid = actor._grid(True, chain.device, dtype)
-    loc, scale = rl_transition(actor, x_in.reshape(-1, n, a), kk, c, grid, x0_clip)
-    dist = torch.distributions.Normal(
-        loc.reshape(*lead, kp, n, a), scale.reshape(*lead, kp, n, a), validate_args=False
-    )
-    return dist, x_out
+
+    def clamped(x: torch.Tensor, k: torch.Tensor, c: torch.Tensor, grid: dict) -> tuple:
+        return rl_transition(actor, x, k, c, grid, x0_clip)
+
+    return actor._chain_dist_and_target(cond, chain, steps, transition=clamped)
 
 
 # --------------------------------------------------------------------------------------------------
