@@ -268,17 +268,23 @@ def test_acceptance_replay_from_init_state_reproduces_success_and_images(generat
         set_cameras(env, True)
 
 
-@needs_libero
-def test_replayed_state_renders_the_online_scene(camera_env):
-    """The cheap path's premise: rendering a stored state = rendering the live sim at that state."""
+def _expert_steps(env, num_steps: int):
+    """Settle ``env`` at LIBERO-Object task 0's first init state and run the expert ``num_steps`` steps."""
     from stemvla.envs.expert import ScriptedExpert, load_init_states, settle
 
-    env = camera_env
     settle(env, load_init_states("libero_object", 0)[0])
     expert = ScriptedExpert(env)
     expert.reset()
-    for _ in range(12):
+    for _ in range(num_steps):
         env.step(expert.act())
+    return expert
+
+
+@needs_libero
+def test_replayed_state_renders_the_online_scene(camera_env):
+    """The cheap path's premise: rendering a stored state = rendering the live sim at that state."""
+    env = camera_env
+    expert = _expert_steps(env, 12)
     state = env.sim.get_state().flatten()
     env.sim.forward()
     env.env._update_observables(force=True)
@@ -305,18 +311,14 @@ def test_fast_rendered_demo_frames_match_the_fast_eval_env():
     """Train/eval consistency of render_mode="fast": a demo frame rendered the way collect_slot does
     (fast_render + render_states) equals the frame make_libero_env(render_mode="fast") shows at that state."""
     from stemvla.data.libero_hdf5 import _to_chw
-    from stemvla.envs.expert import ScriptedExpert, load_init_states, make_expert_env, settle
+    from stemvla.envs.expert import make_expert_env
     from stemvla.envs.libero import fast_render, make_libero_env
     from stemvla.recipes.generate_demos import CAMERAS, render_states
 
     expert_env = make_expert_env("libero_object", 0, camera_size=IMAGE, camera_names=tuple(CAMERAS))
     eval_env = make_libero_env("libero_object", 0, image_size=IMAGE, render_mode="fast", init_state_ids=[0])
     try:
-        settle(expert_env, load_init_states("libero_object", 0)[0])
-        expert = ScriptedExpert(expert_env)
-        expert.reset()
-        for _ in range(8):
-            expert_env.step(expert.act())
+        _expert_steps(expert_env, 8)
         state = expert_env.sim.get_state().flatten()
         expert_env.sim._render_context_offscreen.gl_ctx.make_current()
         default = render_states(expert_env, state[None])
