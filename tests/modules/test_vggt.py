@@ -22,9 +22,12 @@ from stemvla.modules.vggt import (
     rope_positions,
 )
 
-REF_DIR = Path(__file__).resolve().parents[2] / ".." / "shared" / "reference" / "vggt"
-needs_ref = pytest.mark.skipif(not REF_DIR.is_dir(), reason=f"VGGT reference data not found at {REF_DIR}")
-FIXTURES = sorted(p.stem for p in REF_DIR.glob("aggregator_tiny_*.json")) if REF_DIR.is_dir() else []
+# The reference fixtures (../shared/reference/vggt) are vendored in tests/modules/data/vggt, so a
+# clone anywhere runs them; a shared directory next to the repository, when present, wins (it may
+# hold newer fixtures, e.g. aggregator_tiny_b).
+_SHARED = Path(__file__).resolve().parents[2] / ".." / "shared" / "reference" / "vggt"
+REF_DIR = _SHARED if _SHARED.is_dir() else Path(__file__).resolve().parent / "data" / "vggt"
+FIXTURES = sorted(p.stem for p in REF_DIR.glob("aggregator_tiny_*.json"))
 TOL = 1e-5
 
 
@@ -45,7 +48,6 @@ def _randomize(model: VGGTAggregator) -> VGGTAggregator:
 # --- checkpoint layout -------------------------------------------------------------------------
 
 
-@needs_ref
 def test_meta_state_dict_matches_vggt_1b():
     ref = json.loads((REF_DIR / "vggt_1b_state_dict.json").read_text())
     expected = {
@@ -70,7 +72,6 @@ def test_meta_state_dict_matches_vggt_1b():
 # --- numerics against the reference fixtures -----------------------------------------------------
 
 
-@needs_ref
 @pytest.mark.parametrize("name", FIXTURES)
 def test_reference_fixture(name):
     spec = json.loads((REF_DIR / f"{name}.json").read_text())
@@ -258,7 +259,6 @@ def test_from_pretrained_errors(tmp_path, monkeypatch):
         VGGTAggregator.from_pretrained("facebook/VGGT-1B", model.config)
 
 
-@needs_ref
 def test_config_from_fixture_rejects_unsupported():
     spec = json.loads((REF_DIR / f"{FIXTURES[0]}.json").read_text())
     spec["patch_embed_vit"]["embed_dim"] = spec["aggregator_kwargs"]["embed_dim"] * 2
