@@ -334,6 +334,12 @@ class ExpertConfig:
     """The eef never carries higher than this above the grasp."""
     place_clearance: float = 0.015
     """The carried object's bottom stops this high above the target surface, then the hand opens."""
+    drop_height: float = 0.0
+    """For ``in`` goals whose container is a movable object (LIBERO-Object's basket): open the hand once
+    the carried object's bottom is this high above the container's rim, and let it drop in, instead of
+    lowering it to ``place_clearance`` above the floor. 0 (default) lowers to the floor. A policy cloned
+    from floor placements learns "release when the object touches down"; when its xy is a few cm off,
+    the object sits on the rim and the policy pushes down forever. Drop placements end above the rim."""
     pos_tol: float = 0.008
     """Position tolerance for reaching a waypoint."""
     yaw_tol: float = 0.08
@@ -820,12 +826,27 @@ class ScriptedExpert:
         return self._servo(target, g.yaw, GRIPPER_CLOSE, cfg.carry_speed)
 
     def _plan_place_z(self, goal: PlaceGoal) -> float:
-        """Eef height at which the carried object's bottom is ``place_clearance`` above the surface."""
+        """Eef height at which the carried object's bottom is ``place_clearance`` above the surface
+        (or ``drop_height`` above the container's rim, see :class:`ExpertConfig`)."""
         pos, _ = self._eef()
-        obj_bottom = self._points(goal.obj)[..., 2].min()
+        hang = pos[2] - self._points(goal.obj)[..., 2].min()
         exclude = self._robot_bodies | self._body_sets[goal.obj]
-        surface = self._surface_z(self._target_xy(goal), exclude)
-        return surface + self.config.place_clearance + (pos[2] - obj_bottom)
+        floor = self._surface_z(self._target_xy(goal), exclude) + self.config.place_clearance
+        rim = self._container_rim(goal) if self.config.drop_height > 0 else None
+        if rim is not None:
+            floor = max(floor, rim + self.config.drop_height)
+        return floor + hang
+
+    def _container_rim(self, goal: PlaceGoal) -> float | None:
+        """Top of the movable object that holds ``goal.target`` (an ``in`` region site); ``None`` when the
+        goal is not ``in``, or the container is a fixture (a drawer: dropping from its top is wrong)."""
+        if goal.predicate != "in" or goal.target not in self._base.object_sites_dict:
+            return None
+        body = int(self._model.site_bodyid[self._model.site(goal.target).id])
+        for name in self._base.objects_dict:
+            if name != goal.obj and body in self._body_sets[name] and len(self._geoms[name]):
+                return float(self._points(name)[..., 2].max())
+        return None
 
     def _act_lower(self, goal: PlaceGoal) -> np.ndarray:
         cfg, g = self.config, self._grasp

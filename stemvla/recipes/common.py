@@ -3,7 +3,9 @@ loggers, plots and distributed set-up.
 
 Checkpoint format (one directory, written atomically: temp directory + ``os.replace``):
 
-- ``model.safetensors``: the policy ``state_dict`` (normalizer buffers included; shared tensors once),
+- ``model.safetensors``: the policy ``state_dict`` (normalizer buffers included; shared tensors once;
+  with ``optim.ema_decay > 0`` the EMA weights, which evaluation and ``init_from`` use),
+- ``train_weights.safetensors`` (EMA runs only): the optimizer's own trainable weights, for ``resume``,
 - ``config.json``: ``{"format": 1, "model": StemVLAConfig.to_dict(), "train": TrainConfig.to_dict()}``,
 - ``stats.json``: the dataset statistics (:class:`~stemvla.data.stats.DatasetStats`),
 - ``optimizer.pt``: optimizer + scheduler state (``torch.save``; read with ``weights_only=True``),
@@ -52,6 +54,7 @@ CONFIG_FILE = "config.json"
 STATS_FILE = "stats.json"
 OPTIMIZER_FILE = "optimizer.pt"
 TRAINER_FILE = "trainer_state.json"
+TRAIN_WEIGHTS_FILE = "train_weights.safetensors"
 LATEST, BEST = "LATEST", "BEST"
 
 
@@ -253,9 +256,13 @@ def save_checkpoint(
     optimizer: torch.optim.Optimizer | None = None,
     scheduler: Any = None,
     trainer_state: dict[str, Any] | None = None,
+    extra_tensors: dict[str, dict[str, torch.Tensor]] | None = None,
 ) -> Path:
-    """Write a checkpoint directory atomically (see the module docstring); returns its path."""
-    from safetensors.torch import save_model
+    """Write a checkpoint directory atomically (see the module docstring); returns its path.
+
+    ``extra_tensors`` maps file names to tensors saved next to the model (e.g. the raw training weights
+    when ``model.safetensors`` holds their EMA)."""
+    from safetensors.torch import save_file, save_model
 
     path = Path(path)
     policy = unwrap(policy)
@@ -282,6 +289,8 @@ def save_checkpoint(
                 tmp / OPTIMIZER_FILE,
             )
         (tmp / TRAINER_FILE).write_text(json.dumps(trainer_state or {}, indent=1, default=_json_default))
+        for name, tensors in (extra_tensors or {}).items():
+            save_file({k: v.detach().cpu().contiguous() for k, v in tensors.items()}, str(tmp / name))
         for f in tmp.iterdir():
             with open(f, "rb") as handle:
                 os.fsync(handle.fileno())

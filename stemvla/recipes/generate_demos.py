@@ -28,7 +28,7 @@ import os
 import shutil
 import sys
 from collections.abc import Iterator, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -102,7 +102,7 @@ class GenerateConfig:
     progress: bool = True
     """Show a tqdm progress bar."""
     expert: ExpertConfig = field(default_factory=ExpertConfig)
-    """Expert tunables (not on the command line)."""
+    """Expert tunables (on the command line: ``--drop-height``)."""
 
     def max_slots(self) -> int:
         return max(self.num_demos, math.ceil(self.max_attempts * self.num_demos))
@@ -249,7 +249,8 @@ def _provenance(cfg: GenerateConfig, task_id: int) -> dict[str, Any]:
         "init_states": cfg.init_states,
         "seed": cfg.seed,
         "max_steps": cfg.step_limit(),
-        "expert": asdict(cfg.expert),
+        # drop_height left out at 0 so files made before the option existed still resume
+        "expert": {k: v for k, v in asdict(cfg.expert).items() if k != "drop_height" or v},
         # images differ between render modes: a file is extended only in its own mode ("default" is
         # left out so files made before the option existed still resume)
         **({"render_mode": cfg.render_mode} if cfg.render_mode != "default" else {}),
@@ -613,15 +614,22 @@ def parse_args(argv: Sequence[str] | None = None) -> GenerateConfig:
     p.add_argument("--max-steps", type=int, default=None, help="episode step limit (default: suite's)")
     p.add_argument("--action-noise", type=float, default=d.action_noise, help="DART noise std (0: none)")
     p.add_argument("--render-mode", default=d.render_mode, choices=["default", "fast"])
+    p.add_argument(
+        "--drop-height", type=float, default=d.expert.drop_height,
+        help="release this high (m) above a basket's rim instead of at its floor (0: floor)",
+    )  # fmt: skip
     p.add_argument("--compression", default=None, choices=["gzip", "lzf"], help="image compression")
     p.add_argument("--overwrite", action="store_true", help="regenerate tasks whose file exists")
     p.add_argument("--no-progress", dest="progress", action="store_false")
     a = p.parse_args(argv)
+    if a.drop_height < 0:
+        p.error(f"--drop-height must be >= 0 (metres), got {a.drop_height}")
     return GenerateConfig(
         suite=a.suite, tasks=a.tasks, num_demos=a.num_demos, out=a.out, workers=a.workers,
         image_size=a.image_size, init_states=a.init_states, seed=a.seed, max_attempts=a.max_attempts,
         max_steps=a.max_steps, render_mode=a.render_mode, action_noise=a.action_noise, compression=a.compression,
         overwrite=a.overwrite, progress=a.progress,
+        expert=replace(d.expert, drop_height=a.drop_height),
     )  # fmt: skip
 
 

@@ -23,6 +23,7 @@ Example:
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import math
@@ -48,6 +49,7 @@ from stemvla.objectives import StemVLALoss, total_loss
 from stemvla.recipes.common import (
     BEST,
     LATEST,
+    TRAIN_WEIGHTS_FILE,
     DistInfo,
     RecipeError,
     autocast,
@@ -77,6 +79,7 @@ from stemvla.recipes.common import (
     set_rng_state,
     sigterm_as_interrupt,
 )
+from stemvla.recipes.ema import WeightEMA
 
 _DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16, "float16": torch.float16}
 
@@ -87,6 +90,7 @@ def demo_dir(cfg: TrainConfig, image_size: int) -> Path:
     d = cfg.data
     suffix = "" if d.render_mode == "default" else f"-{d.render_mode}"
     suffix += f"-noise{d.action_noise:g}" if d.action_noise > 0 else ""
+    suffix += f"-drop{d.drop_height:g}" if d.drop_height > 0 else ""
     return Path(d.cache_dir).expanduser() / "demos" / f"{d.suite}-n{d.num_demos}-{image_size}px{suffix}"
 
 
@@ -103,7 +107,7 @@ def generate_demos(cfg: TrainConfig, image_size: int, *, progress: bool = True) 
         sys.executable, "-m", "stemvla.recipes.generate_demos", "--suite", cfg.data.suite,
         "--tasks", *map(str, cfg.data.tasks), "--num-demos", str(cfg.data.num_demos),
         "--out", str(out), "--image-size", str(image_size), "--render-mode", cfg.data.render_mode,
-        "--action-noise", str(cfg.data.action_noise),
+        "--action-noise", str(cfg.data.action_noise), "--drop-height", str(cfg.data.drop_height),
     ]  # fmt: skip
     if not progress:
         cmd.append("--no-progress")
@@ -373,9 +377,15 @@ def train(cfg: TrainConfig, info: DistInfo) -> dict[str, Any]:
     ).to(device)
     optimizer = make_optimizer(policy, cfg)
     scheduler = make_scheduler(optimizer, total_steps, cfg)
+    ema = WeightEMA(policy, cfg.optim.ema_decay) if cfg.optim.ema_decay > 0 else None
     step, best = 0, None
     if cfg.resume:
-        step, best = _resume(run_dir, policy, optimizer, scheduler, train_rb)
+        step, best = _resume(run_dir, policy, optimizer, scheduler, train_rb, ema)
+
+    def averaged() -> Any:
+        """Evaluate / checkpoint with the EMA weights when the run keeps them."""
+        return ema.swapped_in(policy) if ema is not None else contextlib.nullcontext()
+
     step_fn: nn.Module = TrainStep(loss_module)
     if info.distributed:
         step_fn = nn.parallel.DistributedDataParallel(
@@ -408,15 +418,25 @@ def train(cfg: TrainConfig, info: DistInfo) -> dict[str, Any]:
             "best": best,
             "world_size": info.world_size,
         }
-        path = save_checkpoint(
-            run_dir / "checkpoints" / f"step_{at_step:07d}",
-            policy,
-            train_config=cfg,
-            stats=stats,
-            optimizer=optimizer,
-            scheduler=scheduler,
-            trainer_state=state,
-        )
+        extra = None
+        if ema is not None:
+            state["ema_updates"] = ema.num_updates
+            extra = {
+                TRAIN_WEIGHTS_FILE: {
+                    n: p.detach().clone() for n, p in policy.named_parameters() if n in ema.shadow
+                }
+            }
+        with averaged():
+            path = save_checkpoint(
+                run_dir / "checkpoints" / f"step_{at_step:07d}",
+                policy,
+                train_config=cfg,
+                stats=stats,
+                optimizer=optimizer,
+                scheduler=scheduler,
+                trainer_state=state,
+                extra_tensors=extra,
+            )
         set_pointer(run_dir, LATEST, path, step=at_step)
         return path
 
@@ -441,6 +461,8 @@ def train(cfg: TrainConfig, info: DistInfo) -> dict[str, Any]:
                 grad_norm = nn.utils.clip_grad_norm_(policy.parameters(), cfg.optim.grad_clip)
                 optimizer.step()
                 scheduler.step()
+                if ema is not None:
+                    ema.update(policy)
                 step += 1
                 n_window += batch.shape[0] * info.world_size
                 bar.update(1)
@@ -458,7 +480,8 @@ def train(cfg: TrainConfig, info: DistInfo) -> dict[str, Any]:
                 at_val = cfg.val_every > 0 and step % cfg.val_every == 0
                 at_ckpt = cfg.checkpoint_every > 0 and step % cfg.checkpoint_every == 0
                 if (at_val or step == total_steps) and val_rb is not None:
-                    val_metrics = evaluate_batches(step_fn, val_rb, cfg.val_batches, device, cfg.amp)
+                    with averaged():
+                        val_metrics = evaluate_batches(step_fn, val_rb, cfg.val_batches, device, cfg.amp)
                     if logger is not None:
                         for k, v in val_metrics.items():
                             logger.log_scalar(f"val_{k}", v, step=step)
@@ -469,7 +492,8 @@ def train(cfg: TrainConfig, info: DistInfo) -> dict[str, Any]:
                     and step % cfg.sim_eval_every == 0
                     and step < total_steps
                 ):
-                    sim = _periodic_eval(policy, cfg, run_dir, step, logger)
+                    with averaged():
+                        sim = _periodic_eval(policy, cfg, run_dir, step, logger)
                 if info.is_main and (at_ckpt or at_val or sim is not None or step == total_steps):
                     path = checkpoint(step, val_metrics)
                     best = _update_best(run_dir, path, step, best, cfg, val_metrics, sim)
@@ -540,14 +564,27 @@ def _storage(t: torch.Tensor) -> int:
 
 
 def _resume(
-    run_dir: Path, policy: nn.Module, optimizer: Any, scheduler: Any, train_rb: Any
+    run_dir: Path, policy: nn.Module, optimizer: Any, scheduler: Any, train_rb: Any, ema: WeightEMA | None
 ) -> tuple[int, Any]:
-    from safetensors.torch import load_model
+    from safetensors.torch import load_file, load_model
 
     ckpt = resolve_checkpoint(run_dir, prefer=LATEST)
     check_compatible(ckpt, read_checkpoint_config(ckpt)["model"], policy.config.to_dict())
     load_model(policy, str(ckpt / "model.safetensors"), strict=True)
     state = load_training_state(ckpt, optimizer, scheduler)
+    raw_file = ckpt / TRAIN_WEIGHTS_FILE
+    if ema is not None:
+        if not raw_file.is_file():
+            raise RecipeError(
+                f"resume: {ckpt} has no {TRAIN_WEIGHTS_FILE} (saved without EMA); resume with optim.ema_decay=0"
+            )
+        ema.load_state_dict(dict(policy.named_parameters()), state.get("ema_updates", 0))
+    if raw_file.is_file():  # model.safetensors holds the EMA: the optimizer continues from its own weights
+        raw = load_file(str(raw_file))
+        with torch.no_grad():
+            for name, param in policy.named_parameters():
+                if name in raw:
+                    param.copy_(raw[name])
     if "rng" in state:
         set_rng_state(state["rng"])
     if "sampler" in state:

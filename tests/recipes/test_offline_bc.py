@@ -19,6 +19,7 @@ from stemvla.recipes.common import (
     MODEL_FILE,
     OPTIMIZER_FILE,
     STATS_FILE,
+    TRAIN_WEIGHTS_FILE,
     TRAINER_FILE,
     RecipeError,
     load_policy,
@@ -89,7 +90,8 @@ def test_config_presets_and_overrides() -> None:
     assert (paper.optim.weight_decay, paper.optim.warmup_fraction) == (1e-4, 0.05)
     default = train_config("default")  # trained and evaluated on frames rendered the same way
     assert default.data.render_mode == default.eval.render_mode == "fast"
-    assert offline_bc.demo_dir(default, 128).name == "libero_object-n50-128px-fast-noise0.2"
+    assert offline_bc.demo_dir(default, 128).name == "libero_object-n50-128px-fast-noise0.2-drop0.02"
+    assert paper.optim.ema_decay == 0.0 < default.optim.ema_decay  # the paper does not average
     cfg = offline_bc.parse_cli(["quick", "model.backbone.num_layers=3"])
     assert cfg.model_overrides["backbone.num_layers"] == 3
     assert type(cfg).from_dict(cfg.to_dict()) == cfg
@@ -184,6 +186,42 @@ def test_end_to_end_writes_run_dir_then_resumes(demo_dir: Path, tmp_path: Path, 
         offline_bc.main, [*base[:3], "run_name=x", *FAST, f"init_from={run}", "model.hidden_size=48"], capsys
     )
     assert "hidden_size: 32 vs 48" in err
+
+
+def test_ema_run_saves_averaged_weights_and_resumes_from_raw_ones(
+    demo_dir: Path, tmp_path: Path, capsys
+) -> None:
+    from safetensors.torch import load_file
+
+    runs = tmp_path / "runs"
+    base = ["quick", f"data.source={demo_dir}", f"out_dir={runs}", "run_name=e", *FAST, "optim.lr=1e-2"]
+    assert offline_bc.main([*base, "optim.max_steps=4", "checkpoint_every=2", "optim.ema_decay=0.5"]) == 0
+    ckpt = runs / "e" / "checkpoints" / "step_0000004"
+    averaged, raw = load_file(str(ckpt / MODEL_FILE)), load_file(str(ckpt / TRAIN_WEIGHTS_FILE))
+    assert raw and set(raw) <= set(averaged)
+    assert any(not torch.equal(averaged[k], raw[k]) for k in raw)  # the EMA lags the trained weights
+    assert json.loads((ckpt / TRAINER_FILE).read_text())["ema_updates"] == 4
+    # resume continues the optimizer from the raw weights and the EMA from its own
+    assert offline_bc.main([*base, "optim.max_steps=6", "optim.ema_decay=0.5", "resume=true"]) == 0
+    assert "resumed from" in capsys.readouterr().out
+    state = json.loads((runs / "e" / "checkpoints" / "step_0000006" / TRAINER_FILE).read_text())
+    assert state["ema_updates"] == 6
+    # a run saved without EMA cannot resume with it: one line
+    assert offline_bc.main([*base[:2], f"out_dir={runs}", "run_name=n", *FAST, "optim.max_steps=2"]) == 0
+    err = _cli_error(
+        offline_bc.main,
+        [
+            *base[:2],
+            f"out_dir={runs}",
+            "run_name=n",
+            *FAST,
+            "optim.max_steps=3",
+            "optim.ema_decay=0.5",
+            "resume=true",
+        ],
+        capsys,
+    )
+    assert TRAIN_WEIGHTS_FILE in err and "ema_decay=0" in err
 
 
 def test_bad_data_sources_are_one_line(tmp_path: Path, capsys) -> None:
