@@ -139,50 +139,77 @@ def rollout_task(
         replan_interval=cfg.replan_every,
         chunk_size=model_cfg.chunk_size,
     )
-    results: list[EpisodeResult] = []
-    order = _worker_order(ids, num_envs)
     bar = tqdm(total=len(ids), desc=f"eval {cfg.suite}/{task_id}", unit="ep", disable=not progress)
     try:
-        for batch_ids in order:
-            torch.manual_seed(_episode_seed(cfg.seed, task_id, batch_ids[0]))
-            with torch.no_grad():
-                traj = env.rollout(
-                    max_steps,
-                    actor,
-                    break_when_any_done=num_envs == 1,
-                    break_when_all_done=num_envs > 1,
-                    auto_reset=True,
-                )
-            if traj.batch_dims == 1:
-                traj = traj.unsqueeze(0)
-            success = traj.get(("next", keys.SUCCESS)).reshape(num_envs, -1)
-            done = traj.get(("next", "done")).reshape(num_envs, -1)
-            for w, init_id in enumerate(batch_ids):
-                first_done = int(done[w].nonzero()[0]) + 1 if done[w].any() else done.shape[1]
-                ok = bool(success[w, :first_done].any())
-                checksum = float(traj[w, :first_done].get(keys.ACTION).abs().sum())
-                results.append(EpisodeResult(cfg.suite, task_id, init_id, ok, first_done, round(checksum, 4)))
-                if video_dir is not None and len(results) <= cfg.num_videos:
-                    frames = traj[w, :first_done].get(("next", *keys.IMAGE))
-                    _write_video(
-                        video_dir
-                        / f"{cfg.suite}_task{task_id}_init{init_id}_{'success' if ok else 'fail'}.mp4",
-                        frames,
-                        cfg.video_fps,
-                    )
-            bar.update(len(batch_ids))
-            bar.set_postfix(success=f"{sum(r.success for r in results)}/{len(results)}")
+        with torch.no_grad():
+            results = _run_episodes(env, actor, ids, num_envs, cfg, task_id, video_dir, bar)
     finally:
         bar.close()
         env.close()
-    return results[: cfg.num_episodes]
+    return results
 
 
-def _worker_order(ids: list[int], num_envs: int) -> list[list[int]]:
-    """Which init state each worker runs per batch: worker ``w`` cycles ``ids[w::num_envs]``."""
-    per_worker = [ids[w::num_envs] for w in range(num_envs)]
-    rounds = min(len(p) for p in per_worker)
-    return [[per_worker[w][r] for w in range(num_envs)] for r in range(rounds)]
+def _run_episodes(
+    env: Any,
+    actor: Any,
+    ids: list[int],
+    num_envs: int,
+    cfg: EvalConfig,
+    task_id: int,
+    video_dir: Path | None,
+    bar: Any,
+) -> list[EpisodeResult]:
+    """Step all workers until each has finished its own init states (``ids[w::num_envs]``).
+
+    A worker whose episode ends is reset to its next init state at once (``step_and_maybe_reset``)
+    instead of waiting for the other workers' episodes: a batch no longer lasts as long as its slowest
+    episode. With one env the policy's RNG is re-seeded per episode (an episode's numbers do not
+    depend on the episodes before it); with several, once per task (same ``num_envs`` and seed, same
+    numbers).
+    """
+    queues = [ids[w::num_envs] for w in range(num_envs)]
+    position = {init_id: i for i, init_id in enumerate(ids)}
+    finished = [0] * num_envs
+    steps = [0] * num_envs
+    checksum = [0.0] * num_envs
+    success = [False] * num_envs
+    frames: list[list[torch.Tensor]] = [[] for _ in range(num_envs)]
+    results: list[EpisodeResult] = []
+    torch.manual_seed(_episode_seed(cfg.seed, task_id, ids[0]))
+    td = env.reset()
+    while any(finished[w] < len(queues[w]) for w in range(num_envs)):
+        td = actor(td)
+        td, td_next = env.step_and_maybe_reset(td)
+        batched = td if td.batch_dims else td.unsqueeze(0)
+        action = batched.get(keys.ACTION).abs().sum(-1)
+        ok = batched.get(("next", keys.SUCCESS)).reshape(num_envs)
+        done = batched.get(("next", "done")).reshape(num_envs)
+        for w in range(num_envs):
+            if finished[w] >= len(queues[w]):
+                continue  # this worker is through its init states; it idles until the others finish
+            init_id = queues[w][finished[w]]
+            steps[w] += 1
+            checksum[w] += float(action[w])
+            success[w] |= bool(ok[w])
+            keep_video = video_dir is not None and position[init_id] < cfg.num_videos
+            if keep_video:
+                frames[w].append(batched[w].get(("next", *keys.IMAGE)))
+            if not bool(done[w]):
+                continue
+            results.append(
+                EpisodeResult(cfg.suite, task_id, init_id, success[w], steps[w], round(checksum[w], 4))
+            )
+            if keep_video:
+                name = f"{cfg.suite}_task{task_id}_init{init_id}_{'success' if success[w] else 'fail'}.mp4"
+                _write_video(video_dir / name, torch.stack(frames[w]), cfg.video_fps)
+            finished[w] += 1
+            steps[w], checksum[w], success[w], frames[w] = 0, 0.0, False, []
+            bar.update(1)
+            bar.set_postfix(success=f"{sum(r.success for r in results)}/{len(results)}")
+            if num_envs == 1 and finished[w] < len(queues[w]):
+                torch.manual_seed(_episode_seed(cfg.seed, task_id, queues[w][finished[w]]))
+        td = td_next
+    return sorted(results, key=lambda r: position[r.init_state_id])
 
 
 def _episode_seed(seed: int, task_id: int, init_id: int) -> int:

@@ -137,3 +137,35 @@ def test_dart_noise_perturbs_execution_and_keeps_clean_labels():
     # the states follow the noisy execution: they leave the clean trajectory
     n = min(len(clean.states), len(noisy.states))
     assert np.abs(noisy.states[:n] - clean.states[:n]).max() > 1e-3
+
+
+@needs_libero
+def test_drop_placement_releases_above_the_basket_rim_and_succeeds():
+    from stemvla.envs.expert import (
+        ExpertConfig,
+        Phase,
+        ScriptedExpert,
+        load_init_states,
+        make_expert_env,
+        settle,
+    )
+
+    env = make_expert_env("libero_object", 0)
+    try:
+        settle(env, load_init_states("libero_object", 0)[0], 10)
+        expert = ScriptedExpert(env, ExpertConfig(drop_height=0.02))
+        expert.reset()
+        goal = expert.goals[0]
+        gap, success = None, False
+        for _ in range(SUITE_MAX_STEPS["libero_object"]):
+            if gap is None and expert.phase == Phase.RELEASE:  # the hand opens now
+                bottom = expert._points(goal.obj)[..., 2].min()
+                gap = bottom - expert._container_rim(goal)
+            env.step(expert.act())
+            if env.check_success():
+                success = True
+                break
+    finally:
+        env.close()
+    assert gap is not None and success
+    assert 0.005 < gap < 0.035, f"released {gap:.3f} m above the rim, asked 0.02"
