@@ -56,9 +56,8 @@ class DataConfig:
     image_shift: int = 0  # training-time random shift of the camera images, in pixels (0: off)
     render_mode: str = "default"  # generated demos: "default" (LIBERO's) or "fast" (no MSAA/reflections)
     action_noise: float = 0.0  # generated demos: DART noise on the executed arm command (labels stay clean)
-    drop_height: float = (
-        0.0  # generated demos: release this high (m) above the basket's rim (0: at its floor)
-    )
+    # generated demos: release this high (m) above the basket's rim (0: at its floor; docs/expert.md)
+    drop_height: float = 0.0
 
 
 @dataclass
@@ -191,11 +190,9 @@ def _default() -> TrainConfig:
     cfg.data.render_mode = "fast"  # demos and evaluation: ~3.5x cheaper frames (docs/envs.md)
     cfg.data.action_noise = 0.2  # DART: 0/10 -> 6/10 on the first init states (docs/training.md)
     cfg.data.image_shift = 6
-    cfg.data.drop_height = 0.02  # release above the basket, not on its floor (docs/training.md)
     cfg.optim.batch_size = 32
     cfg.optim.epochs = 0.0
     cfg.optim.max_steps = 2500
-    cfg.optim.ema_decay = 0.999
     cfg.checkpoint_every = 500
     cfg.val_every = 500
     cfg.select_by = "last"
