@@ -47,18 +47,17 @@ def run_variant(preset: str, variant: str, actor: str, out_dir: Path, overrides:
 
 def table(rows: list[tuple[str, str, dict]]) -> str:
     lines = [
-        "| variant | actor | success | 95% CI | episodes | final val loss |",
-        "|---|---|---|---|---|---|",
+        "| variant | actor | success | 95% CI | episodes | final val loss | val action loss |",
+        "|---|---|---|---|---|---|---|",
     ]
     for variant, actor, summary in rows:
         ev = summary.get("eval") or {}
         k, n = ev.get("successes", 0), ev.get("episodes", 0)
         lo, hi = wilson_interval(k, n)
-        val = (summary.get("val") or {}).get("loss")
-        val_text = f"{val:.4f}" if val is not None else "-"
-        lines.append(
-            f"| {variant} | {actor} | {100 * k / max(n, 1):.1f}% | [{100 * lo:.1f}, {100 * hi:.1f}] | {n} | {val_text} |"
-        )
+        val = summary.get("val") or {}
+        val_text = " | ".join(f"{val[m]:.4f}" if m in val else "-" for m in ("loss", "loss_action"))
+        rate = f"{100 * k / n:.1f}% | [{100 * lo:.1f}, {100 * hi:.1f}]" if n else "- | -"  # final_eval=false
+        lines.append(f"| {variant} | {actor} | {rate} | {n} | {val_text} |")
     return "\n".join(lines)
 
 
