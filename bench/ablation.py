@@ -4,7 +4,7 @@ each with the DiT and the flow-matching actor, same data and seed, success with 
 Every variant is one ``offline_bc`` run (``<out_dir>/<variant>/``) with the same preset and overrides
 plus its ablation switch; a variant whose run already has ``summary.json`` is not retrained, so an
 interrupted sweep continues where it stopped. The budget is whatever the preset and overrides say
-(``optim.max_steps``, ``eval.num_episodes`` ...): on 2 CPU cores the ``default`` preset takes hours per
+(``optim.max_steps``, ``eval.num_episodes`` ...): on 2 CPU cores the ``default`` preset takes ~45 min per
 variant, ``quick`` minutes (a smoke table whose numbers mean nothing).
 
 Example:
