@@ -54,12 +54,12 @@ def throughput_config(env: str, *, workers: int, image: int, decisions: int = 8)
 
 def measure(cfg: RLConfig, batches: int) -> dict[str, Any]:
     from stemvla.objectives.rl import ChainActor
-    from stemvla.recipes.online_finetune import ENV_STEPS, build_policy, make_collector
+    from stemvla.recipes.online_finetune import ENV_STEPS, build_policy, executed_prefix, make_collector
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         policy = build_policy(cfg)
-    rollout = policy.with_actor(ChainActor(policy.actor))
+    rollout = executed_prefix(policy.with_actor(ChainActor(policy.actor)), cfg)
     t_build = time.time()
     collector = make_collector(cfg, rollout)
     chunk = policy.config.chunk_size
@@ -84,6 +84,8 @@ def measure(cfg: RLConfig, batches: int) -> dict[str, Any]:
         "backend": cfg.env.backend,
         "image": policy.config.camera_size,
         "chunk": chunk,
+        "executed": min(chunk, cfg.algo.num_exec_steps or chunk),
+        "render": cfg.env.render_mode if cfg.env.kind == "libero" else "-",
         "decisions": decisions,
         "decisions_per_s": round(decisions / wall, 2),
         "env_steps_per_s": round(env_steps / wall, 1),
@@ -108,12 +110,14 @@ def main(argv: list[str] | None = None) -> None:
         )
         print(json.dumps(row), flush=True)
         rows.append(row)
-    print("| env | workers | backend | image | decisions/s | env steps/s |")
-    print("|---|---|---|---|---|---|")
+    print(
+        "| env | workers | backend | image | render | actions/decision | decisions/s | env steps/s | start-up s |"
+    )
+    print("|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         print(
-            f"| {r['env']} | {r['workers']} | {r['backend']} | {r['image']} | {r['decisions_per_s']} | "
-            f"{r['env_steps_per_s']} |"
+            f"| {r['env']} | {r['workers']} | {r['backend']} | {r['image']} | {r['render']} | {r['executed']} | "
+            f"{r['decisions_per_s']} | {r['env_steps_per_s']} | {r['startup_s']} |"
         )
 
 

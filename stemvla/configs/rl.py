@@ -81,6 +81,9 @@ class EnvConfig:
     settle_steps: int = 10
     max_env_steps: int | None = None  # None: the suite's standard limit
     render_mode: str = "default"  # "fast": Mesa CPU rendering without reflections / MSAA
+    # ray backend
+    ray_address: str | None = None  # None: a local ray instance; "auto" or "<head>:6379": a running cluster
+    ray_worker_memory_gb: float = 2.0  # memory reserved per ray collector worker
 
 
 @dataclass
@@ -124,6 +127,7 @@ class EvalConfig:
     episodes: int = 200  # greedy episodes per evaluation (held-out init states / seeds)
     every: int = 10
     train_episodes: int = 0  # also evaluate on training init states (0: use rollout success)
+    num_envs: int = 1  # LIBERO: parallel envs of the greedy evaluation (the toy env is batched anyway)
 
 
 @dataclass
@@ -136,6 +140,7 @@ class RunConfig:
     seed: int = 0
     log: str = "csv"  # "csv" | "wandb" | "" (metrics.jsonl only)
     threads: int | None = None
+    device: str = "cpu"  # learner and policy inference ("cuda", "auto"); the simulators stay on the CPU
 
 
 @dataclass
@@ -194,12 +199,15 @@ def _libero() -> RLConfig:
     cfg.env.num_workers = 2
     cfg.env.backend = "process"
     cfg.env.task_suite = "libero_object"
-    cfg.env.max_decisions = 35  # 280 env steps / chunk 8
+    cfg.env.render_mode = "fast"  # as the default offline_bc run's demos and evaluation
+    cfg.algo.num_exec_steps = 2  # each decision runs 2 actions: the default run's replanning interval
+    cfg.env.max_decisions = 140  # LIBERO-Object's 280 env steps / 2
     cfg.algo.gamma = 0.999
     cfg.train.iterations = 20
     cfg.train.minibatch = 64
     cfg.train.actor_lr = 3e-5
     cfg.eval.episodes = 10
+    cfg.eval.num_envs = 2
     cfg.eval.every = 5
     return cfg
 

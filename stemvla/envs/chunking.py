@@ -39,7 +39,7 @@ from torchrl.modules import MultiStepActorWrapper
 
 from stemvla import keys
 
-__all__ = ["ChunkExecutor", "macro_step", "receding_horizon"]
+__all__ = ["ChunkExecutor", "ChunkPrefix", "macro_step", "receding_horizon"]
 
 
 class ChunkExecutor(MultiStepActorWrapper):
@@ -112,6 +112,43 @@ def receding_horizon(
         init_key=init_key,
         replan_interval=replan_interval,
     )
+
+
+class ChunkPrefix(TensorDictModuleBase):
+    """Keep the first ``num_steps`` actions of the chunk, so ``MultiAction`` executes only those.
+
+    The macro-step counterpart of a replanning interval: a policy trained and evaluated with
+    ``replan_interval=m`` acts the same way in RL when its decisions run ``m`` actions, not the whole
+    chunk. Place it after the policy (``TensorDictSequential(policy, ChunkPrefix(m))``); the RL loss
+    reads the denoising chain, which keeps the full chunk, and averages over the same prefix.
+
+    Example:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> td = TensorDict({("vla_action", "chunk"): torch.zeros(3, 8, 7)}, [3])
+        >>> ChunkPrefix(2)(td)["vla_action", "chunk"].shape
+        torch.Size([3, 2, 7])
+    """
+
+    def __init__(self, num_steps: int, *, chunk_key: NestedKey = keys.ACTION_CHUNK) -> None:
+        super().__init__()
+        if int(num_steps) < 1:
+            raise ValueError(f"ChunkPrefix: num_steps must be >= 1, got {num_steps}")
+        self.num_steps = int(num_steps)
+        self.in_keys = [chunk_key]
+        self.out_keys = [chunk_key]
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        key = self.in_keys[0]
+        chunk = tensordict.get(key, None)
+        if chunk is None:
+            raise KeyError(f"ChunkPrefix: expected the policy's chunk at {key!r}, the key is missing")
+        if chunk.shape[-2] < self.num_steps:
+            raise ValueError(
+                f"ChunkPrefix: chunk {key!r} has {chunk.shape[-2]} actions, fewer than num_steps={self.num_steps}"
+            )
+        tensordict.set(key, chunk[..., : self.num_steps, :])
+        return tensordict
 
 
 def macro_step(

@@ -81,9 +81,13 @@ class InferencePolicy(TensorDictModuleBase):
 
     def forward(self, td: TensorDictBase) -> TensorDictBase:
         device = next(self.policy.parameters()).device
+        inputs = td.select(*self.in_keys, strict=False)
+        if inputs.device != device:  # env on the CPU, policy on a GPU: move the inputs, not the env
+            inputs = inputs.to(device)
         with torch.no_grad(), autocast(device, self.amp):
-            self.policy(td)
-        td.set(keys.ACTION_CHUNK, td.get(keys.ACTION_CHUNK).float())
+            self.policy(inputs)
+        chunk = inputs.get(keys.ACTION_CHUNK).float()
+        td.set(keys.ACTION_CHUNK, chunk if td.device is None else chunk.to(td.device))
         return td
 
 

@@ -49,8 +49,11 @@ from stemvla.objectives.rl import ChainActor, DenoisingPPOLoss, add_values, grou
 from stemvla.recipes import common
 
 __all__ = [
+    "DECISION_COUNT",
+    "ENV_STEPS",
     "build_policy",
     "evaluate",
+    "executed_prefix",
     "first_episode_success",
     "main",
     "make_env_factory",
@@ -183,6 +186,20 @@ def toy_behaviour_cloning(policy: nn.Module, cfg: RLConfig, *, steps: int, batch
     return losses
 
 
+def executed_prefix(policy: nn.Module, cfg: RLConfig) -> nn.Module:
+    """``policy`` followed by :class:`~stemvla.envs.chunking.ChunkPrefix` when ``algo.num_exec_steps`` is
+    shorter than the chunk: each decision then runs that many actions in the env (the replanning
+    interval the offline policy was evaluated with), and the loss averages over the same prefix."""
+    from tensordict.nn import TensorDictSequential
+
+    from stemvla.envs.chunking import ChunkPrefix
+
+    m = cfg.algo.num_exec_steps
+    if m is None or m >= policy.config.chunk_size:
+        return policy
+    return TensorDictSequential(policy, ChunkPrefix(m))
+
+
 def _load_offline_bc(path: str) -> nn.Module:
     """The policy of an offline_bc checkpoint or run directory (``BEST``, then ``LATEST``)."""
     return common.load_policy(path)
@@ -237,11 +254,19 @@ def inner_step_counter() -> StepCounter:
     return StepCounter(step_count_key=ENV_STEPS, truncated_key="env_steps_truncated", update_done=False)
 
 
+DECISION_COUNT = "decision_count"  # chunk decisions since reset (the episode limit counts these)
+
+
 def decision_transforms(cfg: RLConfig) -> list:
-    """Chunk macro-step, sparse success reward, episode limit in decisions (after the per-step ones)."""
+    """Chunk macro-step, sparse success reward, episode limit in decisions (after the per-step ones).
+
+    The decision counter has its own key: LIBERO's frame history already keeps a per-step
+    ``"step_count"`` below the macro step, and sharing that key made ``max_decisions`` count
+    simulator steps (episodes cut at 35 of LIBERO-Object's 280 steps)."""
     from stemvla.envs.chunking import macro_step
 
-    return [macro_step(), SuccessReward(), StepCounter(max_steps=cfg.env.max_decisions)]
+    counter = StepCounter(max_steps=cfg.env.max_decisions, step_count_key=DECISION_COUNT)
+    return [macro_step(), SuccessReward(), counter]
 
 
 def libero_init_ids(cfg: RLConfig, split: str) -> list[int]:
@@ -308,6 +333,9 @@ def make_collector(cfg: RLConfig, policy: nn.Module) -> Any:
     per_worker = (e.toy_envs if e.kind == "toy" else 1) * e.max_decisions
     frames = per_worker * e.num_workers
     common_kw: dict[str, Any] = dict(frames_per_batch=frames, total_frames=-1)
+    device = common.resolve_device(cfg.run.device)
+    if device.type != "cpu":  # envs on the CPU, the policy where the learner is, batches back on the CPU
+        common_kw.update(policy_device=device, env_device="cpu", storing_device="cpu")
     if e.backend == "direct":
         if e.num_workers != 1:
             raise ValueError("env.backend='direct' runs one worker; use 'process' for env.num_workers > 1")
@@ -330,7 +358,17 @@ def make_collector(cfg: RLConfig, policy: nn.Module) -> Any:
             raise ImportError(
                 "env.backend='ray' needs `pip install ray` and a cluster (see docs/rl.md)"
             ) from err
-        return Collector(factories, policy, backend="ray", num_collectors=e.num_workers, **common_kw)
+        return Collector(
+            factories,
+            policy,
+            backend="ray",
+            num_collectors=e.num_workers,
+            sync=True,  # on-policy: every batch comes from the weights of the last update
+            ray_init_config={"address": e.ray_address, "ignore_reinit_error": True},
+            remote_configs={"num_cpus": 1, "memory": int(e.ray_worker_memory_gb * 1024**3)},
+            # RayCollector stops at total_frames and reads -1 as "none at all", not "endless"
+            **{**common_kw, "total_frames": frames * (cfg.train.iterations + 1)},
+        )
     raise ValueError(f"env.backend must be 'direct', 'process' or 'ray', got {e.backend!r}")
 
 
@@ -378,31 +416,62 @@ def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, flo
 def evaluate(cfg: RLConfig, policy: nn.Module, *, split: str = "eval", episodes: int | None = None) -> dict:
     """Greedy success on ``split`` (held-out by default): ``{"success", "n", "ci95"}``.
 
-    The toy env runs all episodes as one batch with a fixed seed (the same targets every call, so
-    before/after numbers are paired); LIBERO cycles over the split's init states, one episode each.
+    ``policy`` is the greedy :class:`~stemvla.modules.policy.StemVLAPolicy` (it writes whole chunks).
+    The toy env runs all episodes as one batch with a fixed seed (the same targets and initial noises
+    every call, so before/after numbers are paired). LIBERO runs offline evaluation's protocol
+    (:func:`stemvla.recipes.evaluate.rollout_task`: ``cycle`` over the split's init states from its
+    first, replanning every ``algo.num_exec_steps`` steps, ``eval.num_envs`` parallel envs, seeded by
+    ``run.seed``), so the numbers compare with ``python -m stemvla.recipes.evaluate`` on those states.
     """
     n = cfg.eval.episodes if episodes is None else int(episodes)
     was_training = policy.training
     policy.eval()
     try:
         if cfg.env.kind == "toy":
+            from stemvla.recipes.evaluate import InferencePolicy
+
             env = make_env_factory(cfg, split=split, batch=n)()
             with torch.random.fork_rng():  # the same initial noises x_K at every evaluation
                 torch.manual_seed(cfg.run.seed + 999)
-                roll = env.rollout(cfg.env.max_decisions, policy, break_when_any_done=False)
+                actor = InferencePolicy(
+                    executed_prefix(policy, cfg), amp=False
+                )  # moves CPU inputs to the policy
+                roll = env.rollout(cfg.env.max_decisions, actor, break_when_any_done=False)
             succ = first_episode_success(roll)
         else:
-            env = make_env_factory(cfg, split=split)()
-            results = []
-            for _ in range(n):
-                roll = env.rollout(cfg.env.max_decisions, policy, break_when_any_done=True)
-                results.append(bool(roll.get(("next", keys.SUCCESS)).any()))
-            env.close()
-            succ = torch.tensor(results)
+            with torch.random.fork_rng():
+                succ = torch.tensor([r.success for r in _libero_episodes(cfg, policy, split, n)])
     finally:
         policy.train(was_training)
     k = int(succ.sum())
     return {"success": k / max(n, 1), "n": n, "successes": k, "ci95": list(wilson_interval(k, n))}
+
+
+def _libero_episodes(cfg: RLConfig, policy: nn.Module, split: str, n: int) -> list:
+    from stemvla.configs.train import EvalConfig as Protocol
+    from stemvla.recipes.evaluate import rollout_task
+
+    e = cfg.env
+    ids = libero_init_ids(cfg, split)
+    if n > len(ids):
+        raise common.RecipeError(
+            f"eval: {n} episodes asked on the {split!r} init states, which are only {len(ids)} "
+            f"(ids {ids[0]}..{ids[-1]}, env.eval_init_states={e.eval_init_states})"
+        )
+    protocol = Protocol(
+        suite=e.task_suite,
+        tasks=(e.task_id,),
+        num_episodes=n,
+        init_state_offset=ids[0],
+        max_steps=e.max_env_steps or 0,
+        settle_steps=e.settle_steps,
+        render_mode=e.render_mode,
+        replan_every=cfg.algo.num_exec_steps or policy.config.chunk_size,
+        num_envs=cfg.eval.num_envs,
+        seed=cfg.run.seed,
+        num_videos=0,
+    )
+    return rollout_task(policy, protocol, e.task_id, progress=False)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -531,12 +600,12 @@ def _checkpoint(run_dir: Path, it: int, parts: dict[str, Any], cfg: RLConfig, hi
     return path
 
 
-def _resume(run_dir: Path, parts: dict[str, Any]) -> tuple[int, dict]:
+def _resume(run_dir: Path, parts: dict[str, Any], device: torch.device) -> tuple[int, dict]:
     from safetensors.torch import load_model
 
     ckpt = common.resolve_checkpoint(run_dir, prefer=common.LATEST)
-    load_model(parts["policy"], str(ckpt / common.MODEL_FILE), strict=True)
-    state = torch.load(ckpt / RL_STATE_FILE, weights_only=True)
+    load_model(parts["policy"], str(ckpt / common.MODEL_FILE), strict=True, device=str(device))
+    state = torch.load(ckpt / RL_STATE_FILE, weights_only=True, map_location=device)
     if parts["critic"] is not None:
         parts["critic"].load_state_dict(state["critic"])
         parts["opt_critic"].load_state_dict(state["opt_critic"])
@@ -567,6 +636,12 @@ def _check_config(cfg: RLConfig) -> None:
         (cfg.train.iterations >= 0 and cfg.train.epochs >= 1, "train.iterations >= 0 and train.epochs >= 1"),
         (cfg.train.minibatch >= 1, f"train.minibatch must be >= 1, got {cfg.train.minibatch}"),
         (cfg.eval.episodes >= 1, f"eval.episodes must be >= 1, got {cfg.eval.episodes}"),
+        (cfg.eval.num_envs >= 1, f"eval.num_envs must be >= 1, got {cfg.eval.num_envs}"),
+        (
+            e.kind != "libero" or cfg.eval.episodes <= e.eval_init_states,
+            f"eval.episodes={cfg.eval.episodes} exceeds the {e.eval_init_states} held-out init states "
+            "(env.eval_init_states); raise env.eval_init_states or lower eval.episodes",
+        ),
     ]
     for ok, msg in checks:
         if not ok:
@@ -588,11 +663,13 @@ def train(cfg: RLConfig, *, log_fn: Callable[[dict], None] | None = None) -> dic
     metrics = _Metrics(run_dir, cfg.run.log)
     a, t = cfg.algo, cfg.train
 
+    device = common.resolve_device(cfg.run.device)
     policy = build_policy(cfg, pretrain=not cfg.run.resume)  # resume: the weights come from the checkpoint
-    critic = ValueHead.for_policy(policy, hidden_dim=128) if a.advantage == "gae" else None
+    policy.to(device)
+    critic = ValueHead.for_policy(policy, hidden_dim=128).to(device) if a.advantage == "gae" else None
     chain_actor = ChainActor(policy.actor, a.ft_steps, x0_clip=cfg.model.flow_x0_clip)
-    rollout_policy = policy.with_actor(chain_actor)
-    greedy_policy = policy.with_actor(chain_actor.greedy())
+    rollout_policy = executed_prefix(policy.with_actor(chain_actor), cfg)
+    greedy_policy = policy.with_actor(chain_actor.greedy())  # evaluate() executes its prefix
     loss = DenoisingPPOLoss(
         policy,
         critic,
@@ -609,6 +686,7 @@ def train(cfg: RLConfig, *, log_fn: Callable[[dict], None] | None = None) -> dic
         train_backbone=a.train_backbone,
         x0_clip=cfg.model.flow_x0_clip,
     )
+    loss.to(device)  # its own buffers (clip coefficients); the policy and critic are there already
     opt_actor = torch.optim.AdamW(loss.actor_parameters(), lr=t.actor_lr, weight_decay=t.weight_decay)
     opt_critic = torch.optim.AdamW(loss.critic_parameters(), lr=t.critic_lr) if critic is not None else None
     parts = dict(
@@ -616,7 +694,7 @@ def train(cfg: RLConfig, *, log_fn: Callable[[dict], None] | None = None) -> dic
     )
     it, history = (0, {})
     if cfg.run.resume:
-        it, history = _resume(run_dir, parts)
+        it, history = _resume(run_dir, parts, device)
     if "before" not in history:
         history["before"] = evaluate(cfg, greedy_policy)
         if cfg.eval.train_episodes:
@@ -637,6 +715,7 @@ def train(cfg: RLConfig, *, log_fn: Callable[[dict], None] | None = None) -> dic
     try:
         with common.sigterm_as_interrupt():
             for batch in collector if collector is not None else ():
+                batch = batch.to(device)
                 stats = _rollout_stats(batch)
                 add_values(batch, policy, critic)
                 if not a.bootstrap_truncated:  # a time-out is a failure of the success-within-budget task
@@ -648,7 +727,7 @@ def train(cfg: RLConfig, *, log_fn: Callable[[dict], None] | None = None) -> dic
                     stats["rollout/value_target_std"] = float(data.get("value_target").std())
                     stats["rollout/value_mean"] = float(data.get("state_value").mean())
                 else:
-                    data = group_advantage(batch, mc)
+                    data = group_advantage(batch, mc, step_key=DECISION_COUNT)
                 if data is not None:
                     policy.train()
                     warm = it < t.critic_warmup

@@ -20,7 +20,7 @@ from torchrl.envs import (
 
 from stemvla import keys
 from stemvla._checks import StemVLAInputError
-from stemvla.envs.chunking import macro_step, receding_horizon
+from stemvla.envs.chunking import ChunkPrefix, macro_step, receding_horizon
 from stemvla.envs.state import env_state_to_dataset_state
 from stemvla.envs.transforms import (
     DatasetStateTransform,
@@ -250,6 +250,22 @@ def test_macro_step_executes_chunk_and_sums_reward():
     chunk = td[keys.ACTION_CHUNK].clone()
     chunk[:, -1] = 1.0  # what GripperAction sent
     torch.testing.assert_close(out["reward"], -chunk.norm(dim=-1).sum().reshape(1))
+
+
+def test_chunk_prefix_makes_the_macro_step_run_only_the_prefix():
+    from tensordict.nn import TensorDictSequential
+
+    policy = ChunkPolicy(n=8)
+    env = TransformedEnv(toy(), Compose(StepCounter(), macro_step()))
+    out = env.step(TensorDictSequential(chunk_module(policy), ChunkPrefix(3))(env.reset()))["next"]
+    assert out[keys.STEP_COUNT].item() == 3
+    assert (out[keys.STATE][0] * 100).round().item() == 12  # the third action of the chunk ran last
+    with pytest.raises(ValueError, match="fewer than num_steps=9"):
+        ChunkPrefix(9)(chunk_module(policy)(env.reset()))
+    with pytest.raises(KeyError, match="vla_action"):
+        ChunkPrefix(2)(env.reset())
+    with pytest.raises(ValueError, match="num_steps must be >= 1"):
+        ChunkPrefix(0)
 
 
 def test_macro_step_stops_at_done():

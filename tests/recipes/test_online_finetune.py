@@ -4,6 +4,7 @@ evaluation, and the learnability check (greedy success improves on ToyVLAEnv for
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import json
 import warnings
 
@@ -14,8 +15,11 @@ from stemvla import keys
 from stemvla.configs.rl import rl_config
 from stemvla.recipes import common
 from stemvla.recipes.online_finetune import (
+    DECISION_COUNT,
+    ENV_STEPS,
     build_policy,
     evaluate,
+    executed_prefix,
     first_episode_success,
     libero_init_ids,
     make_env_factory,
@@ -130,6 +134,37 @@ class TestToyRun:
         assert any("train/loss_objective" in r for r in rows)  # some group completed and was trained on
         assert not any("train/loss_critic" in r for r in rows)  # critic-free
 
+    @pytest.mark.skipif(importlib.util.find_spec("ray") is None, reason="needs ray (the dev extra)")
+    def test_ray_backend_runs_and_syncs_weights(self, tmp_path):
+        """Two local ray collector workers: batches come back as [workers, T], training happens and
+        the new weights reach the workers (the second batch is collected with the updated actor)."""
+        import ray
+
+        cfg = _tiny_cfg(
+            tmp_path,
+            **{
+                "env.backend": "ray",
+                "env.num_workers": 2,
+                "env.toy_envs": 4,
+                "run.run_name": "r",
+                "eval.every": 0,
+                "train.critic_warmup": 0,
+                "env.ray_worker_memory_gb": 0.5,
+                "train.minibatch": 1000,  # one minibatch per iteration: its ratio is the on-policy one
+                "train.actor_lr": 0.05,  # a big first update, so stale worker weights would show
+            },
+        )
+        rows = []
+        try:
+            summary = train(cfg, log_fn=rows.append)
+        finally:
+            ray.shutdown()
+        assert summary["iterations"] == 2 and len(rows) == 2
+        assert rows[0]["rollout/episodes"] > 0 and "train/loss_objective" in rows[0]
+        # iteration 2 is collected with the weights of update 1, so its stored log-probs are the
+        # current actor's and its (only) minibatch has ratio 1 (measured with weight sync disabled: ratio_dev 1.0)
+        assert rows[0]["train/ratio_dev"] < 1e-4 and rows[1]["train/ratio_dev"] < 1e-4
+
     def test_eval_is_paired(self):
         cfg = rl_config("quick", **{"eval.episodes": 16})
         with warnings.catch_warnings():
@@ -139,6 +174,63 @@ class TestToyRun:
 
         greedy = policy.with_actor(ChainActor(policy.actor).greedy())
         assert evaluate(cfg, greedy) == evaluate(cfg, greedy)
+
+
+class TestDecisions:
+    def test_a_decision_runs_the_executed_prefix_and_the_limit_counts_decisions(self):
+        from stemvla.objectives.rl import ChainActor
+
+        cfg = rl_config("quick", **{"algo.num_exec_steps": 2, "env.max_decisions": 3})
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            policy = build_policy(cfg, pretrain=False)
+        assert policy.config.chunk_size == 4
+        actor = executed_prefix(policy.with_actor(ChainActor(policy.actor)), cfg)
+        roll = make_env_factory(cfg, batch=6)().rollout(3, actor, break_when_any_done=False)
+        assert roll[keys.ACTION_CHUNK].shape[-2] == 2  # what the env executed
+        assert roll["vla_action", "chain"].shape[-2] == 4  # the loss still sees the whole chunk
+        # toy success needs 2 consecutive steps, so no env finishes inside its first decision
+        assert roll["next", ENV_STEPS][:, 0].flatten().tolist() == [2] * 6
+        assert roll["next", DECISION_COUNT][:, 0].flatten().tolist() == [1] * 6
+        assert bool(roll["next", "done"][:, 2].all())  # the third decision ends every episode
+
+    def test_libero_eval_larger_than_its_split_is_refused(self, tmp_path):
+        cfg = rl_config(
+            "libero", **{"env.eval_init_states": 5, "eval.episodes": 6, "run.out_dir": str(tmp_path)}
+        )
+        with pytest.raises(common.RecipeError, match="eval.episodes=6 exceeds the 5 held-out"):
+            train(cfg)
+
+    @pytest.mark.libero
+    def test_libero_episode_limit_counts_decisions_not_frames(self, tiny_checkpoint):
+        """LIBERO's frame history keeps its own per-step ``step_count``: the decision limit must not
+        read it (it did, and ``max_decisions=35`` ended episodes after 35 simulator steps)."""
+        from stemvla.objectives.rl import ChainActor
+
+        over = {
+            "model.init_from": str(tiny_checkpoint),
+            "env.max_decisions": 3,
+            "env.max_env_steps": 40,
+            "algo.num_exec_steps": 2,
+            "env.eval_init_states": 2,
+            "eval.episodes": 1,
+            "eval.num_envs": 1,
+        }
+        cfg = rl_config("libero", **over)
+        policy = build_policy(cfg)
+        actor = executed_prefix(policy.with_actor(ChainActor(policy.actor)), cfg)
+        env = make_env_factory(cfg, split="train")()
+        try:
+            roll = env.rollout(5, actor, break_when_any_done=True)
+        finally:
+            env.close()
+        assert roll.shape == (3,)
+        assert roll["next", ENV_STEPS].flatten().tolist() == [2, 4, 6]
+        assert roll["next", keys.STEP_COUNT].flatten().tolist() == [2, 4, 6]  # the history's counter
+        assert roll["next", "done"].flatten().tolist() == [False, False, True]
+        greedy = policy.with_actor(ChainActor(policy.actor).greedy())
+        result = evaluate(cfg, greedy)  # offline evaluation's protocol on held-out state 0
+        assert result["n"] == 1 and result == evaluate(cfg, greedy)
 
 
 _FLOW_FLAT = "flow actor: greedy success stays flat on the toy env within this budget (docs/rl.md)"
