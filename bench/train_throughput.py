@@ -10,6 +10,7 @@ peak measured in the same run for the dtype used (fp32 matmul for fp32, bf16 mat
 Example:
     python bench/train_throughput.py                        # tiny + small, all modes
     python bench/train_throughput.py --presets small --steps 5 --batch 32 --threads 2
+    python bench/train_throughput.py --presets small --dtypes fp32 --features cached --graph eager compiled
 """
 
 from __future__ import annotations
@@ -76,7 +77,9 @@ def make_batch(policy, batch: int, cached: bool):
     return td
 
 
-def bench_case(preset: str, bf16: bool, cached: bool, batch: int, steps: int, warmup: int) -> dict:
+def bench_case(
+    preset: str, bf16: bool, cached: bool, batch: int, steps: int, warmup: int, compiled: bool = False
+) -> dict:
     torch.manual_seed(0)
     policy = make_stemvla(preset)
     loss_fn = StemVLALoss(policy)
@@ -92,9 +95,13 @@ def bench_case(preset: str, bf16: bool, cached: bool, batch: int, steps: int, wa
         loss.backward()
         opt.step()
 
-    for _ in range(warmup):
+    flops = count_flops(step)  # eagerly: compiled kernels bypass the counter; the FLOPs are the same
+    if compiled:
+        policy.compile_nets()
+    t0 = time.perf_counter()
+    for _ in range(max(warmup, 2 if compiled else 0)):  # compiled: forward and backward graphs
         step()
-    flops = count_flops(step)
+    warmup_s = time.perf_counter() - t0
     times = []
     for _ in range(steps):
         t = time.perf_counter()
@@ -106,6 +113,8 @@ def bench_case(preset: str, bf16: bool, cached: bool, batch: int, steps: int, wa
         "preset": preset,
         "dtype": "bf16" if bf16 else "fp32",
         "features": "cached" if cached else "recomputed",
+        "graph": "compiled" if compiled else "eager",
+        "warmup_s": warmup_s,
         "batch": batch,
         "samples_per_s": batch / median,
         "best_samples_per_s": batch / best,
@@ -123,6 +132,13 @@ def main() -> None:
     p.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
     p.add_argument("--dtypes", nargs="+", default=["fp32", "bf16"])
     p.add_argument("--features", nargs="+", default=["cached", "recomputed"])
+    p.add_argument(
+        "--graph",
+        nargs="+",
+        default=["eager"],
+        choices=["eager", "compiled"],
+        help="compiled: compile_nets()",
+    )
     args = p.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -136,26 +152,37 @@ def main() -> None:
     )
     rows = []
     for preset in args.presets:
-        for dtype in args.dtypes:
-            for feat in args.features:
-                r = bench_case(preset, dtype == "bf16", feat == "cached", args.batch, args.steps, args.warmup)
-                r["peak_fraction"] = r["achieved_gflops"] * 1e9 / peaks[dtype]
-                rows.append(r)
-                print(
-                    f"  {preset:5s} {dtype} {feat:10s}: {r['samples_per_s']:7.1f} samples/s "
-                    f"({r['gflop_per_step']:.1f} GFLOP/step, {r['achieved_gflops']:.0f} GFLOP/s, "
-                    f"{100 * r['peak_fraction']:.0f}% of peak)",
-                    flush=True,
-                )
+        for graph in args.graph:
+            for dtype in args.dtypes:
+                for feat in args.features:
+                    r = bench_case(
+                        preset,
+                        dtype == "bf16",
+                        feat == "cached",
+                        args.batch,
+                        args.steps,
+                        args.warmup,
+                        compiled=graph == "compiled",
+                    )
+                    r["peak_fraction"] = r["achieved_gflops"] * 1e9 / peaks[dtype]
+                    rows.append(r)
+                    print(
+                        f"  {preset:5s} {graph:8s} {dtype} {feat:10s}: {r['samples_per_s']:7.1f} samples/s "
+                        f"({r['gflop_per_step']:.1f} GFLOP/step, {r['achieved_gflops']:.0f} GFLOP/s, "
+                        f"{100 * r['peak_fraction']:.0f}% of peak, warm-up {r['warmup_s']:.0f} s)",
+                        flush=True,
+                    )
     print()
     print(
-        "| preset | dtype | frozen features | batch | samples/s (median) | GFLOP/step | GFLOP/s (best) | % of matmul peak |"
+        "| preset | graph | dtype | frozen features | batch | samples/s (median) | GFLOP/step | GFLOP/s (best) "
+        "| % of matmul peak | warm-up s |"
     )
-    print("|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         print(
-            f"| {r['preset']} | {r['dtype']} | {r['features']} | {r['batch']} | {r['samples_per_s']:.1f} "
-            f"| {r['gflop_per_step']:.1f} | {r['achieved_gflops']:.0f} | {100 * r['peak_fraction']:.0f}% |"
+            f"| {r['preset']} | {r['graph']} | {r['dtype']} | {r['features']} | {r['batch']} | "
+            f"{r['samples_per_s']:.1f} | {r['gflop_per_step']:.1f} | {r['achieved_gflops']:.0f} | "
+            f"{100 * r['peak_fraction']:.0f}% | {r['warmup_s']:.0f} |"
         )
 
 

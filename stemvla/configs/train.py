@@ -125,6 +125,7 @@ class TrainConfig:
         False  # bf16 autocast; on these CPUs fp32 trains `small` 1.35x faster (bench/train_throughput.py)
     )
     threads: int = 0  # torch threads per process; 0: auto (1 when the cores are oversubscribed)
+    compile: bool = False  # torch.compile the blocks' tensor nets (StemVLAPolicy.compile_nets)
     out_dir: str = "runs"
     run_name: str = ""  # default: <preset>-<model>-<actor>-<time>
     init_from: str = ""  # checkpoint (dir) to initialise the weights from (fine-tuning)

@@ -162,6 +162,32 @@ class StemVLAPolicy(TensorDictModuleBase):
         self.action_normalizer = action
         self.state_normalizer = state
 
+    def compile_nets(self, **compile_kwargs: Any) -> StemVLAPolicy:
+        """``torch.compile`` each block's tensor-level network in place (``nn.Module.compile``).
+
+        The TensorDict glue (key routing, checks) stays eager, so there are no graph breaks inside
+        the compiled parts, and the state-dict keys do not change (checkpoints load either way). On
+        these CPUs inductor fuses the many small element-wise ops around `small`'s small matmuls
+        (``bench/train_throughput.py --graph eager compiled``); the first steps pay the compilation.
+
+        Example:
+            >>> p = make_stemvla("tiny").compile_nets()  # doctest: +SKIP
+        """
+        for net in self.tensor_nets():
+            net.compile(**compile_kwargs)
+        return self
+
+    def tensor_nets(self) -> list[nn.Module]:
+        """The plain ``nn.Module`` networks inside the TensorDict blocks, actor and heads."""
+        nets: list[nn.Module] = []
+        for block in self.encoder.module:
+            nets += list(block.children())
+        nets += list(self.actor.children())
+        for head in (self.geometry_head, self.image_head):
+            if head is not None:
+                nets += list(head.children())
+        return nets
+
     def parameter_counts(self) -> dict[str, tuple[int, int]]:
         """``{block: (trainable, frozen)}`` parameter counts."""
         blocks: dict[str, nn.Module | None] = {

@@ -369,6 +369,8 @@ def train(cfg: TrainConfig, info: DistInfo) -> dict[str, Any]:
     if cfg.init_from:
         _init_from(policy, cfg.init_from)
     policy.to(device)
+    if cfg.compile:
+        policy.compile_nets()  # in place, same state-dict keys; final_eval loads an eager copy
     loss_module = StemVLALoss(
         policy,
         action_coeff=cfg.optim.action_coeff,

@@ -153,3 +153,21 @@ def test_paper_preset_builds_on_meta():
     counts = policy.parameter_counts()
     assert counts["backbone"][0] > 250e6
     assert counts["history_encoder"][1] > 900e6  # frozen VGGT-1B aggregator
+
+
+@pytest.mark.slow  # compiling the five encoder nets takes ~1 min on 2 cores
+def test_compile_nets_covers_every_trainable_parameter_and_keeps_the_state_dict():
+    torch.manual_seed(0)
+    policy = make_stemvla("tiny")
+    in_nets = {id(p) for net in policy.tensor_nets() for p in net.parameters()}
+    missed = [n for n, p in policy.named_parameters() if p.requires_grad and id(p) not in in_nets]
+    assert missed == []  # nothing that trains is left out of compilation
+    td = synthetic_batch(policy.config, batch_size=2)
+    with torch.no_grad():
+        eager = policy.encode(td.clone()).get(keys.LATENT_ACTION)
+    names = list(policy.state_dict())
+    policy.compile_nets()
+    assert list(policy.state_dict()) == names  # in-place compile: checkpoints load either way
+    with torch.no_grad():
+        compiled = policy.encode(td.clone()).get(keys.LATENT_ACTION)
+    torch.testing.assert_close(compiled, eager, rtol=1e-4, atol=1e-5)
