@@ -166,9 +166,10 @@ class StemVLAPolicy(TensorDictModuleBase):
         """``torch.compile`` each block's tensor-level network in place (``nn.Module.compile``).
 
         The TensorDict glue (key routing, checks) stays eager, so there are no graph breaks inside
-        the compiled parts, and the state-dict keys do not change (checkpoints load either way). On
-        these CPUs inductor fuses the many small element-wise ops around `small`'s small matmuls
-        (``bench/train_throughput.py --graph eager compiled``); the first steps pay the compilation.
+        the compiled parts, and the state-dict keys do not change (checkpoints load either way). The
+        first steps pay the compilation (~100 s for `small` on 2 cores). Measured on these CPUs it does
+        not speed up `small` training (``bench/train_throughput.py --graph eager compiled``,
+        docs/training.md); it is there for GPUs and larger presets.
 
         Example:
             >>> p = make_stemvla("tiny").compile_nets()  # doctest: +SKIP
