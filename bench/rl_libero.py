@@ -97,17 +97,20 @@ def run(init_from: str, profile: str, out_dir: str, **overrides: Any) -> dict[st
     return summary
 
 
+def _ci(result: dict[str, Any]) -> str:
+    return f"[{result['ci95'][0]:.2f}, {result['ci95'][1]:.2f}]"
+
+
 def table(summary: dict[str, Any]) -> str:
     b, a, rows = summary["before"], summary["after"], summary["rollouts"]
     q = max(1, len(rows) // 4)
-    ci = lambda r: f"[{r['ci95'][0]:.2f}, {r['ci95'][1]:.2f}]"  # noqa: E731
     return "\n".join(
         [
             "| held-out before [95% CI] | held-out after [95% CI] | rollout success, first / last quarter "
             "| iterations | episodes | wall min |",
             "|---|---|---|---|---|---|",
-            f"| {b['success']:.2f} ({b['successes']}/{b['n']}) {ci(b)} | "
-            f"{a['success']:.2f} ({a['successes']}/{a['n']}) {ci(a)} | "
+            f"| {b['success']:.2f} ({b['successes']}/{b['n']}) {_ci(b)} | "
+            f"{a['success']:.2f} ({a['successes']}/{a['n']}) {_ci(a)} | "
             f"{_pooled(rows[:q])} / {_pooled(rows[-q:])} | {summary['iterations']} | "
             f"{int(sum(e for _, e, _ in rows))} | {summary['wall_s'] / 60:.1f} |",
         ]

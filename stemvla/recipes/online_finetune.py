@@ -433,9 +433,8 @@ def evaluate(cfg: RLConfig, policy: nn.Module, *, split: str = "eval", episodes:
             env = make_env_factory(cfg, split=split, batch=n)()
             with torch.random.fork_rng():  # the same initial noises x_K at every evaluation
                 torch.manual_seed(cfg.run.seed + 999)
-                actor = InferencePolicy(
-                    executed_prefix(policy, cfg), amp=False
-                )  # moves CPU inputs to the policy
+                # InferencePolicy moves the env's CPU inputs to the policy's device
+                actor = InferencePolicy(executed_prefix(policy, cfg), amp=False)
                 roll = env.rollout(cfg.env.max_decisions, actor, break_when_any_done=False)
             succ = first_episode_success(roll)
         else:
@@ -447,17 +446,24 @@ def evaluate(cfg: RLConfig, policy: nn.Module, *, split: str = "eval", episodes:
     return {"success": k / max(n, 1), "n": n, "successes": k, "ci95": list(wilson_interval(k, n))}
 
 
+def _check_libero_episodes(cfg: RLConfig, split: str, n: int) -> list[int]:
+    """The split's init-state ids; a :class:`RecipeError` if ``n`` episodes (one per state) do not fit."""
+    ids = libero_init_ids(cfg, split)
+    if n > len(ids):
+        raise common.RecipeError(
+            f"eval: {n} episodes asked on the {split!r} init states, which are only {len(ids)} "
+            f"(ids {ids[0]}..{ids[-1]}, env.eval_init_states={cfg.env.eval_init_states}); "
+            "raise or lower env.eval_init_states, or lower the episodes"
+        )
+    return ids
+
+
 def _libero_episodes(cfg: RLConfig, policy: nn.Module, split: str, n: int) -> list:
     from stemvla.configs.train import EvalConfig as Protocol
     from stemvla.recipes.evaluate import rollout_task
 
     e = cfg.env
-    ids = libero_init_ids(cfg, split)
-    if n > len(ids):
-        raise common.RecipeError(
-            f"eval: {n} episodes asked on the {split!r} init states, which are only {len(ids)} "
-            f"(ids {ids[0]}..{ids[-1]}, env.eval_init_states={e.eval_init_states})"
-        )
+    ids = _check_libero_episodes(cfg, split, n)
     protocol = Protocol(
         suite=e.task_suite,
         tasks=(e.task_id,),
@@ -637,15 +643,13 @@ def _check_config(cfg: RLConfig) -> None:
         (cfg.train.minibatch >= 1, f"train.minibatch must be >= 1, got {cfg.train.minibatch}"),
         (cfg.eval.episodes >= 1, f"eval.episodes must be >= 1, got {cfg.eval.episodes}"),
         (cfg.eval.num_envs >= 1, f"eval.num_envs must be >= 1, got {cfg.eval.num_envs}"),
-        (
-            e.kind != "libero" or cfg.eval.episodes <= e.eval_init_states,
-            f"eval.episodes={cfg.eval.episodes} exceeds the {e.eval_init_states} held-out init states "
-            "(env.eval_init_states); raise env.eval_init_states or lower eval.episodes",
-        ),
     ]
     for ok, msg in checks:
         if not ok:
             raise common.RecipeError(msg)
+    if e.kind == "libero":  # before the run dir fills: both evaluations need one init state per episode
+        _check_libero_episodes(cfg, "eval", cfg.eval.episodes)
+        _check_libero_episodes(cfg, "train", cfg.eval.train_episodes)
     if e.backend == "ray" and importlib.util.find_spec("ray") is None:
         raise common.RecipeError(
             "env.backend=ray needs `pip install ray` and a running cluster (see docs/rl.md)"

@@ -198,8 +198,11 @@ class TestDecisions:
         cfg = rl_config(
             "libero", **{"env.eval_init_states": 5, "eval.episodes": 6, "run.out_dir": str(tmp_path)}
         )
-        with pytest.raises(common.RecipeError, match="eval.episodes=6 exceeds the 5 held-out"):
+        with pytest.raises(
+            common.RecipeError, match="6 episodes asked on the 'eval' init states, which are only 5"
+        ):
             train(cfg)
+        assert not any(tmp_path.iterdir())  # refused before the run directory was made
 
     @pytest.mark.libero
     def test_libero_episode_limit_counts_decisions_not_frames(self, tiny_checkpoint):
