@@ -3,7 +3,8 @@
 For each preset (``tiny``, ``small``), compute dtype (fp32, bf16 autocast) and frozen-feature mode
 (``cached``: the VGGT features of history and future frames come precomputed in the batch, as the
 offline_bc recipe does; ``recomputed``: the frozen VGGT encoder runs on raw frames every step), time
-full training steps (forward, backward, AdamW) on a synthetic batch. FLOPs per step are counted once
+full training steps as offline_bc runs them (forward, backward, gradient clipping, the recipe's fused
+AdamW) on a synthetic batch. FLOPs per step are counted once
 with ``torch.utils.flop_counter.FlopCounterMode``; the achieved FLOP/s is divided by the dense matmul
 peak measured in the same run for the dtype used (fp32 matmul for fp32, bf16 matmul for bf16).
 
@@ -20,10 +21,12 @@ import time
 from contextlib import nullcontext
 
 import torch
-from torch.utils.flop_counter import FlopCounterMode
+from torch.utils.flop_counter import FlopCounterMode, sdpa_flop_count
 
 from stemvla import keys, make_stemvla
+from stemvla.configs.train import train_config
 from stemvla.objectives import StemVLALoss, total_loss
+from stemvla.recipes.offline_bc import make_optimizer
 from stemvla.synthetic import synthetic_batch
 
 
@@ -56,9 +59,33 @@ class _NoModules:
         return None
 
 
+def _sdpa_cpu_flops(query, key, value, *args, **kwargs) -> int:
+    return sdpa_flop_count(query, key, value)
+
+
+def _sdpa_cpu_backward_flops(grad_out, query, key, value, *args, **kwargs) -> int:
+    # model FLOPs (PaLM's MFU convention): backward = 2x forward; the kernel's recomputation of
+    # the attention scores is not counted (torch's sdpa_backward_flop_count would add it)
+    return 2 * sdpa_flop_count(query, key, value)
+
+
+# FlopCounterMode has formulas for the CUDA attention kernels only: without these two entries the
+# CPU flash-attention forward and backward count as 0 FLOPs (~8% of a `small` step).
+_CPU_ATTENTION_FLOPS = {
+    torch.ops.aten._scaled_dot_product_flash_attention_for_cpu: _sdpa_cpu_flops,
+    torch.ops.aten._scaled_dot_product_flash_attention_for_cpu_backward: _sdpa_cpu_backward_flops,
+}
+
+
 def count_flops(fn) -> int:
-    """Total FLOPs of ``fn()`` (forward and backward) counted by ``FlopCounterMode``."""
-    counter = FlopCounterMode(display=False)
+    """Total FLOPs of ``fn()`` (forward and backward) counted by ``FlopCounterMode``.
+
+    Example:
+        >>> q = torch.randn(1, 1, 4, 8)
+        >>> count_flops(lambda: torch.nn.functional.scaled_dot_product_attention(q, q, q))
+        512
+    """
+    counter = FlopCounterMode(display=False, custom_mapping=_CPU_ATTENTION_FLOPS)
     counter.mod_tracker = _NoModules()
     with counter:
         fn()
@@ -83,8 +110,7 @@ def bench_case(
     torch.manual_seed(0)
     policy = make_stemvla(preset)
     loss_fn = StemVLALoss(policy)
-    params = [p for p in policy.parameters() if p.requires_grad]
-    opt = torch.optim.AdamW(params, lr=1e-4)
+    opt = make_optimizer(policy, train_config("default"))  # the recipe's: two groups, fused AdamW
     td = make_batch(policy, batch, cached)
     ctx = (lambda: torch.autocast("cpu", dtype=torch.bfloat16)) if bf16 else nullcontext
 
@@ -93,6 +119,7 @@ def bench_case(
             loss = total_loss(loss_fn(td))
         opt.zero_grad(set_to_none=True)
         loss.backward()
+        torch.nn.utils.clip_grad_norm_(policy.parameters(), 1.0)  # as the recipe does
         opt.step()
 
     flops = count_flops(step)  # eagerly: compiled kernels bypass the counter; the FLOPs are the same

@@ -106,6 +106,12 @@ def build_attention_mask(
     return allowed
 
 
+# GPT-2's "gelu_new" is the tanh-approximate GELU written as five Python-level ops; "gelu_pytorch_tanh"
+# is the same function as one fused kernel (equal to ~1e-7). On 2 CPU cores it makes a `small`
+# training step ~6% faster (bench/train_throughput.py); pretrained GPT-2 weights load unchanged.
+_GELU = "gelu_pytorch_tanh"
+
+
 class StemBackboneNet(nn.Module):
     """Tensor-level backbone: token groups in, ``(geometry_latents, action_latents)`` out."""
 
@@ -115,7 +121,9 @@ class StemBackboneNet(nn.Module):
 
         self.config = config
         if config.pretrained is not None:
-            self.gpt2 = GPT2Model.from_pretrained(config.pretrained, attn_implementation="sdpa")
+            self.gpt2 = GPT2Model.from_pretrained(
+                config.pretrained, attn_implementation="sdpa", activation_function=_GELU
+            )
             if self.gpt2.config.n_embd != config.hidden_size:
                 raise ValueError(
                     f"StemBackbone: pretrained GPT-2 {config.pretrained!r} has n_embd="
@@ -133,6 +141,7 @@ class StemBackboneNet(nn.Module):
                 resid_pdrop=config.dropout,
                 embd_pdrop=config.dropout,
                 attn_pdrop=config.dropout,
+                activation_function=_GELU,
             )
             gcfg._attn_implementation = "sdpa"
             self.gpt2 = GPT2Model(gcfg)

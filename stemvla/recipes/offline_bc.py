@@ -57,6 +57,7 @@ from stemvla.recipes.common import (
     check_compatible,
     close_distributed,
     configure_threads,
+    fused_adamw_ok,
     generator_state,
     init_distributed,
     latest_run_dir,
@@ -218,7 +219,9 @@ def make_optimizer(policy: nn.Module, cfg: TrainConfig) -> torch.optim.Optimizer
         {"params": [p for p in trainable if id(p) not in head], "lr": cfg.optim.lr, "name": "backbone"},
         {"params": [p for p in trainable if id(p) in head], "lr": cfg.optim.head_lr, "name": "action_head"},
     ]
-    return torch.optim.AdamW(groups, betas=cfg.optim.betas, weight_decay=cfg.optim.weight_decay)
+    return torch.optim.AdamW(
+        groups, betas=cfg.optim.betas, weight_decay=cfg.optim.weight_decay, fused=fused_adamw_ok(trainable)
+    )
 
 
 def make_scheduler(optimizer: torch.optim.Optimizer, total_steps: int, cfg: TrainConfig) -> Any:

@@ -174,7 +174,8 @@ def toy_behaviour_cloning(policy: nn.Module, cfg: RLConfig, *, steps: int, batch
 
     gen = torch.Generator().manual_seed(cfg.run.seed + 123)
     loss_fn = StemVLALoss(policy)
-    opt = torch.optim.AdamW([p for p in policy.parameters() if p.requires_grad], lr=cfg.model.toy_bc_lr)
+    params = [p for p in policy.parameters() if p.requires_grad]
+    opt = torch.optim.AdamW(params, lr=cfg.model.toy_bc_lr, fused=common.fused_adamw_ok(params))
     losses = []
     policy.train()
     for _ in range(int(steps)):
@@ -691,8 +692,16 @@ def train(cfg: RLConfig, *, log_fn: Callable[[dict], None] | None = None) -> dic
         x0_clip=cfg.model.flow_x0_clip,
     )
     loss.to(device)  # its own buffers (clip coefficients); the policy and critic are there already
-    opt_actor = torch.optim.AdamW(loss.actor_parameters(), lr=t.actor_lr, weight_decay=t.weight_decay)
-    opt_critic = torch.optim.AdamW(loss.critic_parameters(), lr=t.critic_lr) if critic is not None else None
+    actor_params = list(loss.actor_parameters())
+    opt_actor = torch.optim.AdamW(
+        actor_params, lr=t.actor_lr, weight_decay=t.weight_decay, fused=common.fused_adamw_ok(actor_params)
+    )
+    opt_critic = None
+    if critic is not None:
+        critic_params = list(loss.critic_parameters())
+        opt_critic = torch.optim.AdamW(
+            critic_params, lr=t.critic_lr, fused=common.fused_adamw_ok(critic_params)
+        )
     parts = dict(
         policy=policy, critic=critic, chain_actor=chain_actor, opt_actor=opt_actor, opt_critic=opt_critic
     )
