@@ -96,6 +96,7 @@ class AlgoConfig:
     bootstrap_truncated: bool = False  # False: a time-out ends the return (failure), no V(s') bootstrap
     grpo_size: int = 8
     ft_steps: int | None = None  # fine-tuned last denoising steps (None: all)
+    explore_frozen: bool = True  # exploration noise in the frozen steps too (False: their means only)
     num_exec_steps: int | None = None  # executed chunk prefix (None: the whole chunk)
     clip_epsilon: float = 0.01
     clip_epsilon_base: float | None = None

@@ -193,7 +193,7 @@ def _default() -> TrainConfig:
     cfg.data.image_shift = 6
     cfg.optim.batch_size = 32
     cfg.optim.epochs = 0.0
-    cfg.optim.max_steps = 2500
+    cfg.optim.max_steps = 3000  # 88% [76, 94] on the 50 init states; 2500 gave 76% (docs/training.md)
     cfg.checkpoint_every = 500
     cfg.val_every = 500
     cfg.select_by = "last"

@@ -139,6 +139,11 @@ class ChainActor(TensorDictModuleBase):
     Keyword Args:
         deterministic: default sampling mode (see :meth:`greedy`).
         x0_clip: flow actor only, see :func:`rl_transition` (pass the same value to the loss).
+        explore_frozen: inject the exploration noise in the frozen steps too (DPPO, the default).
+            ``False``: the frozen steps follow their transition means (for the flow actor and a DDIM
+            ``rl_eta=0`` the greedy sampler's own path) and only the fine-tuned steps explore, so the
+            rollouts the loss learns from start where the greedy policy's last steps start. Their
+            recorded log-probs are then those of the mean (unused by the loss).
 
     Example:
         >>> import torch
@@ -157,10 +162,12 @@ class ChainActor(TensorDictModuleBase):
         *,
         deterministic: bool = False,
         x0_clip: float | None = None,
+        explore_frozen: bool = True,
     ) -> None:
         super().__init__()
         self.deterministic = bool(deterministic)
         self.x0_clip = x0_clip
+        self.explore_frozen = bool(explore_frozen)
         if not isinstance(actor, _ChunkActor):
             raise TypeError(f"ChainActor needs a DiTActor or FlowMatchingActor, got {type(actor).__name__}")
         total = actor.num_inference_steps
@@ -235,10 +242,11 @@ class ChainActor(TensorDictModuleBase):
         chain, log_probs = [x], []
         steps = actor.num_inference_steps
         for k in range(steps):
-            src = self.frozen if (self.frozen is not None and k < self.first_ft_step) else actor
+            frozen_step = k < self.first_ft_step
+            src = self.frozen if (self.frozen is not None and frozen_step) else actor
             kk = torch.full((m,), k, dtype=torch.long, device=device)
             loc, scale = rl_transition(src, x, kk, c, grids[id(src)], self.x0_clip)
-            if deterministic:
+            if deterministic or (frozen_step and not self.explore_frozen):
                 x = loc
             else:
                 z = actor._randn((m, n, a), generator, device, dtype)

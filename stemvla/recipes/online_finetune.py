@@ -672,7 +672,9 @@ def train(cfg: RLConfig, *, log_fn: Callable[[dict], None] | None = None) -> dic
     policy = build_policy(cfg, pretrain=not cfg.run.resume)  # resume: the weights come from the checkpoint
     policy.to(device)
     critic = ValueHead.for_policy(policy, hidden_dim=128).to(device) if a.advantage == "gae" else None
-    chain_actor = ChainActor(policy.actor, a.ft_steps, x0_clip=cfg.model.flow_x0_clip)
+    chain_actor = ChainActor(
+        policy.actor, a.ft_steps, x0_clip=cfg.model.flow_x0_clip, explore_frozen=a.explore_frozen
+    )
     rollout_policy = executed_prefix(policy.with_actor(chain_actor), cfg)
     greedy_policy = policy.with_actor(chain_actor.greedy())  # evaluate() executes its prefix
     loss = DenoisingPPOLoss(

@@ -20,6 +20,7 @@ from stemvla.objectives.rl import (
     add_values,
     chain_dist,
     group_advantage,
+    rl_transition,
 )
 
 ACTORS = ["dit", "flow", "flow_sde"]
@@ -76,6 +77,33 @@ class TestChainActor:
         # without frozen steps, greedy = the actor's own inference sampler (DDIM eta=0 / Euler ODE)
         ref = actor.sample(td[keys.LATENT_ACTION], seed=1)["chunk"]
         torch.testing.assert_close(ChainActor(actor).greedy()(td.clone(), seed=1)[keys.ACTION_CHUNK], ref)
+
+    @pytest.mark.parametrize("kind", ["dit", "flow"])
+    def test_explore_frozen_false_explores_only_the_fine_tuned_steps(self, kind):
+        actor = _actor(kind) if kind == "flow" else _actor(kind).get_new_version(rl_eta=0.0)
+        cond = torch.randn(5, 2, 8)
+        ca = ChainActor(actor, ft_steps=2, explore_frozen=False, x0_clip=1.5)
+        out = ca.sample(cond, seed=0)
+        k0 = ca.first_ft_step
+        dist, x_next = chain_dist(actor, cond, out["chain"], slice(None, k0), 1.5)
+        torch.testing.assert_close(x_next, dist.loc)  # frozen steps: exactly their means
+        dist_ft, x_ft = chain_dist(actor, cond, out["chain"], slice(k0, None), 1.5)
+        assert (x_ft - dist_ft.loc).abs().mean() > 0.01  # they explore (the last step is clamped)
+        # the frozen part is the greedy sampler's path: same x_K, same means up to the first
+        # fine-tuned step, so greedy's output is that chain's deterministic continuation
+        greedy = ca.sample(cond, seed=0, deterministic=True)["chunk"]
+        x = out["chain"][:, k0]
+        grid = actor._grid(True, x.device, x.dtype)
+        for k in range(k0, actor.num_inference_steps):
+            kk = torch.full((5,), k, dtype=torch.long)
+            x = rl_transition(actor, x, kk, cond, grid, 1.5)[0]
+        if actor.clip_sample is not None:
+            x = x.clamp(-actor.clip_sample, actor.clip_sample)
+        torch.testing.assert_close(x, greedy)
+        # the default (DPPO) explores in every step
+        explored = ChainActor(actor, ft_steps=2, x0_clip=1.5).sample(cond, seed=0)["chain"]
+        d_all, x_all = chain_dist(actor, cond, explored, slice(None, k0), 1.5)
+        assert (x_all - d_all.loc).abs().mean() > 0.01
 
     def test_bad_ft_steps(self):
         with pytest.raises(ValueError, match="ft_steps"):
