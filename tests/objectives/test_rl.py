@@ -299,3 +299,55 @@ class TestAdvantages:
 if __name__ == "__main__":
     args, unknown = argparse.ArgumentParser().parse_known_args()
     pytest.main([__file__, "--capture", "no", "--exitfirst"] + unknown)
+
+
+def _bandit_greedy_success(actor, ca, cond, target) -> float:
+    chunk = ca.sample(cond, deterministic=True, seed=123)["chunk"]
+    return float(((chunk - target).abs().amax(-1) < 0.25)[:, :2].all(-1).float().mean())
+
+
+@pytest.mark.parametrize("kind", ["dit", "flow"])
+def test_sparse_reward_bandit_learns_with_each_actor(kind):
+    """Sampler + DenoisingPPOLoss alone, without env or backbone: BC each actor to a target shifted
+    by +0.3 (greedy success 0), then PPO on a sparse success reward (the first two executed actions
+    within 0.25 of the target) must bring greedy success up. Both actors learn here, so the flow
+    actor's flat ToyVLAEnv result (docs/rl.md) is not a broken flow log-prob or sampler."""
+    from stemvla.objectives import DiffusionActionLoss, FlowMatchingActionLoss
+
+    torch.manual_seed(0)
+    common = dict(cond_dim=16, chunk_len=4, action_dim=2, hidden_dim=32, depth=2, clip_sample=1.5)
+    if kind == "dit":
+        actor, bc_cls, x0_clip = DiTActor(**common, rl_eta=0.0, min_std=0.1), DiffusionActionLoss, None
+    else:
+        actor, bc_cls, x0_clip = (
+            FlowMatchingActor(**common, noise_std=0.05, min_std=0.05),
+            FlowMatchingActionLoss,
+            1.5,
+        )
+    cond = torch.randn(64, 1, 16)
+    target = (0.8 * torch.tanh(cond[:, 0, :2]))[:, None].expand(64, 4, 2)
+    bc = bc_cls(actor)
+    opt = torch.optim.Adam(actor.parameters(), lr=2e-3)
+    for _ in range(200):
+        out = bc(TensorDict({keys.LATENT_ACTION: cond, keys.ACTION_CHUNK: target + 0.3}, [64]))
+        loss = sum(v for k, v in out.items() if k.startswith("loss_"))
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    ca = ChainActor(actor, x0_clip=x0_clip)
+    ppo = DenoisingPPOLoss(_Holder(actor), clip_epsilon=0.05, x0_clip=x0_clip)
+    before = _bandit_greedy_success(actor, ca, cond, target)
+    opt = torch.optim.Adam(actor.parameters(), lr=3e-4)
+    for it in range(10):
+        td = TensorDict({keys.LATENT_ACTION: cond.repeat(8, 1, 1)}, [512])
+        ca(td, seed=it)
+        hit = (td[keys.ACTION_CHUNK] - target.repeat(8, 1, 1)).abs().amax(-1) < 0.25
+        td["advantage"] = hit[:, :2].all(-1).float()[:, None]
+        for _ in range(4):
+            for mb in torch.randperm(512).split(128):
+                loss = ppo(td[mb])["loss_objective"]
+                opt.zero_grad()
+                loss.backward()
+                opt.step()
+    after = _bandit_greedy_success(actor, ca, cond, target)
+    assert before <= 0.2 and after >= before + 0.5, (before, after)
