@@ -343,6 +343,8 @@ def make_collector(cfg: RLConfig, policy: nn.Module) -> Any:
         return Collector(make_env_factory(cfg)(), policy, auto_register_policy_transforms=False, **common_kw)
     factories = [make_env_factory(cfg, worker=i) for i in range(e.num_workers)]
     if e.backend == "process":
+        from torchrl.weight_update import SharedMemWeightSyncScheme
+
         return Collector(
             factories,
             policy,
@@ -350,6 +352,9 @@ def make_collector(cfg: RLConfig, policy: nn.Module) -> Any:
             num_collectors=e.num_workers,
             sync=True,
             auto_register_policy_transforms=False,
+            # workers keep a private copy that only update_policy_weights_() (after each PPO update)
+            # replaces, so no rollout reads half-updated weights (torchrl's default from v0.16)
+            weight_sync_schemes={"policy": SharedMemWeightSyncScheme(atomic=True)},
             **common_kw,
         )
     if e.backend == "ray":

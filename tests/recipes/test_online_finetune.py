@@ -134,6 +134,28 @@ class TestToyRun:
         assert any("train/loss_objective" in r for r in rows)  # some group completed and was trained on
         assert not any("train/loss_critic" in r for r in rows)  # critic-free
 
+    def test_process_backend_syncs_weights(self, tmp_path):
+        """Two worker processes: the batch after an update is collected with the updated actor
+        (ratio 1 on its only minibatch), through the atomic shared-memory weight sync."""
+        cfg = _tiny_cfg(
+            tmp_path,
+            **{
+                "env.backend": "process",
+                "env.num_workers": 2,
+                "env.toy_envs": 4,
+                "run.run_name": "p",
+                "eval.every": 0,
+                "train.critic_warmup": 0,
+                "train.minibatch": 1000,  # one minibatch per iteration: its ratio is the on-policy one
+                "train.actor_lr": 0.05,  # a big first update, so stale worker weights would show
+            },
+        )
+        rows = []
+        summary = train(cfg, log_fn=rows.append)
+        assert summary["iterations"] == 2 and len(rows) == 2
+        assert rows[0]["rollout/episodes"] > 0
+        assert rows[0]["train/ratio_dev"] < 1e-4 and rows[1]["train/ratio_dev"] < 1e-4
+
     @pytest.mark.skipif(importlib.util.find_spec("ray") is None, reason="needs ray (the dev extra)")
     def test_ray_backend_runs_and_syncs_weights(self, tmp_path):
         """Two local ray collector workers: batches come back as [workers, T], training happens and
