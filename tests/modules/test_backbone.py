@@ -117,3 +117,13 @@ def test_gradients_flow_to_inputs_and_queries():
 def test_bad_input(mutate, match):
     with pytest.raises(StemVLAInputError, match=match):
         _backbone()(mutate(_td()))
+
+
+def test_gpt2_mlp_uses_the_fused_tanh_gelu_equal_to_gelu_new():
+    from transformers.activations import ACT2FN
+
+    backbone = StemBackbone(StemBackboneConfig(hidden_size=32, num_layers=1, num_heads=2))
+    act = backbone.net.gpt2.h[0].mlp.act
+    assert backbone.net.gpt2.config.activation_function == "gelu_pytorch_tanh"
+    x = torch.linspace(-6, 6, 1001)
+    torch.testing.assert_close(act(x), ACT2FN["gelu_new"](x), rtol=0, atol=1e-6)

@@ -255,3 +255,12 @@ def test_busy_cores_sees_a_spinning_process() -> None:
     finally:
         spinner.kill()
         spinner.wait()
+
+
+def test_optimizer_is_the_fused_two_group_adamw():
+    policy = make_stemvla("tiny")
+    opt = offline_bc.make_optimizer(policy, train_config("quick"))
+    assert opt.defaults["fused"] is True
+    assert [g["name"] for g in opt.param_groups] == ["backbone", "action_head"]
+    assert not offline_bc.fused_adamw_ok([torch.zeros(2, device="meta", requires_grad=True)])
+    assert not offline_bc.fused_adamw_ok([])
