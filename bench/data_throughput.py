@@ -12,6 +12,7 @@ Example:
 from __future__ import annotations
 
 import argparse
+import itertools
 import tempfile
 import time
 from pathlib import Path
@@ -20,6 +21,7 @@ import torch
 from tensordict import TensorDict
 
 from stemvla import keys
+from stemvla.data.augment import RandomShift
 from stemvla.data.feature_cache import precompute_frame_features
 from stemvla.data.frames import Episode, FrameTable
 from stemvla.data.replay_buffer import make_replay_buffer
@@ -70,6 +72,9 @@ def main() -> None:
     p.add_argument("--batch-sizes", type=int, nargs="+", default=[32, 64, 256])
     p.add_argument("--threads", type=int, nargs="+", default=[1, 2])
     p.add_argument("--feature-shape", type=int, nargs=2, default=[64, 256], metavar=("P", "C"))
+    p.add_argument(
+        "--shifts", type=int, nargs="+", default=[0], help="random-shift pads in pixels (offline_bc uses 6)"
+    )
     p.add_argument("--seconds", type=float, default=3.0)
     p.add_argument("--scratch", type=Path, default=None)
     args = p.parse_args()
@@ -96,31 +101,31 @@ def main() -> None:
         f"T={args.history} chunk={args.chunk}; load {t1 - t0:.1f}s, write store {t2 - t1:.1f}s; "
         f"torch {torch.__version__}, {torch.get_num_threads()} threads available"
     )
-    header = f"| {'threads':>7} | {'batch':>5} | {'features':>14} | {'samples/s':>9} | {'ms/batch':>8} | {'MB/s':>6} |"
+    header = f"| {'threads':>7} | {'batch':>5} | {'shift':>5} | {'features':>14} | {'samples/s':>9} | {'ms/batch':>8} | {'MB/s':>6} |"
     print(header)
     print("|" + "|".join("-" * (len(c)) for c in header.split("|")[1:-1]) + "|")
     frame_bytes = 3 * image_shape[1] * image_shape[2]
     for threads in args.threads:
         torch.set_num_threads(threads)
-        for batch in args.batch_sizes:
-            for with_features in (False, True):
-                rb = make_replay_buffer(
-                    store,
-                    batch_size=batch,
-                    history=args.history,
-                    chunk=args.chunk,
-                    seed=0,
-                    features=features if with_features else None,
-                )
-                rate, ms = measure(rb, args.seconds)
-                per_sample = (args.history + 3) * frame_bytes  # history + current + wrist + future
-                if with_features:
-                    per_sample += (args.history + 1) * P * C * 2
-                label = f"fp16 {P}x{C}" if with_features else "-"
-                print(
-                    f"| {threads:>7} | {batch:>5} | {label:>14} | {rate:>9.0f} | {ms:>8.2f} | {rate * per_sample / 1e6:>6.0f} |",
-                    flush=True,
-                )
+        for batch, shift, with_features in itertools.product(args.batch_sizes, args.shifts, (False, True)):
+            rb = make_replay_buffer(
+                store,
+                batch_size=batch,
+                history=args.history,
+                chunk=args.chunk,
+                seed=0,
+                features=features if with_features else None,
+                augment=RandomShift(shift, seed=0) if shift else None,
+            )
+            rate, ms = measure(rb, args.seconds)
+            per_sample = (args.history + 3) * frame_bytes  # history + current + wrist + future
+            if with_features:
+                per_sample += (args.history + 1) * P * C * 2
+            label = f"fp16 {P}x{C}" if with_features else "-"
+            print(
+                f"| {threads:>7} | {batch:>5} | {shift:>5} | {label:>14} | {rate:>9.0f} | {ms:>8.2f} | {rate * per_sample / 1e6:>6.0f} |",
+                flush=True,
+            )
 
 
 if __name__ == "__main__":

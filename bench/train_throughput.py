@@ -12,6 +12,7 @@ Example:
     python bench/train_throughput.py                        # tiny + small, all modes
     python bench/train_throughput.py --presets small --steps 5 --batch 32 --threads 2
     python bench/train_throughput.py --presets small --dtypes fp32 --features cached --graph eager compiled
+    python bench/train_throughput.py --presets small --threads 2 --side-by-side 30   # vs the session-4 step
 """
 
 from __future__ import annotations
@@ -110,7 +111,8 @@ def bench_case(
     torch.manual_seed(0)
     policy = make_stemvla(preset)
     loss_fn = StemVLALoss(policy)
-    opt = make_optimizer(policy, train_config("default"))  # the recipe's: two groups, fused AdamW
+    cfg = train_config("default")
+    opt = make_optimizer(policy, cfg)  # the recipe's: two groups, fused AdamW
     td = make_batch(policy, batch, cached)
     ctx = (lambda: torch.autocast("cpu", dtype=torch.bfloat16)) if bf16 else nullcontext
 
@@ -119,7 +121,7 @@ def bench_case(
             loss = total_loss(loss_fn(td))
         opt.zero_grad(set_to_none=True)
         loss.backward()
-        torch.nn.utils.clip_grad_norm_(policy.parameters(), 1.0)  # as the recipe does
+        torch.nn.utils.clip_grad_norm_(policy.parameters(), cfg.optim.grad_clip)  # as the recipe does
         opt.step()
 
     flops = count_flops(step)  # eagerly: compiled kernels bypass the counter; the FLOPs are the same
@@ -150,6 +152,55 @@ def bench_case(
     }
 
 
+def side_by_side(preset: str, batch: int, reps: int) -> dict[str, list[float]]:
+    """Step times of the current step and of the session-4 step, alternated in one process.
+
+    The session-4 step differs only in kernels: GPT-2's Python-level ``gelu_new`` and a for-loop
+    AdamW (same groups and hyper-parameters). Both clip gradients; fp32, cached features. Alternating
+    the two steps makes them share the machine's load, so their ratio is meaningful on noisy cores.
+    """
+    from transformers.activations import ACT2FN
+
+    torch.manual_seed(0)
+    policy = make_stemvla(preset)
+    loss_fn = StemVLALoss(policy)
+    td = make_batch(policy, batch, True)
+    cfg = train_config("default")
+    new_opt = make_optimizer(policy, cfg)
+    old_opt = torch.optim.AdamW(
+        [{"params": g["params"], "lr": g["lr"]} for g in new_opt.param_groups],
+        betas=cfg.optim.betas,
+        weight_decay=cfg.optim.weight_decay,
+        fused=False,
+        foreach=False,
+    )
+    mlps = [block.mlp for block in policy.encoder.module[-1].net.gpt2.h]
+    variants = {
+        "session-4 step": (ACT2FN["gelu_new"], old_opt),
+        "current step": (ACT2FN["gelu_pytorch_tanh"], new_opt),
+    }
+
+    def step(act: torch.nn.Module, opt: torch.optim.Optimizer) -> float:
+        for mlp in mlps:
+            mlp.act = act
+        t = time.perf_counter()
+        loss = total_loss(loss_fn(td))
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(policy.parameters(), cfg.optim.grad_clip)
+        opt.step()
+        return time.perf_counter() - t
+
+    for act, opt in variants.values():  # warm-up, also allocates the optimizer states
+        step(act, opt)
+        step(act, opt)
+    times: dict[str, list[float]] = {name: [] for name in variants}
+    for _ in range(reps):
+        for name, (act, opt) in variants.items():
+            times[name].append(step(act, opt))
+    return times
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--presets", nargs="+", default=["tiny", "small"])
@@ -166,9 +217,26 @@ def main() -> None:
         choices=["eager", "compiled"],
         help="compiled: compile_nets()",
     )
+    p.add_argument(
+        "--side-by-side",
+        type=int,
+        default=0,
+        metavar="REPS",
+        help="instead: alternate the current and the session-4 step REPS times on the first preset",
+    )
     args = p.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
+    if args.side_by_side:
+        times = side_by_side(args.presets[0], args.batch, args.side_by_side)
+        print(f"{args.presets[0]}, batch {args.batch}, fp32, cached, threads={torch.get_num_threads()}")
+        print("| step | median ms | best ms | samples/s (median) |\n|---|---|---|---|")
+        for name, ts in times.items():
+            med = sorted(ts)[len(ts) // 2]
+            print(f"| {name} | {med * 1e3:.0f} | {min(ts) * 1e3:.0f} | {args.batch / med:.1f} |")
+        old, new = (sorted(ts)[len(ts) // 2] for ts in times.values())
+        print(f"median speed-up: {old / new:.3f}x")
+        return
     peaks = {
         "fp32": matmul_peak(torch.float32),
         "bf16": matmul_peak(torch.bfloat16),

@@ -107,8 +107,9 @@ def build_attention_mask(
 
 
 # GPT-2's "gelu_new" is the tanh-approximate GELU written as five Python-level ops; "gelu_pytorch_tanh"
-# is the same function as one fused kernel (equal to ~1e-7). On 2 CPU cores it took a `small`
-# training step from 330 to 308 ms (side by side, docs/training.md); pretrained GPT-2 weights load unchanged.
+# is the same function as one fused kernel (within 1e-6, tested). On 2 CPU cores it took a `small`
+# training step from 330 to 308 ms (ad hoc; with fused AdamW: bench/train_throughput.py --side-by-side).
+# Pretrained GPT-2 weights load unchanged.
 _GELU = "gelu_pytorch_tanh"
 
 

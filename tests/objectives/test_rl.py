@@ -296,12 +296,7 @@ class TestAdvantages:
         assert torch.allclose(adv.abs(), torch.full_like(adv, 0.7071), atol=1e-4)
 
 
-if __name__ == "__main__":
-    args, unknown = argparse.ArgumentParser().parse_known_args()
-    pytest.main([__file__, "--capture", "no", "--exitfirst"] + unknown)
-
-
-def _bandit_greedy_success(actor, ca, cond, target) -> float:
+def _bandit_greedy_success(ca, cond, target) -> float:
     chunk = ca.sample(cond, deterministic=True, seed=123)["chunk"]
     return float(((chunk - target).abs().amax(-1) < 0.25)[:, :2].all(-1).float().mean())
 
@@ -336,7 +331,7 @@ def test_sparse_reward_bandit_learns_with_each_actor(kind):
         opt.step()
     ca = ChainActor(actor, x0_clip=x0_clip)
     ppo = DenoisingPPOLoss(_Holder(actor), clip_epsilon=0.05, x0_clip=x0_clip)
-    before = _bandit_greedy_success(actor, ca, cond, target)
+    before = _bandit_greedy_success(ca, cond, target)
     opt = torch.optim.Adam(actor.parameters(), lr=3e-4)
     for it in range(10):
         td = TensorDict({keys.LATENT_ACTION: cond.repeat(8, 1, 1)}, [512])
@@ -349,5 +344,10 @@ def test_sparse_reward_bandit_learns_with_each_actor(kind):
                 opt.zero_grad()
                 loss.backward()
                 opt.step()
-    after = _bandit_greedy_success(actor, ca, cond, target)
+    after = _bandit_greedy_success(ca, cond, target)
     assert before <= 0.2 and after >= before + 0.5, (before, after)
+
+
+if __name__ == "__main__":
+    args, unknown = argparse.ArgumentParser().parse_known_args()
+    pytest.main([__file__, "--capture", "no", "--exitfirst"] + unknown)

@@ -22,6 +22,7 @@ from stemvla.recipes.common import (
     TRAIN_WEIGHTS_FILE,
     TRAINER_FILE,
     RecipeError,
+    fused_adamw_ok,
     load_policy,
     make_normalizers,
     run_cli,
@@ -262,5 +263,5 @@ def test_optimizer_is_the_fused_two_group_adamw():
     opt = offline_bc.make_optimizer(policy, train_config("quick"))
     assert opt.defaults["fused"] is True
     assert [g["name"] for g in opt.param_groups] == ["backbone", "action_head"]
-    assert not offline_bc.fused_adamw_ok([torch.zeros(2, device="meta", requires_grad=True)])
-    assert not offline_bc.fused_adamw_ok([])
+    assert not fused_adamw_ok([torch.zeros(2, device="meta", requires_grad=True)])
+    assert not fused_adamw_ok([])

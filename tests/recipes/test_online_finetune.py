@@ -134,57 +134,45 @@ class TestToyRun:
         assert any("train/loss_objective" in r for r in rows)  # some group completed and was trained on
         assert not any("train/loss_critic" in r for r in rows)  # critic-free
 
-    def test_process_backend_syncs_weights(self, tmp_path):
-        """Two worker processes: the batch after an update is collected with the updated actor
-        (ratio 1 on its only minibatch), through the atomic shared-memory weight sync."""
-        cfg = _tiny_cfg(
-            tmp_path,
-            **{
-                "env.backend": "process",
-                "env.num_workers": 2,
-                "env.toy_envs": 4,
-                "run.run_name": "p",
-                "eval.every": 0,
-                "train.critic_warmup": 0,
-                "train.minibatch": 1000,  # one minibatch per iteration: its ratio is the on-policy one
-                "train.actor_lr": 0.05,  # a big first update, so stale worker weights would show
-            },
-        )
-        rows = []
-        summary = train(cfg, log_fn=rows.append)
-        assert summary["iterations"] == 2 and len(rows) == 2
-        assert rows[0]["rollout/episodes"] > 0
-        assert rows[0]["train/ratio_dev"] < 1e-4 and rows[1]["train/ratio_dev"] < 1e-4
-
-    @pytest.mark.skipif(importlib.util.find_spec("ray") is None, reason="needs ray (the dev extra)")
-    def test_ray_backend_runs_and_syncs_weights(self, tmp_path):
-        """Two local ray collector workers: batches come back as [workers, T], training happens and
-        the new weights reach the workers (the second batch is collected with the updated actor)."""
-        import ray
-
-        cfg = _tiny_cfg(
-            tmp_path,
-            **{
-                "env.backend": "ray",
-                "env.num_workers": 2,
-                "env.toy_envs": 4,
-                "run.run_name": "r",
-                "eval.every": 0,
-                "train.critic_warmup": 0,
-                "env.ray_worker_memory_gb": 0.5,
-                "train.minibatch": 1000,  # one minibatch per iteration: its ratio is the on-policy one
-                "train.actor_lr": 0.05,  # a big first update, so stale worker weights would show
-            },
-        )
+    @pytest.mark.parametrize(
+        "backend",
+        [
+            "process",
+            pytest.param(
+                "ray",
+                marks=pytest.mark.skipif(
+                    importlib.util.find_spec("ray") is None, reason="needs ray (the dev extra)"
+                ),
+            ),
+        ],
+    )
+    def test_multi_worker_backend_runs_and_syncs_weights(self, backend, tmp_path):
+        """Two collector workers (processes with the atomic shared-memory sync, or local ray
+        actors): training happens and the new weights reach the workers, so the batch after an
+        update is collected with the updated actor. With the sync call disabled the same run gives
+        max |ratio - 1| = 1.0 on the second iteration (measured once for each backend)."""
+        over = {
+            "env.backend": backend,
+            "env.num_workers": 2,
+            "env.toy_envs": 4,
+            "run.run_name": backend,
+            "eval.every": 0,
+            "train.critic_warmup": 0,
+            "train.minibatch": 1000,  # one minibatch per iteration: its ratio is the on-policy one
+            "train.actor_lr": 0.05,  # a big first update, so stale worker weights would show
+        }
+        if backend == "ray":
+            over["env.ray_worker_memory_gb"] = 0.5
         rows = []
         try:
-            summary = train(cfg, log_fn=rows.append)
+            summary = train(_tiny_cfg(tmp_path, **over), log_fn=rows.append)
         finally:
-            ray.shutdown()
+            if backend == "ray":
+                import ray
+
+                ray.shutdown()
         assert summary["iterations"] == 2 and len(rows) == 2
         assert rows[0]["rollout/episodes"] > 0 and "train/loss_objective" in rows[0]
-        # iteration 2 is collected with the weights of update 1, so its stored log-probs are the
-        # current actor's and its (only) minibatch has ratio 1 (measured with weight sync disabled: ratio_dev 1.0)
         assert rows[0]["train/ratio_dev"] < 1e-4 and rows[1]["train/ratio_dev"] < 1e-4
 
     def test_eval_is_paired(self):
