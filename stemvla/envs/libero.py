@@ -40,9 +40,11 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 from tensordict import TensorDictBase  # noqa: E402
 from tensordict.nn import TensorDictModuleBase  # noqa: E402
-from torchrl.envs import Compose, EnvBase, InitTracker, LiberoEnv, ParallelEnv, TransformedEnv  # noqa: E402
+from torchrl.envs import Compose, EnvBase, InitTracker, LiberoEnv, TransformedEnv  # noqa: E402
 from torchrl.envs.transforms import Transform  # noqa: E402
 
+from stemvla.envs.parallel import YieldingParallelEnv  # noqa: E402
+from stemvla.envs.render_gate import RenderGate  # noqa: E402
 from stemvla.envs.suites import SUITE_MAX_STEPS  # noqa: E402
 from stemvla.envs.transforms import (  # noqa: E402
     DatasetStateTransform,
@@ -180,17 +182,53 @@ class _LiberoEnv(LiberoEnv):
     :func:`make_libero_env` builds the ``ParallelEnv`` of these itself.
     """
 
+    def __init__(
+        self, *args: Any, wrist_every: int | None = None, render_settle_steps: bool = False, **kwargs: Any
+    ) -> None:
+        if wrist_every is not None and int(wrist_every) < 1:
+            raise ValueError(f"wrist_every must be None or >= 1, got {wrist_every}")
+        self._wrist_every = None if wrist_every is None else int(wrist_every)
+        self._render_settle_steps = bool(render_settle_steps)
+        super().__init__(*args, **kwargs)
+
     def _make_current(self) -> None:
         ctx = getattr(self._env.env.sim, "_render_context_offscreen", None)
         if ctx is not None:
             ctx.gl_ctx.make_current()
 
+    def _render_gate(self) -> RenderGate:
+        return RenderGate.installed_on(self._env.env.sim)
+
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs: Any) -> TensorDictBase:
         self._make_current()  # a hard reset makes a new context current itself; a soft one does not
-        return super()._reset(tensordict, **kwargs)
+        if self.settle_steps < 1 or self._render_settle_steps:
+            self._render_gate().skip = frozenset()
+            return super()._reset(tensordict, **kwargs)
+        # Nothing reads the frames of the reset and of the settle steps before the last one (the
+        # history starts at the reset frame), so only the last settle step renders. The wrapper also
+        # (re)installs the gate, as a hard reset builds a new sim.
+        cameras = frozenset(c for c in (self.camera, self.wrist_camera) if c is not None)
+        self._render_gate().skip = cameras
+        inner, step, left = self._env, self._env.step, [self.settle_steps]
+
+        def settle_step(action: np.ndarray) -> Any:
+            left[0] -= 1
+            self._render_gate().skip = cameras if left[0] > 0 else frozenset()
+            return step(action)
+
+        inner.step = settle_step
+        try:
+            return super()._reset(tensordict, **kwargs)
+        finally:
+            del inner.step
+            self._render_gate().skip = frozenset()
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         self._make_current()
+        if self._wrist_every is not None and self.wrist_camera is not None:
+            # the policy reads the wrist image only where it re-plans: steps elapsed % wrist_every == 0
+            decision_next = (self._elapsed + 1) % self._wrist_every == 0
+            self._render_gate().skip = frozenset() if decision_next else frozenset({self.wrist_camera})
         return super()._step(tensordict)
 
 
@@ -241,6 +279,8 @@ def make_libero_env(
     device: torch.device | str = "cpu",
     render_mode: RenderMode = "default",
     hard_reset: bool | None = None,
+    wrist_every: int | None = None,
+    render_settle_steps: bool = False,
     env_kwargs: dict[str, Any] | None = None,
     transforms: Sequence[Transform] = (),
 ) -> TransformedEnv:
@@ -258,6 +298,11 @@ def make_libero_env(
     ``binarize_gripper`` snaps the last action dim to -1 (open) / +1 (close) before LIBERO sees it.
     ``render_mode="fast"`` turns reflections and MSAA off and keeps one MuJoCo model for the env's
     lifetime (``hard_reset=False``); ``transforms`` are appended last (e.g. ``macro_step()``).
+    ``wrist_every=k`` renders the wrist camera only for the observations at steps ``0, k, 2k, ...`` of
+    an episode, where a policy re-planning every ``k`` steps reads it; the other steps carry the last
+    rendered wrist frame (saves ~40 ms per skipped step under Mesa). A reset renders only the last
+    settle step's frames, the ones it returns; ``render_settle_steps=True`` renders every settle step
+    as torchrl's ``LiberoEnv`` does (same returned frames, ~1 s more per reset; ``stemvla.envs.render_gate``).
 
     Example:
         >>> env = make_libero_env("libero_object", 3, image_size=64, init_state_ids=range(40, 50))  # doctest: +SKIP
@@ -303,6 +348,8 @@ def make_libero_env(
         env_kwargs={"hard_reset": bool(hard_reset), **(env_kwargs or {})},
         device=torch.device(device),
         render_mode=render_mode,
+        wrist_every=wrist_every,
+        render_settle_steps=render_settle_steps,
     )
     per_worker = _worker_init_states(states, ids, init_state_mode, num_workers)
     stack: list[Transform] = []
@@ -314,7 +361,7 @@ def make_libero_env(
         # breaks torchrl's partial steps (once one worker is done, rollout steps only the others and
         # merges their raw 9-D state into the parent's 8-D one: "shape mismatch"), so it runs in the
         # workers, which then already emit the dataset convention.
-        base = ParallelEnv(
+        base = YieldingParallelEnv(
             num_workers,
             [
                 functools.partial(

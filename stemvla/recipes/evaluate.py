@@ -137,6 +137,7 @@ def rollout_task(
         num_workers=num_envs,
         hard_reset=cfg.hard_reset,
         render_mode=cfg.render_mode,
+        wrist_every=cfg.replan_every,  # the policy reads the wrist image only where it re-plans
     )
     actor = receding_horizon(
         InferencePolicy(policy, amp=cfg.amp),

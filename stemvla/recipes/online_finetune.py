@@ -300,6 +300,7 @@ def _libero_env(cfg: RLConfig, *, split: str, worker: int) -> TransformedEnv:
         settle_steps=e.settle_steps,
         seed=cfg.run.seed * 1000 + worker + (10**6 if split == "eval" else 0),
         render_mode=e.render_mode,
+        wrist_every=cfg.algo.num_exec_steps or mcfg.chunk_size,  # the policy sees only decision frames
         transforms=[inner_step_counter(), *decision_transforms(cfg)],
     )
 

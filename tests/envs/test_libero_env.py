@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import torch
 from tensordict.nn import TensorDictModule
-from torchrl.envs import ParallelEnv, check_env_specs
+from torchrl.envs import check_env_specs
 
 from stemvla import keys
 from stemvla.envs.chunking import receding_horizon
@@ -24,6 +24,8 @@ from stemvla.envs.libero import (
     task_instruction,
     task_names,
 )
+from stemvla.envs.parallel import YieldingParallelEnv
+from stemvla.envs.render_gate import RenderGate
 
 SUITE, TASK, SIZE, T = "libero_spatial", 0, 64, 3
 
@@ -203,6 +205,7 @@ def test_fast_render_mode_and_two_envs_in_one_process(env):
 @pytest.mark.libero
 def test_parallel_env_two_workers():
     # no hard reset and no wrist camera: this checks the ParallelEnv plumbing, cheaply
+    threads = torch.get_num_threads()
     e = make_libero_env(
         SUITE,
         TASK,
@@ -215,7 +218,8 @@ def test_parallel_env_two_workers():
         wrist_camera=False,
     )
     try:
-        assert isinstance(e.base_env, ParallelEnv) and e.batch_size == (2,)
+        assert isinstance(e.base_env, YieldingParallelEnv) and e.batch_size == (2,)
+        assert torch.get_num_threads() == threads  # torchrl would drop the parent to cores - workers
         check_env_specs(e)
         roll = e.rollout(2)
         assert roll[keys.HISTORY_IMAGE].shape == (2, 2, 2, 3, SIZE, SIZE)
@@ -231,3 +235,42 @@ def test_parallel_env_two_workers():
         assert torch.equal(out["next", keys.STATE][1], td[keys.STATE][1])  # the idle worker's row kept
     finally:
         e.close()
+
+
+@pytest.mark.libero
+def test_render_gate_renders_every_frame_a_policy_reads():
+    """wrist_every=2: agentview renders every step, the wrist camera only for decision steps.
+
+    Counted on the gate rather than compared with another env: two LIBERO envs reset to the same init
+    state do not give bit-identical frames (torchrl's own env included), and robosuite samples a
+    camera at the first physics substep of a step, so a render after the step is not the reference.
+    """
+    env = make_libero_env(
+        SUITE, TASK, image_size=SIZE, init_state_ids=[3], settle_steps=3, hard_reset=False, wrist_every=2
+    )
+    try:
+        gate = RenderGate.installed_on(env.base_env._env.env.sim)
+        agent, wrist = "agentview", "robot0_eye_in_hand"
+        g = torch.Generator().manual_seed(0)
+        for _ in range(2):
+            before = gate.rendered.copy()
+            td = env.reset()
+            # reset + init state + 3 settle steps: only the last settle step renders
+            assert gate.rendered[agent] - before[agent] <= 2 and gate.rendered[wrist] - before[wrist] <= 2
+            assert gate.skip == frozenset()
+            last_wrist = td[keys.WRIST_IMAGE]
+            for t in range(1, 7):
+                before = gate.rendered.copy()
+                td = env.step(td.set("action", torch.rand(7, generator=g) * 2 - 1))["next"]
+                assert gate.rendered[agent] - before[agent] == 1  # every step (history frames)
+                if t % 2 == 0:  # the policy re-plans on this observation: a new wrist frame
+                    assert gate.rendered[wrist] - before[wrist] == 1
+                    assert not torch.equal(td[keys.WRIST_IMAGE], last_wrist)
+                    last_wrist = td[keys.WRIST_IMAGE]
+                else:  # nobody reads it: the last rendered frame, no render
+                    assert gate.rendered[wrist] == before[wrist]
+                    assert torch.equal(td[keys.WRIST_IMAGE], last_wrist)
+    finally:
+        env.close()
+    with pytest.raises(ValueError, match="wrist_every"):
+        make_libero_env(SUITE, TASK, wrist_every=0, image_size=SIZE)
