@@ -255,11 +255,13 @@ def inner_step_counter() -> StepCounter:
     return StepCounter(step_count_key=ENV_STEPS, truncated_key="env_steps_truncated", update_done=False)
 
 
+REWARDS = ("success", "env")
 DECISION_COUNT = "decision_count"  # chunk decisions since reset (the episode limit counts these)
 
 
 def decision_transforms(cfg: RLConfig) -> list:
-    """Chunk macro-step, sparse success reward, episode limit in decisions (after the per-step ones).
+    """Chunk macro-step, sparse success reward (``env.reward="env"``: the env's own), episode limit in
+    decisions (after the per-step ones).
 
     The decision counter has its own key: LIBERO's frame history already keeps a per-step
     ``"step_count"`` below the macro step, and sharing that key made ``max_decisions`` count
@@ -267,7 +269,10 @@ def decision_transforms(cfg: RLConfig) -> list:
     from stemvla.envs.chunking import macro_step
 
     counter = StepCounter(max_steps=cfg.env.max_decisions, step_count_key=DECISION_COUNT)
-    return [macro_step(), SuccessReward(), counter]
+    if cfg.env.reward not in REWARDS:
+        raise common.RecipeError(f"env.reward must be one of {REWARDS}, got {cfg.env.reward!r}")
+    reward = [SuccessReward()] if cfg.env.reward == "success" else []  # "env": keep the env's reward
+    return [macro_step(), *reward, counter]
 
 
 def libero_init_ids(cfg: RLConfig, split: str) -> list[int]:

@@ -187,6 +187,22 @@ class TestToyRun:
 
 
 class TestDecisions:
+    def test_reward_is_sparse_success_or_the_envs_own(self):
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            cfg = rl_config("quick", **{"env.max_decisions": 2})
+            policy = build_policy(cfg, pretrain=False)
+        rewards = {}
+        for mode in ("success", "env"):
+            cfg = rl_config("quick", **{"env.max_decisions": 2, "env.reward": mode})
+            torch.manual_seed(0)
+            roll = make_env_factory(cfg, batch=16)().rollout(2, policy, break_when_any_done=False)
+            rewards[mode] = roll["next", "reward"]
+        assert set(rewards["success"].unique().tolist()) <= {0.0, 1.0}
+        assert (rewards["env"] < 0).any()  # the toy env's dense reward: minus the tracking error
+        with pytest.raises(common.RecipeError, match="env.reward"):
+            make_env_factory(rl_config("quick", **{"env.reward": "dense"}), batch=2)()
+
     def test_a_decision_runs_the_executed_prefix_and_the_limit_counts_decisions(self):
         from stemvla.objectives.rl import ChainActor
 
