@@ -3,9 +3,9 @@
 torchrl 0.15's ``ParallelEnv._wait_for_workers`` spin-polls shared-memory "done" flags with no pause
 (``batched_envs.py``: "no syscalls on the fast path"). That is the right call when there are spare
 cores; on a 2-core machine with 2 LIBERO workers the spinning parent takes one of the two cores
-away from the workers' physics and Mesa rendering for the whole step. Measured on the evaluation loop
-(``bench/env_throughput.py --sections parallel``, see ``docs/envs.md``): the parent's spin was 93% of
-its step time. This class polls the same flags with a short sleep between checks; everything else
+away from the workers' physics and Mesa rendering for the whole step. cProfile of the evaluation
+loop (2 workers, 100 steps): 21.7 of its 28.1 s were that wait's own, busy, time; the gain is
+measured by ``bench/eval_throughput.py`` (``docs/envs.md``). This class polls the same flags with a short sleep between checks; everything else
 (buffers, partial steps, resets, error handling) is torchrl's.
 
 torchrl also sets the parent's torch threads to ``cores - num_workers`` (1 on 2 cores) when the
