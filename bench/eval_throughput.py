@@ -1,9 +1,8 @@
 """Evaluation-loop throughput: env steps/s of ``stemvla.recipes.evaluate`` with and without its speed-ups.
 
 Runs the evaluation recipe's own episode loop (2 LIBERO workers, receding-horizon policy; the env
-start-up is not timed)
-with a random-init policy of the chosen preset on fixed init states and a short step limit, so every
-variant steps the same number of env steps, and prints a table. The variants undo, cumulatively, the
+start-up is not timed) with a random-init policy of the chosen preset on fixed init states and a
+short step limit, so every variant steps the same number of env steps, and prints a table. The variants undo, cumulatively, the
 three changes to the loop (``docs/envs.md``):
 
 - ``torchrl``: torchrl's ``ParallelEnv`` (the parent spin-waits for the workers and drops to
@@ -30,6 +29,7 @@ from collections.abc import Iterator
 
 import torch
 from torchrl.envs import ParallelEnv
+from tqdm import tqdm
 
 import stemvla.envs.libero as libero_mod
 from stemvla import make_stemvla
@@ -89,21 +89,14 @@ def run_once(policy: torch.nn.Module, cfg: EvalConfig, name: str) -> tuple[float
         try:
             with torch.no_grad():
                 t0 = time.perf_counter()
-                results = _run_episodes(env, actor, ids, cfg.num_envs, cfg, cfg.tasks[0], None, _NoBar())
+                bar = tqdm(disable=True)
+                results = _run_episodes(env, actor, ids, cfg.num_envs, cfg, cfg.tasks[0], None, bar)
                 wall = time.perf_counter() - t0
         finally:
             env.close()
     torch.set_num_threads(threads)  # torchrl's ParallelEnv start-up / close() change it
     steps = sum(r.steps for r in results) + cfg.settle_steps * len(results)
     return wall, steps
-
-
-class _NoBar:
-    def update(self, n: int) -> None:
-        pass
-
-    def set_postfix(self, **kwargs) -> None:
-        pass
 
 
 def main() -> None:

@@ -69,9 +69,8 @@ class EnvConfig:
     num_workers: int = 1
     backend: str = "direct"
     max_decisions: int = 8  # StepCounter limit, in chunk decisions
-    reward: str = (
-        "success"  # "success": 1 at success (sparse); "env": the env's own reward (toy: -tracking error)
-    )
+    # "success": 1 at success (sparse); "env": the env's own reward (toy: minus the tracking error)
+    reward: str = "success"
     # toy
     toy_envs: int = 32  # batch size of the vectorized ToyVLAEnv per worker
     toy_action_dim: int = 2

@@ -5,8 +5,9 @@ torchrl 0.15's ``ParallelEnv._wait_for_workers`` spin-polls shared-memory "done"
 cores; on a 2-core machine with 2 LIBERO workers the spinning parent takes one of the two cores
 away from the workers' physics and Mesa rendering for the whole step. cProfile of the evaluation
 loop (2 workers, 100 steps): 21.7 of its 28.1 s were that wait's own, busy, time; the gain is
-measured by ``bench/eval_throughput.py`` (``docs/envs.md``). This class polls the same flags with a short sleep between checks; everything else
-(buffers, partial steps, resets, error handling) is torchrl's.
+measured by ``bench/eval_throughput.py`` (``docs/envs.md``). This class polls the same flags with a
+short sleep between checks; everything else (buffers, partial steps, resets, error handling) is
+torchrl's.
 
 torchrl also sets the parent's torch threads to ``cores - num_workers`` (1 on 2 cores) when the
 workers start. In a synchronous env loop the workers idle while the parent runs the policy, so this
