@@ -5,8 +5,12 @@ For each actor (DiT, flow): a tiny StemVLA, behaviour-cloned for a few steps on 
 success reward; greedy success on held-out targets (a disjoint seed stream, the same targets and
 initial noises before and after) is reported with 95% Wilson intervals.
 
+With ``--diagnose`` it also decomposes the greedy first action's error on 256 states, before and
+after: the mean error (bias), the per-state mean error averaged over states, the spread over 16 draws
+of the initial noise ``x_K`` for the same state, and the one-step hit rate (within the tolerance).
+
 Usage:
-    python bench/rl_learnability.py [--actors dit flow] [--seeds 0] [--episodes 400] [key=value ...]
+    python bench/rl_learnability.py [--actors dit flow] [--seeds 0] [--episodes 400] [--diagnose] [key=value ...]
 
 Example:
     >>> cfg = learnability_config("flow", out_dir="/tmp/x")
@@ -46,7 +50,57 @@ def learnability_config(actor: str, *, out_dir: str, seed: int = 0, **overrides:
     return rl_config("toy", **over)
 
 
-def run(actors: list[str], seeds: list[int], out_dir: str, **overrides: Any) -> list[dict[str, Any]]:
+@torch.no_grad()
+def greedy_error_stats(policy: torch.nn.Module, cfg: RLConfig, *, states: int = 256, draws: int = 16) -> dict:
+    """Error of the greedy first action to the target on toy-demo states (fixed seed): bias, per-state
+    error, spread over ``x_K`` draws, one-step hit rate. The chunk repeats the target, so the first
+    action stands for it."""
+    from stemvla import keys
+    from stemvla.objectives.rl import ChainActor, encode_latents
+    from stemvla.recipes.online_finetune import toy_demos
+
+    td = toy_demos(cfg, states, torch.Generator().manual_seed(777))
+    target = td.get(keys.STATE)[:, cfg.env.toy_action_dim :]
+    was_training = policy.training
+    policy.eval()
+    cond = encode_latents(policy, td)
+    greedy = ChainActor(policy.actor, x0_clip=cfg.model.flow_x0_clip)
+    first = torch.stack(
+        [greedy.sample(cond, deterministic=True, seed=s)["chunk"][:, 0] for s in range(draws)], 1
+    )
+    policy.train(was_training)
+    err = first - target[:, None]  # [states, draws, A]
+    return {
+        "bias": [round(float(x), 3) for x in err.mean((0, 1))],
+        "state_err": round(float(err.mean(1).abs().mean()), 3),
+        "spread_xK": round(float(first.std(1).mean()), 3),
+        "hit": round(float((err.abs().amax(-1) < cfg.env.toy_success_tol).float().mean()), 3),
+    }
+
+
+def diagnose(cfg: RLConfig, summary: dict) -> dict:
+    """:func:`greedy_error_stats` of the starting policy (rebuilt with the run's seed, checked to give
+    the run's "before" success) and of the fine-tuned one (its final checkpoint)."""
+    from stemvla.objectives.rl import ChainActor
+    from stemvla.recipes import common
+    from stemvla.recipes.online_finetune import _configure_actor, _load_offline_bc, build_policy, evaluate
+
+    common.seed_everything(cfg.run.seed)
+    before = build_policy(cfg)
+    greedy = before.with_actor(ChainActor(before.actor, x0_clip=cfg.model.flow_x0_clip).greedy())
+    again = evaluate(cfg, greedy)["success"]
+    if again != summary["before"]["success"]:
+        raise RuntimeError(
+            f"rebuilt start policy gives {again}, the run started at {summary['before']['success']}"
+        )
+    after = _load_offline_bc(summary["checkpoint"])
+    _configure_actor(after.actor, cfg)
+    return {"before": greedy_error_stats(before, cfg), "after": greedy_error_stats(after, cfg)}
+
+
+def run(
+    actors: list[str], seeds: list[int], out_dir: str, *, diagnose_runs: bool = False, **overrides: Any
+) -> list[dict[str, Any]]:
     from stemvla.recipes.online_finetune import train
 
     rows = []
@@ -69,6 +123,10 @@ def run(actors: list[str], seeds: list[int], out_dir: str, **overrides: Any) -> 
                 "episodes": b["n"],
                 "wall_s": round(time.time() - t0, 1),
             }
+            if diagnose_runs:
+                with warnings.catch_warnings():
+                    warnings.simplefilter("ignore")
+                    row["diagnosis"] = diagnose(cfg, summary)
             print(json.dumps(row), flush=True)
             rows.append(row)
     return rows
@@ -80,13 +138,17 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--seeds", nargs="+", type=int, default=[0])
     parser.add_argument("--episodes", type=int, default=400)
     parser.add_argument("--out", default="runs/rl_learnability")
+    parser.add_argument("--diagnose", action="store_true", help="greedy error decomposition before/after")
     args, rest = parser.parse_known_args(argv)
     from stemvla.recipes.online_finetune import _parse_value
 
+    bad = [a for a in rest if "=" not in a or a.startswith("-")]
+    if bad:
+        parser.error(f"unrecognized arguments {bad}: overrides are key=value (e.g. train.iterations=80)")
     overrides = {k: _parse_value(v) for k, v in (a.split("=", 1) for a in rest)}
     overrides.setdefault("eval.episodes", args.episodes)
     torch.set_num_threads(1)
-    rows = run(args.actors, args.seeds, args.out, **overrides)
+    rows = run(args.actors, args.seeds, args.out, diagnose_runs=args.diagnose, **overrides)
     Path(args.out).mkdir(parents=True, exist_ok=True)
     (Path(args.out) / "results.json").write_text(json.dumps(rows, indent=2))
     print("| actor | seed | iterations | greedy success before [95% CI] | after [95% CI] | wall s |")
@@ -96,6 +158,16 @@ def main(argv: list[str] | None = None) -> None:
             f"| {r['actor']} | {r['seed']} | {r['iterations']} | {r['before']:.3f} {r['before_ci95']} | "
             f"{r['after']:.3f} {r['after_ci95']} | {r['wall_s']} |"
         )
+    if args.diagnose:
+        print("\n| actor | seed | when | bias (per dim) | per-state error | spread over x_K | one-step hit |")
+        print("|---|---|---|---|---|---|---|")
+        for r in rows:
+            for when in ("before", "after"):
+                d = r["diagnosis"][when]
+                print(
+                    f"| {r['actor']} | {r['seed']} | {when} | {d['bias']} | {d['state_err']} | "
+                    f"{d['spread_xK']} | {d['hit']} |"
+                )
 
 
 if __name__ == "__main__":

@@ -162,12 +162,16 @@ class RLConfig:
 
 def _toy() -> RLConfig:
     """The learnability setting (bench/rl_learnability.py, docs/rl.md): ToyVLAEnv tracking mode with a
-    sparse success reward, a tiny StemVLA behaviour-cloned for 60 steps on demonstrations biased by
-    +0.2 (so greedy success starts near 50%), then DPPO-style PPO."""
+    sparse success reward, a tiny StemVLA behaviour-cloned for 300 steps on demonstrations biased by
+    +0.3 (beyond the 0.25 tolerance, so greedy success starts at 5-25%), then DPPO-style PPO.
+
+    The imperfection is the demonstrator's bias, not under-training: with the earlier 60 BC steps and
+    a +0.2 bias the greedy actions spread by 0.31 over the initial noise ``x_K`` (more than the
+    tolerance) and the flow actor's greedy success stayed flat (docs/rl.md)."""
     cfg = RLConfig(preset="toy")
-    cfg.model.toy_bc_steps = 60
+    cfg.model.toy_bc_steps = 300
     cfg.model.toy_bc_lr = 2e-3
-    cfg.model.toy_demo_bias = 0.2
+    cfg.model.toy_demo_bias = 0.3
     cfg.model.rl_eta = 0.0  # DDIM eta=0 + the 0.1 std floor: eta=1 over 10 coarse steps explores too wildly
     cfg.model.flow_noise_std = 0.05  # 10 Euler steps accumulate the noise: a smaller per-step std
     cfg.model.flow_min_std = 0.05

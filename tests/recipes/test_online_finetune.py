@@ -262,18 +262,16 @@ class TestDecisions:
         assert result["n"] == 1 and result == evaluate(cfg, greedy)
 
 
-_FLOW_FLAT = "flow actor: greedy success stays flat on the toy env within this budget (docs/rl.md)"
-
-
 @pytest.mark.slow
-@pytest.mark.parametrize("actor", ["dit", pytest.param("flow", marks=pytest.mark.xfail(reason=_FLOW_FLAT))])
+@pytest.mark.parametrize("actor", ["dit", "flow"])
 def test_learnability_greedy_success_improves(actor, tmp_path):
-    """ToyVLAEnv tracking mode, sparse success; tiny StemVLA from a short BC on biased demos."""
+    """ToyVLAEnv tracking mode, sparse success; tiny StemVLA behaviour-cloned on demos biased beyond
+    the tolerance. Seeds 0-2 gained +0.28 to +0.80 (docs/rl.md); the test asks for +0.25."""
     over = {"model.actor": actor, "run.out_dir": str(tmp_path), "run.log": "", "eval.every": 0}
     cfg = rl_config("toy", **over)  # the setting of bench/rl_learnability.py, 200 held-out episodes
     summary = train(cfg)
     before, after = summary["before"]["success"], summary["after"]["success"]
-    assert after >= before + 0.08, (before, after)
+    assert after >= before + 0.25, (before, after)
 
 
 if __name__ == "__main__":
