@@ -1,25 +1,30 @@
 """Training throughput of StemVLA on this machine: samples/s and FLOP efficiency.
 
-For each preset (``tiny``, ``small``), compute dtype (fp32, bf16 autocast) and frozen-feature mode
+For each preset (``tiny``, ``small``), compute dtype (fp32, bf16 autocast, or ``fp32-bf16mm``: fp32
+tensors whose matmuls oneDNN runs with bf16 inputs and fp32 accumulation,
+``torch.backends.mkldnn.matmul.fp32_precision = "bf16"``) and frozen-feature mode
 (``cached``: the VGGT features of history and future frames come precomputed in the batch, as the
 offline_bc recipe does; ``recomputed``: the frozen VGGT encoder runs on raw frames every step), time
 full training steps as offline_bc runs them (forward, backward, gradient clipping, the recipe's fused
 AdamW) on a synthetic batch. FLOPs per step are counted once
 with ``torch.utils.flop_counter.FlopCounterMode``; the achieved FLOP/s is divided by the dense matmul
-peak measured in the same run for the dtype used (fp32 matmul for fp32, bf16 matmul for bf16).
+peak measured in the same run for the dtype used (fp32 matmul for fp32, bf16 matmul for bf16, fp32
+matmul under the same oneDNN setting for ``fp32-bf16mm``).
 
 Example:
     python bench/train_throughput.py                        # tiny + small, all modes
     python bench/train_throughput.py --presets small --steps 5 --batch 32 --threads 2
     python bench/train_throughput.py --presets small --dtypes fp32 --features cached --graph eager compiled
     python bench/train_throughput.py --presets small --threads 2 --side-by-side 30   # vs the session-4 step
+    python bench/train_throughput.py --presets small --features cached --dtypes fp32 fp32-bf16mm --threads 2
 """
 
 from __future__ import annotations
 
 import argparse
 import time
-from contextlib import nullcontext
+from collections.abc import Iterator
+from contextlib import contextmanager, nullcontext
 
 import torch
 from torch.utils.flop_counter import FlopCounterMode, sdpa_flop_count
@@ -29,6 +34,27 @@ from stemvla.configs.train import train_config
 from stemvla.objectives import StemVLALoss, total_loss
 from stemvla.recipes.offline_bc import make_optimizer
 from stemvla.synthetic import synthetic_batch
+
+# dtype name -> (bf16 autocast, oneDNN fp32 matmul precision)
+DTYPES = {"fp32": (False, "ieee"), "bf16": (True, "ieee"), "fp32-bf16mm": (False, "bf16")}
+
+
+@contextmanager
+def fp32_matmul_precision(precision: str) -> Iterator[None]:
+    """Set oneDNN's precision for fp32 matmuls (``"ieee"`` or ``"bf16"``) inside the block.
+
+    Example:
+        >>> with fp32_matmul_precision("bf16"):
+        ...     torch.backends.mkldnn.matmul.fp32_precision
+        'bf16'
+    """
+    backend = torch.backends.mkldnn.matmul
+    old = backend.fp32_precision
+    backend.fp32_precision = precision
+    try:
+        yield
+    finally:
+        backend.fp32_precision = old
 
 
 def matmul_peak(dtype: torch.dtype, n: int = 2048, reps: int = 10) -> float:
@@ -106,7 +132,15 @@ def make_batch(policy, batch: int, cached: bool):
 
 
 def bench_case(
-    preset: str, bf16: bool, cached: bool, batch: int, steps: int, warmup: int, compiled: bool = False
+    preset: str, dtype: str, cached: bool, batch: int, steps: int, warmup: int, compiled: bool = False
+) -> dict:
+    bf16, precision = DTYPES[dtype]
+    with fp32_matmul_precision(precision):
+        return _bench_case(preset, dtype, bf16, cached, batch, steps, warmup, compiled)
+
+
+def _bench_case(
+    preset: str, dtype: str, bf16: bool, cached: bool, batch: int, steps: int, warmup: int, compiled: bool
 ) -> dict:
     torch.manual_seed(0)
     policy = make_stemvla(preset)
@@ -140,7 +174,7 @@ def bench_case(
     median = sorted(times)[len(times) // 2]
     return {
         "preset": preset,
-        "dtype": "bf16" if bf16 else "fp32",
+        "dtype": dtype,
         "features": "cached" if cached else "recomputed",
         "graph": "compiled" if compiled else "eager",
         "warmup_s": warmup_s,
@@ -208,7 +242,7 @@ def main() -> None:
     p.add_argument("--steps", type=int, default=5)
     p.add_argument("--warmup", type=int, default=2)
     p.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
-    p.add_argument("--dtypes", nargs="+", default=["fp32", "bf16"])
+    p.add_argument("--dtypes", nargs="+", default=["fp32", "bf16"], choices=list(DTYPES))
     p.add_argument("--features", nargs="+", default=["cached", "recomputed"])
     p.add_argument(
         "--graph",
@@ -237,13 +271,14 @@ def main() -> None:
         old, new = (sorted(ts)[len(ts) // 2] for ts in times.values())
         print(f"median speed-up: {old / new:.3f}x")
         return
-    peaks = {
-        "fp32": matmul_peak(torch.float32),
-        "bf16": matmul_peak(torch.bfloat16),
-    }
+    peaks = {}
+    for name in args.dtypes:
+        bf16, precision = DTYPES[name]
+        with fp32_matmul_precision(precision):
+            peaks[name] = matmul_peak(torch.bfloat16 if bf16 else torch.float32)
     print(
-        f"threads={torch.get_num_threads()} matmul peak: fp32 {peaks['fp32'] / 1e9:.0f} GFLOP/s, "
-        f"bf16 {peaks['bf16'] / 1e9:.0f} GFLOP/s"
+        f"threads={torch.get_num_threads()} matmul peak: "
+        + ", ".join(f"{name} {peak / 1e9:.0f} GFLOP/s" for name, peak in peaks.items())
     )
     rows = []
     for preset in args.presets:
@@ -252,7 +287,7 @@ def main() -> None:
                 for feat in args.features:
                     r = bench_case(
                         preset,
-                        dtype == "bf16",
+                        dtype,
                         feat == "cached",
                         args.batch,
                         args.steps,
