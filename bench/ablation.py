@@ -20,7 +20,7 @@ import json
 from pathlib import Path
 
 from stemvla.configs.train import parse_overrides, train_config
-from stemvla.recipes.common import init_distributed
+from stemvla.recipes.common import atomic_write_text, init_distributed
 from stemvla.recipes.evaluate import wilson_interval
 from stemvla.recipes.offline_bc import train
 
@@ -82,7 +82,7 @@ def main() -> None:
         f"{list(first.get('tasks', {}))}, replan every {protocol.get('replan_every')}, seed "
         f"{protocol.get('seed')}."
     )
-    (out_dir / "ablation.md").write_text(header + "\n\n" + text + "\n")
+    atomic_write_text(out_dir / "ablation.md", header + "\n\n" + text + "\n")
     print(header)
     print(text)
 
