@@ -163,11 +163,13 @@ class RLConfig:
 def _toy() -> RLConfig:
     """The learnability setting (bench/rl_learnability.py, docs/rl.md): ToyVLAEnv tracking mode with a
     sparse success reward, a tiny StemVLA behaviour-cloned for 300 steps on demonstrations biased by
-    +0.3 (beyond the 0.25 tolerance, so greedy success starts at 5-25%), then DPPO-style PPO.
+    +0.3 (beyond the 0.25 tolerance; greedy success starts at 7-48% over seeds 0-2), then DPPO-style
+    PPO.
 
-    The imperfection is the demonstrator's bias, not under-training: with the earlier 60 BC steps and
-    a +0.2 bias the greedy actions spread by 0.31 over the initial noise ``x_K`` (more than the
-    tolerance) and the flow actor's greedy success stayed flat (docs/rl.md)."""
+    The imperfection is the demonstrator's bias, not under-training: after the earlier 60 BC steps
+    (bias +0.2) the greedy actions spread by 0.31 over the initial noise ``x_K``, more than the
+    tolerance, RL mostly removed a shared offset, and the flow actor, which had almost none, stayed
+    flat (docs/rl.md)."""
     cfg = RLConfig(preset="toy")
     cfg.model.toy_bc_steps = 300
     cfg.model.toy_bc_lr = 2e-3
