@@ -29,13 +29,12 @@ from collections.abc import Iterator
 
 import torch
 from torchrl.envs import ParallelEnv
-from tqdm import tqdm
 
 import stemvla.envs.libero as libero_mod
 from stemvla import make_stemvla
 from stemvla.configs.train import EvalConfig
 from stemvla.envs.parallel import YieldingParallelEnv
-from stemvla.recipes.evaluate import InferencePolicy, _run_episodes
+from stemvla.recipes.evaluate import InferencePolicy, run_episodes
 
 VARIANTS = ("torchrl", "+ yielding wait", "+ parent threads", "+ render gate")
 
@@ -89,8 +88,7 @@ def run_once(policy: torch.nn.Module, cfg: EvalConfig, name: str) -> tuple[float
         try:
             with torch.no_grad():
                 t0 = time.perf_counter()
-                bar = tqdm(disable=True)
-                results = _run_episodes(env, actor, ids, cfg.num_envs, cfg, cfg.tasks[0], None, bar)
+                results = run_episodes(env, actor, ids, cfg.num_envs, cfg, cfg.tasks[0])
                 wall = time.perf_counter() - t0
         finally:
             env.close()

@@ -83,7 +83,7 @@ def diagnose(cfg: RLConfig, summary: dict) -> dict:
     the run's "before" success) and of the fine-tuned one (its final checkpoint)."""
     from stemvla.objectives.rl import ChainActor
     from stemvla.recipes import common
-    from stemvla.recipes.online_finetune import _configure_actor, _load_offline_bc, build_policy, evaluate
+    from stemvla.recipes.online_finetune import build_policy, configure_actor, evaluate
 
     common.seed_everything(cfg.run.seed)
     before = build_policy(cfg)
@@ -93,8 +93,8 @@ def diagnose(cfg: RLConfig, summary: dict) -> dict:
         raise RuntimeError(
             f"rebuilt start policy gives {again}, the run started at {summary['before']['success']}"
         )
-    after = _load_offline_bc(summary["checkpoint"])
-    _configure_actor(after.actor, cfg)
+    after = common.load_policy(summary["checkpoint"])
+    configure_actor(after.actor, cfg)
     return {"before": greedy_error_stats(before, cfg), "after": greedy_error_stats(after, cfg)}
 
 
@@ -140,12 +140,12 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--out", default="runs/rl_learnability")
     parser.add_argument("--diagnose", action="store_true", help="greedy error decomposition before/after")
     args, rest = parser.parse_known_args(argv)
-    from stemvla.recipes.online_finetune import _parse_value
+    from stemvla.recipes.online_finetune import parse_overrides
 
     bad = [a for a in rest if "=" not in a or a.startswith("-")]
     if bad:
         parser.error(f"unrecognized arguments {bad}: overrides are key=value (e.g. train.iterations=80)")
-    overrides = {k: _parse_value(v) for k, v in (a.split("=", 1) for a in rest)}
+    overrides = parse_overrides(rest)
     overrides.setdefault("eval.episodes", args.episodes)
     torch.set_num_threads(1)
     rows = run(args.actors, args.seeds, args.out, diagnose_runs=args.diagnose, **overrides)

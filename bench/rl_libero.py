@@ -123,9 +123,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--profile", choices=sorted(PROFILES), default="cpu")
     parser.add_argument("--out", default="runs/rl_libero")
     args, rest = parser.parse_known_args(argv)
-    from stemvla.recipes.online_finetune import _parse_value
+    from stemvla.recipes.online_finetune import parse_overrides
 
-    overrides = {k: _parse_value(v) for k, v in (a.split("=", 1) for a in rest)}
+    overrides = parse_overrides(rest)
     summary = run(args.init_from, args.profile, args.out, **overrides)
     Path(summary["run_dir"], "bench_rl_libero.json").write_text(json.dumps(summary, indent=2))
     print(table(summary))

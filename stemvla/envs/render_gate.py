@@ -8,7 +8,7 @@ as it is and returns the camera's previous frame instead of rendering a new one.
 
 Example:
     >>> gate = RenderGate.installed_on(sim)  # doctest: +SKIP
-    >>> gate.skip = frozenset({"robot0_eye_in_hand"})  # the next steps reuse the last wrist frame
+    >>> gate.skip = frozenset({"robot0_eye_in_hand"})  # doctest: +SKIP
 """
 
 from __future__ import annotations

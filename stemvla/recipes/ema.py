@@ -12,7 +12,7 @@ Example:
     >>> net = torch.nn.Linear(2, 1)
     >>> ema = WeightEMA(net, decay=0.9)
     >>> with torch.no_grad():
-    ...     net.weight.add_(1.0)
+    ...     _ = net.weight.add_(1.0)
     >>> ema.update(net)
     >>> with ema.swapped_in(net):
     ...     bool((net.weight < ema.shadow["weight"] + 1e-6).all())

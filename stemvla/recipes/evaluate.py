@@ -147,24 +147,27 @@ def rollout_task(
     bar = tqdm(total=len(ids), desc=f"eval {cfg.suite}/{task_id}", unit="ep", disable=not progress)
     try:
         with torch.no_grad():
-            results = _run_episodes(env, actor, ids, num_envs, cfg, task_id, video_dir, bar)
+            results = run_episodes(env, actor, ids, num_envs, cfg, task_id, video_dir=video_dir, bar=bar)
     finally:
         bar.close()
         env.close()
     return results
 
 
-def _run_episodes(
+def run_episodes(
     env: Any,
     actor: Any,
     ids: list[int],
     num_envs: int,
     cfg: EvalConfig,
     task_id: int,
-    video_dir: Path | None,
-    bar: Any,
+    *,
+    video_dir: Path | None = None,
+    bar: Any = None,
 ) -> list[EpisodeResult]:
-    """Step all workers until each has finished its own init states (``ids[w::num_envs]``).
+    """Step all workers of a LIBERO env built with ``init_state_mode="cycle"`` over ``ids`` until each
+    has finished its own init states (``ids[w::num_envs]``); one :class:`EpisodeResult` per episode.
+    :func:`rollout_task` builds the env and the receding-horizon actor and calls this.
 
     A worker whose episode ends is reset to its next init state at once (``step_and_maybe_reset``)
     instead of waiting for the other workers' episodes: a batch no longer lasts as long as its slowest
@@ -172,6 +175,7 @@ def _run_episodes(
     depend on the episodes before it); with several, once per task (same ``num_envs`` and seed, same
     numbers).
     """
+    bar = bar if bar is not None else tqdm(disable=True)
     queues = [ids[w::num_envs] for w in range(num_envs)]
     position = {init_id: i for i, init_id in enumerate(ids)}
     finished = [0] * num_envs

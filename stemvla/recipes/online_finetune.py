@@ -47,16 +47,19 @@ from stemvla.modules.actors import DiTActor, FlowMatchingActor
 from stemvla.modules.critic import ValueHead
 from stemvla.objectives.rl import ChainActor, DenoisingPPOLoss, add_values, group_advantage
 from stemvla.recipes import common
+from stemvla.recipes.evaluate import wilson_interval
 
 __all__ = [
     "DECISION_COUNT",
     "ENV_STEPS",
     "build_policy",
+    "configure_actor",
     "evaluate",
     "executed_prefix",
     "first_episode_success",
     "main",
     "make_env_factory",
+    "parse_overrides",
     "toy_model_overrides",
     "train",
     "wilson_interval",
@@ -87,7 +90,16 @@ def toy_model_overrides(action_dim: int) -> dict[str, Any]:
     }
 
 
-def _configure_actor(actor: nn.Module, cfg: RLConfig) -> None:
+def configure_actor(actor: nn.Module, cfg: RLConfig) -> None:
+    """Apply the RL sampler settings of ``cfg.model`` (std floor, noise clip, inference steps, DDIM
+    eta for the DiT, the noise method for the flow actor) to an actor, in place, and validate them.
+
+    Example:
+        >>> policy = make_stemvla("tiny")
+        >>> configure_actor(policy.actor, rl_config("toy", **{"model.min_std": 0.05}))
+        >>> policy.actor.min_std
+        0.05
+    """
     m = cfg.model
     actor.min_std = float(m.min_std)
     actor.noise_clip = m.noise_clip
@@ -108,7 +120,7 @@ def build_policy(cfg: RLConfig, *, pretrain: bool = True) -> nn.Module:
     on the toy env followed by ``model.toy_bc_steps`` of BC unless ``pretrain=False``)."""
     m = cfg.model
     if m.init_from:
-        policy = _load_offline_bc(m.init_from)
+        policy = common.load_policy(m.init_from)
     else:
         warnings.warn(
             f"online_finetune: model.init_from is not set, fine-tuning a fresh {m.preset!r} StemVLA "
@@ -121,7 +133,7 @@ def build_policy(cfg: RLConfig, *, pretrain: bool = True) -> nn.Module:
         policy = make_stemvla(m.preset, actor=m.actor, **overrides)
         if cfg.env.kind == "toy" and m.toy_bc_steps and pretrain:
             toy_behaviour_cloning(policy, cfg, steps=m.toy_bc_steps)
-    _configure_actor(policy.actor, cfg)
+    configure_actor(policy.actor, cfg)
     return policy
 
 
@@ -131,7 +143,8 @@ def toy_demos(cfg: RLConfig, batch: int, generator: torch.Generator) -> TensorDi
 
     Example:
         >>> td = toy_demos(rl_config("quick"), 3, torch.Generator().manual_seed(0))
-        >>> bool(torch.allclose(td["vla_action", "chunk"][:, 0], td["observation", "state"][:, 2:] + 0.2))
+        >>> bias = rl_config("quick").model.toy_demo_bias
+        >>> bool(torch.allclose(td["vla_action", "chunk"][:, 0], td["observation", "state"][:, 2:] + bias))
         True
     """
     from tensordict import NonTensorStack, TensorDict
@@ -199,11 +212,6 @@ def executed_prefix(policy: nn.Module, cfg: RLConfig) -> nn.Module:
     if m is None or m >= policy.config.chunk_size:
         return policy
     return TensorDictSequential(policy, ChunkPrefix(m))
-
-
-def _load_offline_bc(path: str) -> nn.Module:
-    """The policy of an offline_bc checkpoint or run directory (``BEST``, then ``LATEST``)."""
-    return common.load_policy(path)
 
 
 def policy_model_config(cfg: RLConfig) -> StemVLAConfig:
@@ -406,22 +414,6 @@ def first_episode_success(rollout: TensorDictBase) -> torch.Tensor:
         done.any(-1), done.float().argmax(-1), torch.full_like(done[:, 0], t - 1, dtype=torch.long)
     )
     return succ.gather(-1, first[:, None]).squeeze(-1)
-
-
-def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
-    """95% Wilson score interval of a success rate.
-
-    Example:
-        >>> tuple(round(x, 3) for x in wilson_interval(50, 100))
-        (0.404, 0.596)
-    """
-    if n == 0:
-        return (0.0, 1.0)
-    p = successes / n
-    den = 1 + z**2 / n
-    centre = (p + z**2 / (2 * n)) / den
-    half = z * math.sqrt(p * (1 - p) / n + z**2 / (4 * n * n)) / den
-    return (max(0.0, centre - half), min(1.0, centre + half))
 
 
 @torch.no_grad()
@@ -800,7 +792,13 @@ def train(cfg: RLConfig, *, log_fn: Callable[[dict], None] | None = None) -> dic
 # --------------------------------------------------------------------------------------------------
 # CLI
 # --------------------------------------------------------------------------------------------------
-def _parse_value(text: str) -> Any:
+def parse_value(text: str) -> Any:
+    """A command-line value: ``none``/``null``, ``true``/``false``, JSON, else the string itself.
+
+    Example:
+        >>> parse_value("3e-5"), parse_value("true"), parse_value("[1, 2]"), parse_value("dit")
+        (3e-05, True, [1, 2], 'dit')
+    """
     lowered = text.strip().lower()
     if lowered in ("none", "null"):
         return None
@@ -812,6 +810,22 @@ def _parse_value(text: str) -> Any:
         return text
 
 
+def parse_overrides(args: Sequence[str]) -> dict[str, Any]:
+    """``["train.iterations=10", "--model.actor=flow"]`` -> ``{"train.iterations": 10, ...}``.
+
+    Example:
+        >>> parse_overrides(["train.iterations=10", "--model.actor=flow"])
+        {'train.iterations': 10, 'model.actor': 'flow'}
+    """
+    overrides = {}
+    for arg in args:
+        if "=" not in arg:
+            raise common.RecipeError(f"expected key=value, got {arg!r} (example: train.iterations=10)")
+        key, value = arg.removeprefix("--").split("=", 1)
+        overrides[key.strip()] = parse_value(value)
+    return overrides
+
+
 def parse_args(argv: Sequence[str]) -> RLConfig:
     """``[preset] key=value ...`` -> :class:`RLConfig` (values parsed as JSON when possible).
 
@@ -821,12 +835,7 @@ def parse_args(argv: Sequence[str]) -> RLConfig:
     """
     args = list(argv)
     preset = args.pop(0) if args and "=" not in args[0] else "toy"
-    overrides = {}
-    for arg in args:
-        if "=" not in arg:
-            raise common.RecipeError(f"expected key=value, got {arg!r} (example: train.iterations=10)")
-        key, value = arg.removeprefix("--").split("=", 1)
-        overrides[key.strip()] = _parse_value(value)
+    overrides = parse_overrides(args)
     try:
         return rl_config(preset, **overrides)
     except (KeyError, ValueError) as exc:

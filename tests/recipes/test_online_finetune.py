@@ -11,19 +11,21 @@ import warnings
 import pytest
 import torch
 
-from stemvla import keys
+from stemvla import keys, make_stemvla
 from stemvla.configs.rl import rl_config
 from stemvla.recipes import common
 from stemvla.recipes.online_finetune import (
     DECISION_COUNT,
     ENV_STEPS,
     build_policy,
+    configure_actor,
     evaluate,
     executed_prefix,
     first_episode_success,
     libero_init_ids,
     make_env_factory,
     parse_args,
+    parse_overrides,
     toy_demos,
     train,
     wilson_interval,
@@ -66,6 +68,31 @@ class TestConfigAndCli:
             parse_args(["quick", "oops"])
         with pytest.raises(common.RecipeError, match="unknown RL preset"):
             parse_args(["nope"])
+
+    def test_parse_overrides_types_values_and_names_the_bad_argument(self):
+        assert parse_overrides(["--train.iterations=10", "model.rl_eta=none", "run.log=csv"]) == {
+            "train.iterations": 10,
+            "model.rl_eta": None,
+            "run.log": "csv",
+        }
+        with pytest.raises(common.RecipeError, match="'iterations'"):
+            parse_overrides(["iterations"])
+
+    def test_configure_actor_applies_the_sampler_settings(self):
+        over = {
+            "model.min_std": 0.07,
+            "model.noise_clip": 2.0,
+            "model.inference_steps": 4,
+            "model.rl_eta": 0.5,
+        }
+        dit = make_stemvla("tiny").actor
+        configure_actor(dit, rl_config("toy", **over))
+        assert (dit.min_std, dit.noise_clip, dit.num_inference_steps, dit.rl_eta) == (0.07, 2.0, 4, 0.5)
+        flow = make_stemvla("tiny", actor="flow").actor
+        configure_actor(
+            flow, rl_config("toy", **over, **{"model.flow_noise_method": "sde", "model.flow_min_std": 0.02})
+        )
+        assert (flow.min_std, flow.noise_method, flow.num_inference_steps) == (0.02, "sde", 4)
 
     def test_cli_reports_bad_input_in_one_line(self, tmp_path, capsys):
         from stemvla.recipes.online_finetune import main
