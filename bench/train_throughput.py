@@ -6,10 +6,15 @@ tensors whose matmuls oneDNN runs with bf16 inputs and fp32 accumulation,
 (``cached``: the VGGT features of history and future frames come precomputed in the batch, as the
 offline_bc recipe does; ``recomputed``: the frozen VGGT encoder runs on raw frames every step), time
 full training steps as offline_bc runs them (forward, backward, gradient clipping, the recipe's fused
-AdamW) on a synthetic batch. FLOPs per step are counted once
-with ``torch.utils.flop_counter.FlopCounterMode``; the achieved FLOP/s is divided by the dense matmul
-peak measured in the same run for the dtype used (fp32 matmul for fp32, bf16 matmul for bf16, fp32
-matmul under the same oneDNN setting for ``fp32-bf16mm``).
+AdamW) on a synthetic batch. FLOPs per step are counted once with
+``torch.utils.flop_counter.FlopCounterMode``; the achieved FLOP/s is divided by the dense matmul peak
+for the dtype used (fp32 matmul for fp32, bf16 matmul for bf16, fp32 matmul under the same oneDNN
+setting for ``fp32-bf16mm``), measured just before and just after the case; the higher of the two
+counts, as the peak of a shared machine moves from minute to minute.
+
+``--ranks N`` runs each case as the recipe does under ``torchrun --nproc-per-node N``: N processes,
+gloo DDP, ``--threads`` split between them, the global batch ``--batch`` split between them. Its
+samples/s and FLOP/s are those of all ranks together, against the same single-process peak.
 
 Example:
     python bench/train_throughput.py                        # tiny + small, all modes
@@ -17,22 +22,28 @@ Example:
     python bench/train_throughput.py --presets small --dtypes fp32 --features cached --graph eager compiled
     python bench/train_throughput.py --presets small --threads 2 --side-by-side 30   # vs the session-4 step
     python bench/train_throughput.py --presets small --features cached --dtypes fp32 fp32-bf16mm --threads 2
+    python bench/train_throughput.py --presets small --features cached --dtypes fp32 --threads 2 --ranks 1 2
 """
 
 from __future__ import annotations
 
 import argparse
+import os
+import socket
+import tempfile
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager, nullcontext
 
 import torch
+import torch.distributed as dist
+import torch.multiprocessing as mp
 from torch.utils.flop_counter import FlopCounterMode, sdpa_flop_count
 
 from stemvla import keys, make_stemvla
 from stemvla.configs.train import train_config
 from stemvla.objectives import StemVLALoss, total_loss
-from stemvla.recipes.offline_bc import make_optimizer
+from stemvla.recipes.offline_bc import TrainStep, make_optimizer
 from stemvla.synthetic import synthetic_batch
 
 # dtype name -> (bf16 autocast, oneDNN fp32 matmul precision)
@@ -132,15 +143,74 @@ def make_batch(policy, batch: int, cached: bool):
 
 
 def bench_case(
-    preset: str, dtype: str, cached: bool, batch: int, steps: int, warmup: int, compiled: bool = False
+    preset: str,
+    dtype: str,
+    cached: bool,
+    batch: int,
+    steps: int,
+    warmup: int,
+    compiled: bool = False,
+    ranks: int = 1,
 ) -> dict:
-    bf16, precision = DTYPES[dtype]
-    with fp32_matmul_precision(precision):
-        return _bench_case(preset, dtype, bf16, cached, batch, steps, warmup, compiled)
+    """One case; with ``ranks > 1`` in that many gloo DDP processes sharing the global ``batch``."""
+    if ranks == 1:
+        return _bench_case(preset, dtype, cached, batch, steps, warmup, compiled)
+    if batch % ranks:
+        raise ValueError(f"--batch {batch} does not split over {ranks} ranks")
+    threads = max(1, torch.get_num_threads() // ranks)
+    with socket.socket() as sock:  # a free port for the process group's rendezvous
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+    with tempfile.TemporaryDirectory() as tmp:
+        out = os.path.join(tmp, "rank0.pt")
+        args = (ranks, port, threads, out, preset, dtype, cached, batch // ranks, steps, warmup, compiled)
+        mp.spawn(_rank_main, args=args, nprocs=ranks, join=True)
+        result = torch.load(out)
+    result.update(batch=batch, samples_per_s=result["samples_per_s"] * ranks)
+    result.update(best_samples_per_s=result["best_samples_per_s"] * ranks)
+    result.update(
+        gflop_per_step=result["gflop_per_step"] * ranks, achieved_gflops=result["achieved_gflops"] * ranks
+    )
+    return result
+
+
+def _rank_main(rank: int, ranks: int, port: int, threads: int, out: str, *case) -> None:
+    os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port))
+    dist.init_process_group("gloo", rank=rank, world_size=ranks)
+    torch.set_num_threads(threads)
+    try:
+        result = _bench_case(*case, ddp=True)
+        if rank == 0:
+            torch.save(result, out)
+    finally:
+        dist.destroy_process_group()
 
 
 def _bench_case(
-    preset: str, dtype: str, bf16: bool, cached: bool, batch: int, steps: int, warmup: int, compiled: bool
+    preset: str,
+    dtype: str,
+    cached: bool,
+    batch: int,
+    steps: int,
+    warmup: int,
+    compiled: bool,
+    ddp: bool = False,
+) -> dict:
+    bf16, precision = DTYPES[dtype]
+    with fp32_matmul_precision(precision):
+        return _time_steps(preset, dtype, bf16, cached, batch, steps, warmup, compiled, ddp)
+
+
+def _time_steps(
+    preset: str,
+    dtype: str,
+    bf16: bool,
+    cached: bool,
+    batch: int,
+    steps: int,
+    warmup: int,
+    compiled: bool,
+    ddp: bool,
 ) -> dict:
     torch.manual_seed(0)
     policy = make_stemvla(preset)
@@ -149,26 +219,33 @@ def _bench_case(
     opt = make_optimizer(policy, cfg)  # the recipe's: two groups, fused AdamW
     td = make_batch(policy, batch, cached)
     ctx = (lambda: torch.autocast("cpu", dtype=torch.bfloat16)) if bf16 else nullcontext
+    train_step = TrainStep(loss_fn)  # what the recipe runs (and wraps in DDP)
 
-    def step() -> None:
+    def step(module: torch.nn.Module) -> None:
         with ctx():
-            loss = total_loss(loss_fn(td))
+            loss, _ = module(td)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(policy.parameters(), cfg.optim.grad_clip)  # as the recipe does
         opt.step()
 
-    flops = count_flops(step)  # eagerly: compiled kernels bypass the counter; the FLOPs are the same
+    flops = count_flops(
+        lambda: step(train_step)
+    )  # eagerly, one rank's share; compiled kernels bypass the counter
+    if ddp:
+        train_step = torch.nn.parallel.DistributedDataParallel(train_step)
     if compiled:
         policy.compile_nets()
     t0 = time.perf_counter()
     for _ in range(max(warmup, 2 if compiled else 0)):  # compiled: forward and backward graphs
-        step()
+        step(train_step)
     warmup_s = time.perf_counter() - t0
     times = []
     for _ in range(steps):
+        if ddp:
+            dist.barrier()  # every rank starts the timed step together
         t = time.perf_counter()
-        step()
+        step(train_step)
         times.append(time.perf_counter() - t)
     best = min(times)
     median = sorted(times)[len(times) // 2]
@@ -177,6 +254,7 @@ def _bench_case(
         "dtype": dtype,
         "features": "cached" if cached else "recomputed",
         "graph": "compiled" if compiled else "eager",
+        "ranks": dist.get_world_size() if ddp else 1,
         "warmup_s": warmup_s,
         "batch": batch,
         "samples_per_s": batch / median,
@@ -252,6 +330,13 @@ def main() -> None:
         help="compiled: compile_nets()",
     )
     p.add_argument(
+        "--ranks",
+        nargs="+",
+        type=int,
+        default=[1],
+        help="gloo DDP processes per case (threads and global batch split between them)",
+    )
+    p.add_argument(
         "--side-by-side",
         type=int,
         default=0,
@@ -271,48 +356,56 @@ def main() -> None:
         old, new = (sorted(ts)[len(ts) // 2] for ts in times.values())
         print(f"median speed-up: {old / new:.3f}x")
         return
-    peaks = {}
-    for name in args.dtypes:
+
+    def peak(name: str) -> float:
         bf16, precision = DTYPES[name]
         with fp32_matmul_precision(precision):
-            peaks[name] = matmul_peak(torch.bfloat16 if bf16 else torch.float32)
+            return matmul_peak(torch.bfloat16 if bf16 else torch.float32)
+
     print(
         f"threads={torch.get_num_threads()} matmul peak: "
-        + ", ".join(f"{name} {peak / 1e9:.0f} GFLOP/s" for name, peak in peaks.items())
+        + ", ".join(f"{name} {peak(name) / 1e9:.0f} GFLOP/s" for name in args.dtypes)
     )
     rows = []
     for preset in args.presets:
         for graph in args.graph:
             for dtype in args.dtypes:
                 for feat in args.features:
-                    r = bench_case(
-                        preset,
-                        dtype,
-                        feat == "cached",
-                        args.batch,
-                        args.steps,
-                        args.warmup,
-                        compiled=graph == "compiled",
-                    )
-                    r["peak_fraction"] = r["achieved_gflops"] * 1e9 / peaks[dtype]
-                    rows.append(r)
-                    print(
-                        f"  {preset:5s} {graph:8s} {dtype} {feat:10s}: {r['samples_per_s']:7.1f} samples/s "
-                        f"({r['gflop_per_step']:.1f} GFLOP/step, {r['achieved_gflops']:.0f} GFLOP/s, "
-                        f"{100 * r['peak_fraction']:.0f}% of peak, warm-up {r['warmup_s']:.0f} s)",
-                        flush=True,
-                    )
+                    for ranks in args.ranks:
+                        before = peak(dtype)  # the peak moves on shared machines: measure it around each case
+                        r = bench_case(
+                            preset,
+                            dtype,
+                            feat == "cached",
+                            args.batch,
+                            args.steps,
+                            args.warmup,
+                            compiled=graph == "compiled",
+                            ranks=ranks,
+                        )
+                        r["peak_gflops"] = max(before, peak(dtype)) / 1e9  # the higher: the lower fraction
+                        r["peak_fraction"] = r["achieved_gflops"] / r["peak_gflops"]
+                        rows.append(r)
+                        print(
+                            f"  {preset:5s} {graph:8s} {dtype} {feat:10s} ranks={ranks}: "
+                            f"{r['samples_per_s']:7.1f} samples/s ({r['gflop_per_step']:.1f} GFLOP/step, "
+                            f"{r['achieved_gflops']:.0f} GFLOP/s, {100 * r['peak_fraction']:.0f}% of {r['peak_gflops']:.0f}, "
+                            f"warm-up {r['warmup_s']:.0f} s)",
+                            flush=True,
+                        )
     print()
     print(
-        "| preset | graph | dtype | frozen features | batch | samples/s (median) | GFLOP/step | GFLOP/s (best) "
-        "| % of matmul peak | warm-up s |"
+        "| preset | graph | dtype | frozen features | ranks x threads | batch | samples/s (median) | GFLOP/step "
+        "| GFLOP/s (best) | peak GFLOP/s | % of matmul peak | warm-up s |"
     )
-    print("|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+    threads = torch.get_num_threads()
     for r in rows:
+        split = f"{r['ranks']} x {max(1, threads // r['ranks'])}"
         print(
-            f"| {r['preset']} | {r['graph']} | {r['dtype']} | {r['features']} | {r['batch']} | "
+            f"| {r['preset']} | {r['graph']} | {r['dtype']} | {r['features']} | {split} | {r['batch']} | "
             f"{r['samples_per_s']:.1f} | {r['gflop_per_step']:.1f} | {r['achieved_gflops']:.0f} | "
-            f"{100 * r['peak_fraction']:.0f}% | {r['warmup_s']:.0f} |"
+            f"{r['peak_gflops']:.0f} | {100 * r['peak_fraction']:.0f}% | {r['warmup_s']:.0f} |"
         )
 
 
