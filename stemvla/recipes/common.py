@@ -230,6 +230,15 @@ def latest_run_dir(out_dir: str | Path) -> Path | None:
 
 # ------------------------------------------------------------------------------------------------ checkpoints
 def atomic_write_text(path: Path, text: str) -> None:
+    """Write ``text`` to ``path`` via a temp file in the same folder, fsync and rename: a reader sees the
+    old file or the new one, never half of one.
+
+    Example:
+        >>> import tempfile
+        >>> path = Path(tempfile.mkdtemp()) / "summary.json"
+        >>> atomic_write_text(path, "{}"); path.read_text()
+        '{}'
+    """
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     with open(tmp, "w") as f:
         f.write(text)

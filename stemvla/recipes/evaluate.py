@@ -36,6 +36,7 @@ from stemvla.configs.train import ConfigError, EvalConfig, _coerce, parse_overri
 from stemvla.envs.suites import SUITE_MAX_STEPS
 from stemvla.recipes.common import (
     RecipeError,
+    atomic_write_text,
     autocast,
     configure_threads,
     load_policy,
@@ -308,8 +309,8 @@ def evaluate_policy(
     summary = summarize(results, cfg, wall_time_s=round(time.time() - start, 1), **extra)
     if out_dir is not None:
         out_dir.mkdir(parents=True, exist_ok=True)
-        (out_dir / "results.json").write_text(json.dumps(summary, indent=1))
-        (out_dir / "results.md").write_text(markdown_table(summary))
+        atomic_write_text(out_dir / "results.json", json.dumps(summary, indent=1))
+        atomic_write_text(out_dir / "results.md", markdown_table(summary))
     return summary
 
 

@@ -52,6 +52,7 @@ from stemvla.recipes.common import (
     TRAIN_WEIGHTS_FILE,
     DistInfo,
     RecipeError,
+    atomic_write_text,
     autocast,
     barrier,
     check_compatible,
@@ -399,8 +400,9 @@ def train(cfg: TrainConfig, info: DistInfo) -> dict[str, Any]:
 
     logger = make_logger(cfg.log, run_dir) if info.is_main else None
     if info.is_main:
-        (run_dir / "config.json").write_text(
-            json.dumps({"train": cfg.to_dict(), "model": policy.config.to_dict()}, indent=1)
+        atomic_write_text(
+            run_dir / "config.json",
+            json.dumps({"train": cfg.to_dict(), "model": policy.config.to_dict()}, indent=1),
         )
         counts = policy.parameter_counts()
         trainable = sum(t for t, _ in counts.values())
@@ -531,7 +533,8 @@ def train(cfg: TrainConfig, info: DistInfo) -> dict[str, Any]:
         result["eval"] = final_eval(cfg, run_dir, best_ckpt, step, logger)
     _plots(run_dir, result.get("eval"))
     result["wall_time_s"] = round(time.time() - t_start, 1)
-    (run_dir / "summary.json").write_text(json.dumps(_jsonable(result), indent=1))
+    # atomic: bench/ablation.py takes an existing summary.json as "this variant is done"
+    atomic_write_text(run_dir / "summary.json", json.dumps(_jsonable(result), indent=1))
     print(f"[offline_bc] done in {result['wall_time_s'] / 60:.1f} min; run directory {run_dir}")
     return result
 
@@ -694,7 +697,7 @@ def _check_ranks_agree(policy: nn.Module, run_dir: Path, info: DistInfo) -> dict
     agree = all(g == gathered[0] for g in gathered)
     report = {"world_size": info.world_size, "checksums": gathered, "agree": agree}
     if info.is_main:
-        (run_dir / "ddp_check.json").write_text(json.dumps(report, indent=1))
+        atomic_write_text(run_dir / "ddp_check.json", json.dumps(report, indent=1))
     return report
 
 
