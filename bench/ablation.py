@@ -45,10 +45,18 @@ def run_variant(preset: str, variant: str, actor: str, out_dir: Path, overrides:
     return json.loads(summary_path.read_text())
 
 
+def provenance(summary: dict) -> tuple[str, str]:
+    """Short data fingerprint and code commit of a run (``-`` where its summary predates them)."""
+    data = (summary.get("data") or {}).get("fingerprint") or "-"
+    code = summary.get("code") or {}
+    commit = (code.get("commit") or "-")[:7] + ("+changes" if code.get("dirty") else "")
+    return data[:8], commit
+
+
 def table(rows: list[tuple[str, str, dict]]) -> str:
     lines = [
-        "| variant | actor | success | 95% CI | episodes | final val loss | val action loss |",
-        "|---|---|---|---|---|---|---|",
+        "| variant | actor | success | 95% CI | episodes | final val loss | val action loss | data | code |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for variant, actor, summary in rows:
         ev = summary.get("eval") or {}
@@ -57,7 +65,11 @@ def table(rows: list[tuple[str, str, dict]]) -> str:
         val = summary.get("val") or {}
         val_text = " | ".join(f"{val[m]:.4f}" if m in val else "-" for m in ("loss", "loss_action"))
         rate = f"{100 * k / n:.1f}% | [{100 * lo:.1f}, {100 * hi:.1f}]" if n else "- | -"  # final_eval=false
-        lines.append(f"| {variant} | {actor} | {rate} | {n} | {val_text} |")
+        data, code = provenance(summary)
+        lines.append(f"| {variant} | {actor} | {rate} | {n} | {val_text} | {data} | {code} |")
+    fingerprints = {provenance(summary)[0] for _, _, summary in rows} - {"-"}
+    if len(fingerprints) > 1:
+        lines.append(f"\nWARNING: the variants were trained on different data ({sorted(fingerprints)}).")
     return "\n".join(lines)
 
 

@@ -33,6 +33,7 @@ import os
 import random
 import shutil
 import signal
+import subprocess
 import sys
 import time
 from collections.abc import Callable, Iterator
@@ -229,6 +230,39 @@ def latest_run_dir(out_dir: str | Path) -> Path | None:
 
 
 # ------------------------------------------------------------------------------------------------ checkpoints
+def code_version() -> dict[str, Any]:
+    """The StemVLA code a run used: the package version and, from a git checkout, the commit and
+    whether the work tree had changes (``None`` outside git). Written to every ``summary.json`` so that
+    results from different runs can be told apart.
+
+    Example:
+        >>> sorted(code_version())
+        ['commit', 'dirty', 'version']
+    """
+    import stemvla
+
+    root = Path(stemvla.__file__).resolve().parent.parent
+    commit = dirty = None
+    if not (root / ".git").exists():  # an installed copy, not our checkout: do not ask an enclosing repo
+        return {"version": stemvla.__version__, "commit": None, "dirty": None}
+    try:
+        git = ["git", "-C", str(root)]
+        commit = subprocess.run(
+            [*git, "rev-parse", "HEAD"], capture_output=True, text=True, timeout=10, check=True
+        )
+        commit = commit.stdout.strip()
+        status = subprocess.run(
+            [*git, "status", "--porcelain", "--untracked-files=no"],
+            capture_output=True,
+            text=True,
+            timeout=10,
+        )
+        dirty = bool(status.stdout.strip()) if status.returncode == 0 else None
+    except (OSError, subprocess.SubprocessError):  # no git, or not a checkout (an installed wheel)
+        commit = None
+    return {"version": stemvla.__version__, "commit": commit, "dirty": dirty}
+
+
 def atomic_write_text(path: Path, text: str) -> None:
     """Write ``text`` to ``path`` via a temp file in the same folder, fsync and rename: a reader sees the
     old file or the new one, never half of one.

@@ -57,6 +57,7 @@ from stemvla.recipes.common import (
     barrier,
     check_compatible,
     close_distributed,
+    code_version,
     configure_threads,
     fused_adamw_ok,
     generator_state,
@@ -522,6 +523,13 @@ def train(cfg: TrainConfig, info: DistInfo) -> dict[str, Any]:
         "step": step,
         "val": val_metrics,
         "train_time_s": train_time,
+        "data": {  # what was trained on: runs with the same fingerprint saw the same frames
+            "fingerprint": store.fingerprint,
+            "episodes": store.num_episodes,
+            "train_episodes": len(split.split.train),
+            "train_frames": num_train_frames,
+        },
+        "code": code_version(),
     }
     if info.distributed:
         result["ddp"] = _check_ranks_agree(policy, run_dir, info)

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 import torch
 
+import stemvla
 from stemvla import keys, make_stemvla
 from stemvla.configs.train import ConfigError, parse_overrides, train_config
 from stemvla.data.stats import DatasetStats, FieldStats
@@ -172,6 +173,10 @@ def test_end_to_end_writes_run_dir_then_resumes(demo_dir: Path, tmp_path: Path, 
     assert (run / "loss.png").stat().st_size > 1000
     state = json.loads((run / "checkpoints" / latest / TRAINER_FILE).read_text())
     assert state["step"] == 4 and {"python", "numpy", "torch"} <= set(state["rng"])
+    summary = json.loads((run / "summary.json").read_text())  # provenance: which data, which code
+    assert len(summary["data"]["fingerprint"]) >= 16 and summary["data"]["train_frames"] > 0
+    assert summary["data"]["train_episodes"] < summary["data"]["episodes"]  # val_fraction=0.25
+    assert summary["code"]["version"] == stemvla.__version__
     # resume continues from the saved step, with the saved optimizer and schedule
     assert (
         offline_bc.main([*base, "optim.max_steps=6", "checkpoint_every=2", "val_every=2", "resume=true"]) == 0
