@@ -247,10 +247,10 @@ def code_version() -> dict[str, Any]:
         return {"version": stemvla.__version__, "commit": None, "dirty": None}
     try:
         git = ["git", "-C", str(root)]
-        commit = subprocess.run(
+        head = subprocess.run(
             [*git, "rev-parse", "HEAD"], capture_output=True, text=True, timeout=10, check=True
         )
-        commit = commit.stdout.strip()
+        commit = head.stdout.strip()
         status = subprocess.run(
             [*git, "status", "--porcelain", "--untracked-files=no"],
             capture_output=True,
