@@ -154,7 +154,8 @@ def bench_case(
 ) -> dict:
     """One case; with ``ranks > 1`` in that many gloo DDP processes sharing the global ``batch``."""
     if ranks == 1:
-        return _bench_case(preset, dtype, cached, batch, steps, warmup, compiled)
+        with fp32_matmul_precision(DTYPES[dtype][1]):
+            return _bench_case(preset, dtype, cached, batch, steps, warmup, compiled)
     if batch % ranks:
         raise ValueError(f"--batch {batch} does not split over {ranks} ranks")
     threads = max(1, torch.get_num_threads() // ranks)
@@ -166,11 +167,9 @@ def bench_case(
         args = (ranks, port, threads, out, preset, dtype, cached, batch // ranks, steps, warmup, compiled)
         mp.spawn(_rank_main, args=args, nprocs=ranks, join=True)
         result = torch.load(out)
-    result.update(batch=batch, samples_per_s=result["samples_per_s"] * ranks)
-    result.update(best_samples_per_s=result["best_samples_per_s"] * ranks)
-    result.update(
-        gflop_per_step=result["gflop_per_step"] * ranks, achieved_gflops=result["achieved_gflops"] * ranks
-    )
+    for key in ("samples_per_s", "best_samples_per_s", "gflop_per_step", "achieved_gflops"):
+        result[key] *= ranks  # rank 0's share -> all ranks together
+    result["batch"] = batch
     return result
 
 
@@ -179,7 +178,8 @@ def _rank_main(rank: int, ranks: int, port: int, threads: int, out: str, *case) 
     dist.init_process_group("gloo", rank=rank, world_size=ranks)
     torch.set_num_threads(threads)
     try:
-        result = _bench_case(*case, ddp=True)
+        with fp32_matmul_precision(DTYPES[case[1]][1]):
+            result = _bench_case(*case, ddp=True)
         if rank == 0:
             torch.save(result, out)
     finally:
@@ -196,22 +196,8 @@ def _bench_case(
     compiled: bool,
     ddp: bool = False,
 ) -> dict:
-    bf16, precision = DTYPES[dtype]
-    with fp32_matmul_precision(precision):
-        return _time_steps(preset, dtype, bf16, cached, batch, steps, warmup, compiled, ddp)
-
-
-def _time_steps(
-    preset: str,
-    dtype: str,
-    bf16: bool,
-    cached: bool,
-    batch: int,
-    steps: int,
-    warmup: int,
-    compiled: bool,
-    ddp: bool,
-) -> dict:
+    """Time one case in this process (inside the dtype's ``fp32_matmul_precision``, set by the caller)."""
+    bf16 = DTYPES[dtype][0]
     torch.manual_seed(0)
     policy = make_stemvla(preset)
     loss_fn = StemVLALoss(policy)
@@ -229,9 +215,8 @@ def _time_steps(
         torch.nn.utils.clip_grad_norm_(policy.parameters(), cfg.optim.grad_clip)  # as the recipe does
         opt.step()
 
-    flops = count_flops(
-        lambda: step(train_step)
-    )  # eagerly, one rank's share; compiled kernels bypass the counter
+    # eagerly, one rank's share; compiled kernels would bypass the counter (the FLOPs are the same)
+    flops = count_flops(lambda: step(train_step))
     if ddp:
         train_step = torch.nn.parallel.DistributedDataParallel(train_step)
     if compiled:
