@@ -23,11 +23,13 @@ Example:
     python bench/train_throughput.py --presets small --threads 2 --side-by-side 30   # vs the session-4 step
     python bench/train_throughput.py --presets small --features cached --dtypes fp32 fp32-bf16mm --threads 2
     python bench/train_throughput.py --presets small --features cached --dtypes fp32 --threads 2 --ranks 1 2
+    python bench/train_throughput.py --presets small --features cached --dtypes fp32 --threads 2 --batch 32 64
 """
 
 from __future__ import annotations
 
 import argparse
+import itertools
 import os
 import socket
 import tempfile
@@ -301,7 +303,7 @@ def side_by_side(preset: str, batch: int, reps: int) -> dict[str, list[float]]:
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--presets", nargs="+", default=["tiny", "small"])
-    p.add_argument("--batch", type=int, default=32)
+    p.add_argument("--batch", nargs="+", type=int, default=[32], help="global batch sizes, one case each")
     p.add_argument("--steps", type=int, default=5)
     p.add_argument("--warmup", type=int, default=2)
     p.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
@@ -332,12 +334,13 @@ def main() -> None:
     if args.threads:
         torch.set_num_threads(args.threads)
     if args.side_by_side:
-        times = side_by_side(args.presets[0], args.batch, args.side_by_side)
-        print(f"{args.presets[0]}, batch {args.batch}, fp32, cached, threads={torch.get_num_threads()}")
+        batch = args.batch[0]
+        times = side_by_side(args.presets[0], batch, args.side_by_side)
+        print(f"{args.presets[0]}, batch {batch}, fp32, cached, threads={torch.get_num_threads()}")
         print("| step | median ms | best ms | samples/s (median) |\n|---|---|---|---|")
         for name, ts in times.items():
             med = sorted(ts)[len(ts) // 2]
-            print(f"| {name} | {med * 1e3:.0f} | {min(ts) * 1e3:.0f} | {args.batch / med:.1f} |")
+            print(f"| {name} | {med * 1e3:.0f} | {min(ts) * 1e3:.0f} | {batch / med:.1f} |")
         old, new = (sorted(ts)[len(ts) // 2] for ts in times.values())
         print(f"median speed-up: {old / new:.3f}x")
         return
@@ -356,13 +359,13 @@ def main() -> None:
         for graph in args.graph:
             for dtype in args.dtypes:
                 for feat in args.features:
-                    for ranks in args.ranks:
+                    for ranks, batch in itertools.product(args.ranks, args.batch):
                         before = peak(dtype)  # the peak moves on shared machines: measure it around each case
                         r = bench_case(
                             preset,
                             dtype,
                             feat == "cached",
-                            args.batch,
+                            batch,
                             args.steps,
                             args.warmup,
                             compiled=graph == "compiled",
@@ -372,7 +375,7 @@ def main() -> None:
                         r["peak_fraction"] = r["achieved_gflops"] / r["peak_gflops"]
                         rows.append(r)
                         print(
-                            f"  {preset:5s} {graph:8s} {dtype} {feat:10s} ranks={ranks}: "
+                            f"  {preset:5s} {graph:8s} {dtype} {feat:10s} ranks={ranks} batch={batch}: "
                             f"{r['samples_per_s']:7.1f} samples/s ({r['gflop_per_step']:.1f} GFLOP/step, "
                             f"{r['achieved_gflops']:.0f} GFLOP/s, {100 * r['peak_fraction']:.0f}% of {r['peak_gflops']:.0f}, "
                             f"warm-up {r['warmup_s']:.0f} s)",
