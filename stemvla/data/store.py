@@ -22,7 +22,6 @@ from __future__ import annotations
 import atexit
 import hashlib
 import json
-import os
 import shutil
 import tempfile
 from collections.abc import Iterable, Iterator
@@ -35,6 +34,7 @@ from tensordict import TensorDictBase, is_tensor_collection
 from torchrl.data import LazyMemmapStorage
 
 from stemvla import keys
+from stemvla._io import atomic_write_text
 from stemvla.data.errors import data_error
 from stemvla.data.frames import Episode, FrameTable, TaskIndex, frame_indices, with_bookkeeping
 from stemvla.data.libero_hdf5 import LiberoHDF5Dataset
@@ -241,10 +241,5 @@ def _store_metadata(store: FrameStore) -> dict:
 
 
 def _write_json(path: Path, payload: dict) -> None:
-    """Write JSON atomically (temp file, fsync, rename)."""
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    with open(tmp, "w") as f:
-        json.dump(payload, f, indent=1)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    """Write JSON atomically (see ``atomic_write_text``)."""
+    atomic_write_text(path, json.dumps(payload, indent=1))

@@ -48,6 +48,7 @@ import torch.distributed as dist
 from torch import nn
 
 from stemvla._checks import StemVLAInputError
+from stemvla._io import atomic_write_text  # noqa: F401  (re-exported for the recipes)
 
 FORMAT_VERSION = 1
 MODEL_FILE = "model.safetensors"
@@ -261,24 +262,6 @@ def code_version() -> dict[str, Any]:
     except (OSError, subprocess.SubprocessError):  # no git, or not a checkout (an installed wheel)
         commit = None
     return {"version": stemvla.__version__, "commit": commit, "dirty": dirty}
-
-
-def atomic_write_text(path: Path, text: str) -> None:
-    """Write ``text`` to ``path`` via a temp file in the same folder, fsync and rename: a reader sees the
-    old file or the new one, never half of one.
-
-    Example:
-        >>> import tempfile
-        >>> path = Path(tempfile.mkdtemp()) / "summary.json"
-        >>> atomic_write_text(path, "{}"); path.read_text()
-        '{}'
-    """
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    with open(tmp, "w") as f:
-        f.write(text)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
 
 
 def unwrap(module: nn.Module) -> nn.Module:
