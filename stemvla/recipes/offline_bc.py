@@ -307,6 +307,7 @@ def evaluate_batches(
 def train(cfg: TrainConfig, info: DistInfo) -> dict[str, Any]:
     """The whole recipe; returns ``{"run_dir", "checkpoint", "step", "val", "eval"}``."""
     t_start = time.time()
+    code = code_version()  # now, not when training ends: the checkout may change during a long run
     run_dir = resolve_run_dir(cfg, info)
     device = info.device
     policy = build_policy(cfg)
@@ -529,7 +530,7 @@ def train(cfg: TrainConfig, info: DistInfo) -> dict[str, Any]:
             "train_episodes": len(split.split.train),
             "train_frames": num_train_frames,
         },
-        "code": code_version(),
+        "code": code,
     }
     if info.distributed:
         result["ddp"] = _check_ranks_agree(policy, run_dir, info)
