@@ -2,8 +2,9 @@
 each with the DiT and the flow-matching actor, same data and seed, success with 95% Wilson intervals.
 
 Every variant is one ``offline_bc`` run (``<out_dir>/<variant>/``) with the same preset and overrides
-plus its ablation switch; a variant whose run already has ``summary.json`` is not retrained, so an
-interrupted sweep continues where it stopped. The budget is whatever the preset and overrides say
+plus its ablation switch; a variant whose run already has ``summary.json`` is not retrained, and one
+that was interrupted continues from its latest checkpoint (``resume=true``, at most
+``checkpoint_every`` steps lost), so an interrupted sweep continues where it stopped. The budget is whatever the preset and overrides say
 (``optim.max_steps``, ``eval.num_episodes`` ...): on 2 CPU cores the ``default`` preset takes ~45 min per
 variant, ``quick`` minutes (a smoke table whose numbers mean nothing).
 
@@ -20,7 +21,7 @@ import json
 from pathlib import Path
 
 from stemvla.configs.train import parse_overrides, train_config
-from stemvla.recipes.common import atomic_write_text, init_distributed
+from stemvla.recipes.common import LATEST, atomic_write_text, init_distributed, read_pointer
 from stemvla.recipes.evaluate import wilson_interval
 from stemvla.recipes.offline_bc import train
 
@@ -37,10 +38,9 @@ def run_variant(preset: str, variant: str, actor: str, out_dir: Path, overrides:
     summary_path = out_dir / name / "summary.json"
     if summary_path.is_file():
         return json.loads(summary_path.read_text())
-    cfg = train_config(
-        preset,
-        **{**overrides, **VARIANTS[variant], "actor": actor, "out_dir": str(out_dir), "run_name": name},
-    )
+    started = read_pointer(out_dir / name, LATEST) is not None  # interrupted: continue, do not restart
+    switches = {**VARIANTS[variant], "actor": actor, "out_dir": str(out_dir), "run_name": name}
+    cfg = train_config(preset, **{**overrides, **switches, **({"resume": "true"} if started else {})})
     train(cfg, init_distributed(cfg.device))
     return json.loads(summary_path.read_text())
 
