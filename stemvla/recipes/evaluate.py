@@ -7,7 +7,10 @@ chunk executor with ``replan_every`` (reported with every result), optional para
 with 95% Wilson intervals) and ``eval/videos/*.mp4`` next to the checkpoint's run (or ``out_dir=``).
 Keys are those of :class:`~stemvla.configs.train.EvalConfig` (``suite``, ``tasks``,
 ``num_episodes``, ``replan_every``, ``num_envs``, ``seed`` ...); defaults come from the checkpoint's
-training config. The same checkpoint and seed give the same numbers (per-episode seeds).
+training config. ``actor.<setting>=value`` changes a sampler setting of the policy's actor for this
+evaluation (``num_inference_steps``, ``eta`` for the DiT, ...; see ``get_new_version``); the
+actor's settings are reported with every result. The same checkpoint and seed give the same
+numbers (per-episode seeds).
 
 Example:
     >>> wilson_interval(40, 50)
@@ -32,7 +35,7 @@ from tensordict.nn import TensorDictModuleBase
 from tqdm.auto import tqdm
 
 from stemvla import keys
-from stemvla.configs.train import ConfigError, EvalConfig, _coerce, parse_overrides
+from stemvla.configs.train import ConfigError, EvalConfig, _coerce, _literal, parse_overrides
 from stemvla.envs.suites import SUITE_MAX_STEPS
 from stemvla.recipes.common import (
     RecipeError,
@@ -268,12 +271,18 @@ def summarize(results: list[EpisodeResult], cfg: EvalConfig, **extra: Any) -> di
     }
 
 
+def _settings_text(settings: dict[str, Any]) -> str:
+    rest = ", ".join(f"{k}={v}" for k, v in settings.items() if k != "class")
+    return f"{settings.get('class', '?')}" + (f" ({rest})" if rest else "")
+
+
 def markdown_table(summary: dict[str, Any]) -> str:
     """The success table (one row per task, then the suite) as markdown."""
     p = summary["protocol"]
     lines = [
         f"Replan every {p['replan_every']} steps, max {p['max_steps']} steps, {p['settle_steps']} settle steps, "
         f"init states {p['init_states']}, seed {p['seed']}, render mode {p.get('render_mode', 'default')}.",
+        *([f"Actor: {_settings_text(summary['actor'])}."] if summary.get("actor") else []),
         "",
         "| suite | task | success | 95% CI | episodes | mean steps |",
         "|---|---|---|---|---|---|",
@@ -306,12 +315,47 @@ def evaluate_policy(
     for task_id in cfg.tasks:
         video_dir = out_dir / "videos" if out_dir is not None and cfg.num_videos > 0 else None
         results += rollout_task(policy, cfg, int(task_id), video_dir=video_dir, progress=progress)
+    extra = {"actor": actor_settings(policy), **extra}
     summary = summarize(results, cfg, wall_time_s=round(time.time() - start, 1), **extra)
     if out_dir is not None:
         out_dir.mkdir(parents=True, exist_ok=True)
         atomic_write_text(out_dir / "results.json", json.dumps(summary, indent=1))
         atomic_write_text(out_dir / "results.md", markdown_table(summary))
     return summary
+
+
+def actor_settings(policy: torch.nn.Module) -> dict[str, Any] | None:
+    """The sampler settings of ``policy.actor`` that change its actions (reported with every result).
+
+    Example:
+        >>> from stemvla import make_stemvla
+        >>> actor_settings(make_stemvla("tiny", actor="flow"))
+        {'class': 'FlowMatchingActor', 'num_inference_steps': 10, 'clip_sample': 1.5}
+    """
+    actor = getattr(policy, "actor", None)
+    if actor is None:
+        return None
+    names = ("num_inference_steps", "eta", "timestep_spacing", "clip_sample")
+    found = {name: getattr(actor, name) for name in names if getattr(actor, name, None) is not None}
+    return {"class": type(actor).__name__, **found}
+
+
+def with_actor_settings(policy: torch.nn.Module, settings: dict[str, str]) -> torch.nn.Module:
+    """``policy`` with its actor's runtime settings changed (``actor.num_inference_steps=20`` ...).
+
+    Example:
+        >>> from stemvla import make_stemvla
+        >>> p = with_actor_settings(make_stemvla("tiny"), {"num_inference_steps": "4", "eta": "1.0"})
+        >>> p.actor.num_inference_steps, p.actor.eta
+        (4, 1.0)
+    """
+    if not settings:
+        return policy
+    values = {name: _literal(value) for name, value in settings.items()}
+    try:
+        return policy.with_actor(policy.actor.get_new_version(**values))
+    except ValueError as exc:
+        raise ConfigError(f"actor settings {values}: {exc}") from exc
 
 
 # ------------------------------------------------------------------------------------------------ CLI
@@ -326,13 +370,16 @@ def eval_config_from(base: dict[str, Any] | None, overrides: dict[str, str]) -> 
     for key, value in overrides.items():
         key = key.removeprefix("eval.")
         if key not in names:
-            raise ConfigError(f"unknown eval key {key!r}; valid keys: {', '.join(names)}, out_dir, device")
+            raise ConfigError(
+                f"unknown eval key {key!r}; valid keys: {', '.join(names)}, out_dir, device, actor.<setting>"
+            )
         setattr(cfg, key, _coerce(key, value, hints[key]))
     return cfg
 
 
 USAGE = (
     "usage: python -m stemvla.recipes.evaluate <run dir or checkpoint> [num_episodes=50 replan_every=4 ...]"
+    " [actor.num_inference_steps=20 ...]"
 )
 
 
@@ -344,10 +391,11 @@ def main(argv: list[str]) -> int:
     out_dir = overrides.pop("out_dir", None)
     device = overrides.pop("device", "cpu")
     configure_threads(int(overrides.pop("threads", 0)))
+    actor = {k.removeprefix("actor."): overrides.pop(k) for k in list(overrides) if k.startswith("actor.")}
     ckpt = resolve_checkpoint(target)
     saved = read_checkpoint_config(ckpt)
     cfg = eval_config_from((saved.get("train") or {}).get("eval"), overrides)
-    policy = load_policy(ckpt, device=device)
+    policy = with_actor_settings(load_policy(ckpt, device=device), actor)
     run_dir = ckpt.parent.parent if ckpt.parent.name == "checkpoints" else ckpt
     out = Path(out_dir) if out_dir else run_dir / "eval"
     try:

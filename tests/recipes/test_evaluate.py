@@ -51,6 +51,25 @@ def test_eval_config_and_cli_errors(tmp_path: Path, capsys) -> None:
     assert err.startswith("error: checkpoint not found") and "\n" not in err
 
 
+def test_actor_settings_are_changed_validated_and_reported() -> None:
+    from stemvla import make_stemvla
+
+    policy = make_stemvla("tiny", actor="flow")
+    fewer = evaluate.with_actor_settings(policy, {"num_inference_steps": "3"})
+    assert fewer.actor.num_inference_steps == 3 and policy.actor.num_inference_steps == 10  # a copy
+    assert evaluate.actor_settings(fewer) == {
+        "class": "FlowMatchingActor",
+        "num_inference_steps": 3,
+        "clip_sample": 1.5,
+    }
+    with pytest.raises(ConfigError, match=r"unknown settings \['steps'\]"):
+        evaluate.with_actor_settings(policy, {"steps": "3"})
+    summary = evaluate.summarize([], EvalConfig(), actor=evaluate.actor_settings(fewer))
+    assert "Actor: FlowMatchingActor (num_inference_steps=3, clip_sample=1.5)." in evaluate.markdown_table(
+        summary
+    )
+
+
 @pytest.mark.libero
 def test_evaluate_in_libero_is_reproducible(tmp_path: Path, tiny_checkpoint: Path) -> None:
     ckpt = tiny_checkpoint
@@ -65,6 +84,13 @@ def test_evaluate_in_libero_is_reproducible(tmp_path: Path, tiny_checkpoint: Pat
     assert evaluate.main([str(ckpt), "num_episodes=1", *args, f"out_dir={tmp_path / 'b'}"]) == 0
     again = json.loads((tmp_path / "b" / "results.json").read_text())
     assert again["episodes_detail"][0] == first["episodes_detail"][0]
+    # a sampler setting changed for this evaluation only: reported, and the actions change
+    assert first["actor"]["num_inference_steps"] != 2
+    over = ["actor.num_inference_steps=2", f"out_dir={tmp_path / 'c'}"]
+    assert evaluate.main([str(ckpt), "num_episodes=1", *args, *over]) == 0
+    fewer = json.loads((tmp_path / "c" / "results.json").read_text())
+    assert fewer["actor"]["num_inference_steps"] == 2
+    assert fewer["episodes_detail"][0]["action_checksum"] != first["episodes_detail"][0]["action_checksum"]
 
 
 @pytest.mark.libero
