@@ -42,7 +42,7 @@ from tqdm.auto import tqdm
 from stemvla import keys, make_stemvla
 from stemvla.configs.train import ConfigError, TrainConfig, parse_overrides, train_config
 from stemvla.data.augment import RandomShift
-from stemvla.data.feature_cache import precompute_frame_features
+from stemvla.data.feature_cache import FeatureCache, precompute_frame_features
 from stemvla.data.replay_buffer import make_replay_buffer, make_train_val_buffers
 from stemvla.data.stats import load_or_compute_stats
 from stemvla.objectives import StemVLALoss, total_loss
@@ -212,6 +212,31 @@ class _AmpEncoder(nn.Module):
             return self.encoder(frames).float()
 
 
+def frame_features(
+    cfg: TrainConfig, policy: nn.Module, store: Any, *, progress: bool = False
+) -> FeatureCache | None:
+    """The frozen encoder's features of every frame of ``store``, cached on disk (``None`` when the
+    run does not cache them or the policy has no frozen frame encoder).
+
+    The cache key covers the frames, the encoder's weights and config and ``amp``, so the recipe and
+    a later script (``bench/action_error.py``) given the same config share one cache.
+    """
+    encoder = _feature_encoder(policy)
+    if not cfg.data.cache_features or encoder is None:
+        return None
+    cache_root = Path(cfg.data.cache_dir).expanduser() / "features"
+    config = {"model": policy.config.to_dict()["geometry"], "amp": cfg.amp}
+    return precompute_frame_features(
+        store,
+        _AmpEncoder(encoder, cfg.amp),
+        cache_root,
+        dtype=_DTYPES[cfg.data.feature_dtype],
+        config=config,
+        batch_size=16,
+        progress=progress,
+    )
+
+
 # ------------------------------------------------------------------------------------------------ optim
 def make_optimizer(policy: nn.Module, cfg: TrainConfig) -> torch.optim.Optimizer:
     """AdamW with two groups: backbone + trainable encoders + foresight heads (``lr``), action head (``head_lr``)."""
@@ -328,19 +353,11 @@ def train(cfg: TrainConfig, info: DistInfo) -> dict[str, Any]:
     policy.set_normalizers(*make_normalizers(stats, action_mode=cfg.data.action_norm))
 
     features = None
-    encoder = _feature_encoder(policy)
-    if cfg.data.cache_features and encoder is not None:
-        cache_root = Path(cfg.data.cache_dir).expanduser() / "features"
-        wrapped = _AmpEncoder(encoder, cfg.amp)
-        config = {"model": policy.config.to_dict()["geometry"], "amp": cfg.amp}
-        kwargs = dict(dtype=_DTYPES[cfg.data.feature_dtype], config=config, batch_size=16)
-        if info.is_main:
-            features = precompute_frame_features(
-                store, wrapped, cache_root, progress=cfg.log.progress, **kwargs
-            )
-        barrier(info)
-        if not info.is_main:
-            features = precompute_frame_features(store, wrapped, cache_root, progress=False, **kwargs)
+    if info.is_main:  # rank 0 writes the cache, the others read it
+        features = frame_features(cfg, policy, store, progress=cfg.log.progress)
+    barrier(info)
+    if not info.is_main:
+        features = frame_features(cfg, policy, store, progress=False)
     feature_kwargs = dict(features=features, feature_dtype=torch.float32) if features is not None else {}
     # after the demo generation and feature precompute, so "auto" sees the cores free for training
     configure_threads(cfg.threads, world_size=info.world_size)

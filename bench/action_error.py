@@ -1,0 +1,119 @@
+"""Held-out action error of trained runs against the number of integration / denoising steps.
+
+For each run, rebuilds the run's own validation split (same data, ``val_fraction`` and seed as its
+``config.json``), samples ``--batches`` batches of ``--batch-size`` frames without replacement, and
+for each step count reports the mean ``|sampled chunk - label|`` in action units, over the arm's
+dimensions and the gripper's, padded steps past an episode's end left out. The sampler noise is
+seeded per batch, so every step count sees the same batches and the same initial noise.
+
+This is the offline check behind the "integration steps" figures in ``docs/training.md``; it does
+not predict LIBERO success (a policy can be closer to the labels and succeed less), so use it to
+choose what to evaluate, not instead of ``python -m stemvla.recipes.evaluate``.
+
+Example:
+    python bench/action_error.py runs/ablation/intact-flow runs/ablation/no_fsgwp-dit
+    python bench/action_error.py runs/my-run --steps 1 2 10 --batches 2 --batch-size 32
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from stemvla import keys
+from stemvla.configs.train import TrainConfig
+from stemvla.data.replay_buffer import make_replay_buffer, make_train_val_buffers
+from stemvla.recipes.common import (
+    RecipeError,
+    configure_threads,
+    init_distributed,
+    load_policy,
+    read_checkpoint_config,
+    resolve_checkpoint,
+)
+from stemvla.recipes.evaluate import actor_settings, with_actor_settings
+from stemvla.recipes.offline_bc import frame_features, resolve_source
+
+
+def validation_batches(run: str | Path, *, num_batches: int, batch_size: int) -> tuple[Any, list, str]:
+    """The run's policy (eval mode), ``num_batches`` batches of its validation split, its checkpoint."""
+    checkpoint = resolve_checkpoint(run)
+    saved = read_checkpoint_config(checkpoint)
+    if "train" not in saved:
+        raise RecipeError(f"{checkpoint}: config.json has no 'train' section (not an offline_bc checkpoint)")
+    cfg = TrainConfig.from_dict(saved["train"])
+    policy = load_policy(checkpoint).eval()
+    source = resolve_source(cfg, init_distributed("cpu"), policy.config.camera_size)
+    kwargs = dict(batch_size=batch_size, history=policy.config.history_len, chunk=policy.config.chunk_size)
+    split = make_train_val_buffers(source, val_fraction=cfg.data.val_fraction, seed=cfg.seed, **kwargs)
+    if not len(split.split.val):
+        raise RecipeError(
+            f"{run}: its data has no validation episodes (data.val_fraction={cfg.data.val_fraction})"
+        )
+    features = frame_features(cfg, policy, split.store)
+    feature_kwargs = dict(features=features, feature_dtype=torch.float32) if features is not None else {}
+    val = make_replay_buffer(
+        split.store,
+        episodes=split.split.val,
+        seed=cfg.seed + 7,
+        replacement=False,
+        **kwargs,
+        **feature_kwargs,
+    )
+    return policy, [val.sample() for _ in range(num_batches)], str(checkpoint)
+
+
+@torch.no_grad()
+def chunk_error(policy: torch.nn.Module, batches: list, num_steps: int) -> dict[str, float]:
+    """Mean absolute error of the sampled chunks, ``{"arm": ..., "gripper": ...}`` (action units)."""
+    sampler = with_actor_settings(policy, {"num_inference_steps": str(num_steps)})
+    totals = {"arm": 0.0, "gripper": 0.0}
+    counts = {"arm": 0.0, "gripper": 0.0}
+    for seed, batch in enumerate(batches):
+        label = batch[keys.ACTION_CHUNK]
+        predicted = sampler(batch.exclude(keys.ACTION_CHUNK), seed=seed)[keys.ACTION_CHUNK]
+        if predicted.shape != label.shape:
+            raise RecipeError(
+                f"sampled chunk {tuple(predicted.shape)} does not match the label {tuple(label.shape)}"
+            )
+        pad = batch.get(keys.ACTION_IS_PAD, None)  # [B, n], True past the episode end
+        valid = (torch.ones(label.shape[:-1]) if pad is None else (~pad).float())[..., None]
+        error = (predicted - label).abs()
+        for part, dims in (("arm", slice(0, -1)), ("gripper", slice(-1, None))):
+            part_error = error[..., dims]
+            totals[part] += float((part_error * valid).sum())
+            counts[part] += float(valid.sum()) * part_error.shape[-1]
+    return {part: totals[part] / max(counts[part], 1.0) for part in totals}
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("runs", nargs="+", help="run or checkpoint directories of offline_bc")
+    p.add_argument("--steps", nargs="+", type=int, default=[1, 2, 5, 10, 20, 50])
+    p.add_argument("--batches", type=int, default=4)
+    p.add_argument("--batch-size", type=int, default=64)
+    p.add_argument("--threads", type=int, default=0, help="torch threads (0: the recipe's choice)")
+    args = p.parse_args()
+    configure_threads(args.threads)
+    lines = [
+        "| run | actor | steps | arm mean abs error | gripper mean abs error |",
+        "|---|---|---|---|---|",
+    ]
+    for run in args.runs:
+        policy, batches, checkpoint = validation_batches(
+            run, num_batches=args.batches, batch_size=args.batch_size
+        )
+        actor = (actor_settings(policy) or {}).get("class", "?")
+        print(f"{run}: {checkpoint}, {len(batches)} x {args.batch_size} validation frames", flush=True)
+        for steps in args.steps:
+            err = chunk_error(policy, batches, steps)
+            lines.append(f"| {run} | {actor} | {steps} | {err['arm']:.4f} | {err['gripper']:.4f} |")
+            print(lines[-1], flush=True)
+    print("\n" + "\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()
