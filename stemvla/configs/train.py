@@ -77,6 +77,8 @@ class OptimConfig:
     action_coeff: float = 1.0
     geometry_coeff: float = 0.1
     image_coeff: float = 0.1
+    noise_draws: int = 1  # noise draws per sample in the action loss, averaged (DreamVLA: 8)
+    flow_time: str = "uniform"  # flow actor's training time distribution: uniform | beta (pi0)
     ema_decay: float = 0.0  # > 0: checkpoints and evaluation use an EMA of the weights (stemvla.recipes.ema)
 
 

@@ -137,16 +137,22 @@ class StemVLAPolicy(TensorDictModuleBase):
         return work
 
     # ------------------------------------------------------------------ helpers
-    def make_action_loss(self) -> nn.Module:
-        """The behaviour-cloning loss matching the actor (diffusion for DiT, flow matching for flow)."""
+    def make_action_loss(self, **kwargs: Any) -> nn.Module:
+        """The behaviour-cloning loss matching the actor (diffusion for DiT, flow matching for flow);
+        ``kwargs`` go to the loss (``repeated_diffusion_steps=8``, the flow loss's ``time_sampling``).
+
+        Example:
+            >>> make_stemvla("tiny", actor="flow").make_action_loss(time_sampling="beta").time_sampling
+            'beta'
+        """
         from stemvla.objectives.action import DiffusionActionLoss, FlowMatchingActionLoss
 
         if isinstance(self.actor, DiTActor):
-            return DiffusionActionLoss(self.actor)
+            return DiffusionActionLoss(self.actor, **kwargs)
         if isinstance(self.actor, FlowMatchingActor):
-            return FlowMatchingActionLoss(self.actor)
+            return FlowMatchingActionLoss(self.actor, **kwargs)
         if hasattr(self.actor, "make_loss"):
-            return self.actor.make_loss()
+            return self.actor.make_loss(**kwargs)
         raise TypeError(
             f"no default loss for actor {type(self.actor).__name__}; pass action_loss= to StemVLALoss"
         )

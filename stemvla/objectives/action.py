@@ -59,6 +59,9 @@ def hold_last_valid(chunk: torch.Tensor, pad: torch.Tensor) -> torch.Tensor:
     return torch.where((last < 0)[..., None], torch.zeros_like(chunk), held)
 
 
+FLOW_TIME_SAMPLING = ("uniform", "beta")  # FlowMatchingActionLoss(time_sampling=...)
+
+
 class _ChunkActionLoss(LossModule):
     """Shared key handling, checks, padding and reduction; subclasses give the elementwise error."""
 
@@ -231,9 +234,15 @@ class DiffusionActionLoss(_ChunkActionLoss):
 class FlowMatchingActionLoss(_ChunkActionLoss):
     """Conditional flow-matching MSE for :class:`~stemvla.modules.actors.FlowMatchingActor`.
 
-    ``t ~ U[0, 1)``, ``noise ~ N(0, I)``, ``x_t = (1 - t) a + t noise``, loss
+    ``t ~ p(t)``, ``noise ~ N(0, I)``, ``x_t = (1 - t) a + t noise``, loss
     ``mean ||v(x_t, t, cond) - (noise - a)||^2`` over valid elements. Arguments as
-    :class:`DiffusionActionLoss`.
+    :class:`DiffusionActionLoss`, plus:
+
+    Keyword Args:
+        time_sampling: ``p(t)``. ``"uniform"`` (default): ``U[0, 1)``. ``"beta"``: openpi's pi0
+            choice, ``0.001 + 0.999 * Beta(time_beta_alpha, 1)``, which puts more training on the
+            noisy end (``t = 1`` is pure noise here as in pi0; density ``~ t^(alpha - 1)``).
+        time_beta_alpha: the Beta's first parameter (pi0: 1.5; mean ``alpha / (alpha + 1)``).
 
     Example:
         >>> import torch
@@ -249,13 +258,56 @@ class FlowMatchingActionLoss(_ChunkActionLoss):
     _actor_type = FlowMatchingActor
     actor_network: FlowMatchingActor
 
+    def __init__(
+        self,
+        actor_network: FlowMatchingActor,
+        *,
+        repeated_diffusion_steps: int = 1,
+        reduction: str = "mean",
+        time_sampling: str = "uniform",
+        time_beta_alpha: float = 1.5,
+    ) -> None:
+        if time_sampling not in FLOW_TIME_SAMPLING:
+            raise ValueError(f"time_sampling must be one of {FLOW_TIME_SAMPLING}, got {time_sampling!r}")
+        if not time_beta_alpha > 0:
+            raise ValueError(f"time_beta_alpha must be > 0, got {time_beta_alpha}")
+        super().__init__(
+            actor_network, repeated_diffusion_steps=repeated_diffusion_steps, reduction=reduction
+        )
+        self.time_sampling = time_sampling
+        self.time_beta_alpha = float(time_beta_alpha)
+
+    def sample_time(
+        self,
+        shape: tuple[int, ...],
+        generator: torch.Generator | None = None,
+        device: torch.device | str = "cpu",
+        dtype: torch.dtype = torch.float32,
+    ) -> torch.Tensor:
+        """Training flow times of ``shape`` from ``time_sampling``.
+
+        Example:
+            >>> from stemvla.modules.actors import FlowMatchingActor
+            >>> loss = FlowMatchingActionLoss(FlowMatchingActor(cond_dim=8, chunk_len=2, hidden_dim=16, depth=1),
+            ...                               time_sampling="beta")
+            >>> t = loss.sample_time((100_000,), torch.Generator().manual_seed(0))
+            >>> round(float(t.mean()), 2), bool(t.min() >= 0.001)
+            (0.6, True)
+        """
+        u = self._draw(torch.rand, shape, generator, torch.device(device), dtype=dtype)
+        if self.time_sampling == "uniform":
+            return u
+        # Beta(alpha, 1) by its inverse CDF (u ** (1 / alpha)): unlike torch.distributions.Beta it
+        # draws from the given generator, so a seeded loss stays reproducible
+        return 0.001 + 0.999 * u.pow(1.0 / self.time_beta_alpha)
+
     def _elementwise(
         self, x0: torch.Tensor, cond: torch.Tensor, generator: torch.Generator | None
     ) -> torch.Tensor:
         actor = self.actor_network
         r = self.repeated_diffusion_steps
         lead = x0.shape[:-2]
-        t = self._draw(torch.rand, (r, *lead), generator, x0.device, dtype=x0.dtype)
+        t = self.sample_time((r, *lead), generator, x0.device, x0.dtype)
         noise = self._draw(torch.randn, (r, *x0.shape), generator, x0.device, dtype=x0.dtype)
         x_t = actor.interpolate(x0.expand(r, *x0.shape), noise, t)
         v = actor.velocity(x_t, t, cond.expand(r, *cond.shape))

@@ -45,6 +45,7 @@ from stemvla.data.augment import RandomShift
 from stemvla.data.feature_cache import FeatureCache, precompute_frame_features
 from stemvla.data.replay_buffer import make_replay_buffer, make_train_val_buffers
 from stemvla.data.stats import load_or_compute_stats
+from stemvla.modules.actors import FlowMatchingActor
 from stemvla.objectives import StemVLALoss, total_loss
 from stemvla.recipes.common import (
     BEST,
@@ -309,6 +310,39 @@ def build_policy(cfg: TrainConfig) -> nn.Module:
         raise ConfigError(" ".join(str(exc).strip("'\"").split())) from exc
 
 
+def make_loss_module(policy: nn.Module, cfg: TrainConfig) -> StemVLALoss:
+    """The training objective of ``cfg.optim``: loss weights, noise draws, the flow time distribution.
+
+    Example:
+        >>> from stemvla.configs.train import train_config
+        >>> cfg = train_config("quick", actor="flow", **{"optim.flow_time": "beta"})
+        >>> make_loss_module(build_policy(cfg), cfg).action_loss.time_sampling
+        'beta'
+    """
+    # only what differs from the losses' defaults: a custom actor's make_loss need not take these
+    kwargs: dict[str, Any] = {}
+    if cfg.optim.noise_draws != 1:
+        kwargs["repeated_diffusion_steps"] = cfg.optim.noise_draws
+    if cfg.optim.flow_time != "uniform":
+        if not isinstance(policy.actor, FlowMatchingActor):
+            raise ConfigError(
+                f"optim.flow_time={cfg.optim.flow_time!r} applies to the flow actor only; this run's "
+                f"actor is {type(policy.actor).__name__} (set actor=flow or drop optim.flow_time)"
+            )
+        kwargs["time_sampling"] = cfg.optim.flow_time
+    try:
+        action_loss = policy.make_action_loss(**kwargs)
+    except ValueError as exc:
+        raise ConfigError(f"optim (noise_draws / flow_time): {exc}") from exc
+    return StemVLALoss(
+        policy,
+        action_loss,
+        action_coeff=cfg.optim.action_coeff,
+        geometry_coeff=cfg.optim.geometry_coeff,
+        image_coeff=cfg.optim.image_coeff,
+    )
+
+
 def evaluate_batches(
     step_fn: TrainStep, buffer: Any, num_batches: int, device: torch.device, amp: bool
 ) -> dict:
@@ -394,12 +428,7 @@ def train(cfg: TrainConfig, info: DistInfo) -> dict[str, Any]:
     policy.to(device)
     if cfg.compile:
         policy.compile_nets()  # in place, same state-dict keys; final_eval loads an eager copy
-    loss_module = StemVLALoss(
-        policy,
-        action_coeff=cfg.optim.action_coeff,
-        geometry_coeff=cfg.optim.geometry_coeff,
-        image_coeff=cfg.optim.image_coeff,
-    ).to(device)
+    loss_module = make_loss_module(policy, cfg).to(device)
     optimizer = make_optimizer(policy, cfg)
     scheduler = make_scheduler(optimizer, total_steps, cfg)
     ema = WeightEMA(policy, cfg.optim.ema_decay) if cfg.optim.ema_decay > 0 else None

@@ -161,6 +161,23 @@ class TestLossBasics:
             loss_cls(make_actor(other))
 
 
+def test_flow_time_sampling():
+    actor = make_actor(FlowMatchingActor)
+    uniform = FlowMatchingActionLoss(actor).sample_time((200_000,), gen(0))
+    assert torch.equal(uniform, torch.rand(200_000, generator=gen(0)))  # the default draws as before
+    beta = FlowMatchingActionLoss(actor, time_sampling="beta", time_beta_alpha=1.5).sample_time(
+        (200_000,), gen(0)
+    )
+    # 0.001 + 0.999 * Beta(1.5, 1): mean 0.001 + 0.999 * 0.6, P(t > 0.5) = 1 - 0.5 ** 1.5 (noisy end favoured)
+    assert float(beta.mean()) == pytest.approx(0.001 + 0.999 * 0.6, abs=3e-3)
+    assert float((beta > 0.5).float().mean()) == pytest.approx(1 - 0.5**1.5, abs=3e-3)
+    assert float(beta.min()) >= 0.001 and float(beta.max()) <= 1.0
+    with pytest.raises(ValueError, match="time_sampling must be one of \\('uniform', 'beta'\\), got 'logit'"):
+        FlowMatchingActionLoss(actor, time_sampling="logit")
+    with pytest.raises(ValueError, match="time_beta_alpha must be > 0, got 0"):
+        FlowMatchingActionLoss(actor, time_sampling="beta", time_beta_alpha=0)
+
+
 def test_hold_last_valid():
     c = torch.arange(8.0).view(2, 4, 1)
     pad = torch.tensor([[False, False, True, True], [True, True, True, True]])
@@ -181,14 +198,18 @@ def task():
 
 
 @pytest.mark.parametrize(
-    "actor_cls,loss_cls,steps",
-    [(DiTActor, DiffusionActionLoss, 150), (FlowMatchingActor, FlowMatchingActionLoss, 100)],
+    "actor_cls,loss_cls,steps,loss_kw",
+    [
+        (DiTActor, DiffusionActionLoss, 150, {}),
+        (FlowMatchingActor, FlowMatchingActionLoss, 100, {}),
+        (FlowMatchingActor, FlowMatchingActionLoss, 100, {"time_sampling": "beta"}),
+    ],
 )
-def test_training_fits(task, actor_cls, loss_cls, steps):
+def test_training_fits(task, actor_cls, loss_cls, steps, loss_kw):
     torch.manual_seed(0)
     kw = {"clip_sample": 1.0} if actor_cls is DiTActor else {}
     actor = actor_cls(cond_dim=D, chunk_len=N, action_dim=2, num_cond_tokens=1, hidden_dim=64, depth=2, **kw)
-    loss = loss_cls(actor, repeated_diffusion_steps=8)
+    loss = loss_cls(actor, repeated_diffusion_steps=8, **loss_kw)
     opt = torch.optim.Adam(loss.parameters(), lr=3e-3)
 
     def evaluate():

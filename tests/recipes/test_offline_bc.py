@@ -100,6 +100,27 @@ def test_config_presets_and_overrides() -> None:
     assert type(cfg).from_dict(cfg.to_dict()) == cfg
 
 
+def test_loss_module_follows_optim() -> None:
+    flow = train_config("quick", actor="flow", **{"optim.flow_time": "beta", "optim.noise_draws": "4"})
+    loss = offline_bc.make_loss_module(offline_bc.build_policy(flow), flow)
+    assert (loss.action_loss.time_sampling, loss.action_loss.repeated_diffusion_steps) == ("beta", 4)
+    assert loss.action_coeff == flow.optim.action_coeff
+    default = train_config("quick", actor="flow")
+    assert (
+        offline_bc.make_loss_module(offline_bc.build_policy(default), default).action_loss.time_sampling
+        == "uniform"
+    )
+    dit = train_config("quick", **{"optim.flow_time": "beta"})
+    with pytest.raises(ConfigError, match="optim.flow_time='beta' applies to the flow actor only.*DiTActor"):
+        offline_bc.make_loss_module(offline_bc.build_policy(dit), dit)
+    bad = train_config("quick", actor="flow", **{"optim.flow_time": "logit"})
+    with pytest.raises(ConfigError, match="optim .*time_sampling must be one of.*got 'logit'"):
+        offline_bc.make_loss_module(offline_bc.build_policy(bad), bad)
+    zero = train_config("quick", **{"optim.noise_draws": "0"})
+    with pytest.raises(ConfigError, match="repeated_diffusion_steps must be >= 1, got 0"):
+        offline_bc.make_loss_module(offline_bc.build_policy(zero), zero)
+
+
 def test_unknown_key_and_bad_value_are_one_line(capsys) -> None:
     with pytest.raises(ConfigError, match="valid keys in optim: optim.lr"):
         train_config("quick", **{"optim.lrr": "1"})
