@@ -1,12 +1,15 @@
 """The paper's ablation at small scale, one command: intact vs without 4D history vs without FSGWP,
 each with the DiT and the flow-matching actor, same data and seed, success with 95% Wilson intervals.
 
-Every variant is one ``offline_bc`` run (``<out_dir>/<variant>/``) with the same preset and overrides
-plus its ablation switch; a variant whose run already has ``summary.json`` is not retrained, and one
-that was interrupted continues from its latest checkpoint (``resume=true``, at most
-``checkpoint_every`` steps lost), so an interrupted sweep continues where it stopped. The budget is whatever the preset and overrides say
-(``optim.max_steps``, ``eval.num_episodes`` ...): on 2 CPU cores the ``default`` preset takes ~45 min per
-variant, ``quick`` minutes (a smoke table whose numbers mean nothing).
+Every variant is one ``offline_bc`` run (``<out_dir>/<variant>-<actor>/``) with the same preset and
+overrides plus its ablation switch. A variant whose run already has ``summary.json`` is read, not
+retrained; one that was interrupted continues from its latest checkpoint (``resume=true``, at most
+``checkpoint_every`` steps lost), so an interrupted sweep continues where it stopped, and variants
+run as separate processes (``--variants no_fsgwp`` in one, ``--variants no_history`` in another,
+``threads=1`` each) can be tabled afterwards by one more call that finds every summary. The budget
+is whatever the preset and overrides say (``optim.max_steps``, ``eval.num_episodes`` ...): on 2 CPU
+cores the ``default`` preset takes ~45 min per variant with AMX, ~80-90 min without; ``quick``
+minutes (a smoke table whose numbers mean nothing).
 
 Example:
     python bench/ablation.py --preset quick                                  # smoke, minutes
