@@ -25,7 +25,7 @@ import torch
 
 from stemvla import keys
 from stemvla.configs.train import TrainConfig
-from stemvla.data.replay_buffer import make_replay_buffer, make_train_val_buffers
+from stemvla.data.replay_buffer import make_train_val_buffers
 from stemvla.recipes.common import (
     RecipeError,
     configure_threads,
@@ -35,7 +35,7 @@ from stemvla.recipes.common import (
     resolve_checkpoint,
 )
 from stemvla.recipes.evaluate import actor_settings, with_actor_settings
-from stemvla.recipes.offline_bc import frame_features, resolve_source
+from stemvla.recipes.offline_bc import frame_features, make_validation_buffer, resolve_source
 
 
 def validation_batches(run: str | Path, *, num_batches: int, batch_size: int) -> tuple[Any, list, str]:
@@ -54,15 +54,7 @@ def validation_batches(run: str | Path, *, num_batches: int, batch_size: int) ->
             f"{run}: its data has no validation episodes (data.val_fraction={cfg.data.val_fraction})"
         )
     features = frame_features(cfg, policy, split.store)
-    feature_kwargs = dict(features=features, feature_dtype=torch.float32) if features is not None else {}
-    val = make_replay_buffer(
-        split.store,
-        episodes=split.split.val,
-        seed=cfg.seed + 7,
-        replacement=False,
-        **kwargs,
-        **feature_kwargs,
-    )
+    val = make_validation_buffer(cfg, split.store, split.split.val, features=features, **kwargs)
     return policy, [val.sample() for _ in range(num_batches)], str(checkpoint)
 
 

@@ -238,6 +238,28 @@ def frame_features(
     )
 
 
+def _feature_kwargs(features: FeatureCache | None) -> dict[str, Any]:
+    return dict(features=features, feature_dtype=torch.float32) if features is not None else {}
+
+
+def make_validation_buffer(
+    cfg: TrainConfig, store: Any, episodes: Any, *, features: FeatureCache | None, **buffers_kwargs: Any
+) -> Any:
+    """The validation episodes' buffer: drawn without replacement from a fixed seed (``cfg.seed + 7``),
+    so the recipe's validation loss and ``bench/action_error.py`` see the same batches of a run.
+
+    ``buffers_kwargs`` are ``batch_size``, ``history`` and ``chunk``, as for ``make_replay_buffer``.
+    """
+    return make_replay_buffer(
+        store,
+        episodes=episodes,
+        seed=cfg.seed + 7,
+        replacement=False,
+        **buffers_kwargs,
+        **_feature_kwargs(features),
+    )
+
+
 # ------------------------------------------------------------------------------------------------ optim
 def make_optimizer(policy: nn.Module, cfg: TrainConfig) -> torch.optim.Optimizer:
     """AdamW with two groups: backbone + trainable encoders + foresight heads (``lr``), action head (``head_lr``)."""
@@ -392,7 +414,7 @@ def train(cfg: TrainConfig, info: DistInfo) -> dict[str, Any]:
     barrier(info)
     if not info.is_main:
         features = frame_features(cfg, policy, store, progress=False)
-    feature_kwargs = dict(features=features, feature_dtype=torch.float32) if features is not None else {}
+    feature_kwargs = _feature_kwargs(features)
     # after the demo generation and feature precompute, so "auto" sees the cores free for training
     configure_threads(cfg.threads, world_size=info.world_size)
     train_rb = make_replay_buffer(
@@ -406,14 +428,7 @@ def train(cfg: TrainConfig, info: DistInfo) -> dict[str, Any]:
         **feature_kwargs,
     )
     val_rb = (
-        make_replay_buffer(
-            store,
-            episodes=split.split.val,
-            seed=cfg.seed + 7,
-            replacement=False,
-            **buffers_kwargs,
-            **feature_kwargs,
-        )
+        make_validation_buffer(cfg, store, split.split.val, features=features, **buffers_kwargs)
         if len(split.split.val)
         else None
     )

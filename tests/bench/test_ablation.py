@@ -1,23 +1,14 @@
 """``bench/ablation.py``: a sweep skips finished variants and continues interrupted ones."""
 
-import importlib.util
 import json
 from pathlib import Path
 
+from tests.bench._load import load_bench
 from tests.recipes.test_offline_bc import FAST, write_demo_file
-
-ROOT = Path(__file__).resolve().parents[2]
-
-
-def _ablation_module():
-    spec = importlib.util.spec_from_file_location("ablation", ROOT / "bench" / "ablation.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
 
 
 def test_interrupted_variant_resumes_and_finished_one_is_read(tmp_path: Path, capsys) -> None:
-    ablation = _ablation_module()
+    ablation = load_bench("ablation")
     demos = write_demo_file(tmp_path / "data" / "pick_up_the_bowl_demo.hdf5").parent
     over = dict(item.split("=", 1) for item in FAST)
     over |= {"data.source": str(demos), "checkpoint_every": "2", "val_every": "2", "optim.max_steps": "4"}

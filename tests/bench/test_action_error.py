@@ -1,6 +1,5 @@
 """``bench/action_error.py``: held-out chunk error of a trained run against the integration steps."""
 
-import importlib.util
 import sys
 from pathlib import Path
 
@@ -11,16 +10,8 @@ from stemvla import keys
 from stemvla.configs.train import train_config
 from stemvla.recipes.common import RecipeError, init_distributed
 from stemvla.recipes.offline_bc import train
+from tests.bench._load import load_bench
 from tests.recipes.test_offline_bc import FAST, write_demo_file
-
-ROOT = Path(__file__).resolve().parents[2]
-
-
-def _bench_module():
-    spec = importlib.util.spec_from_file_location("action_error", ROOT / "bench" / "action_error.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
 
 
 @pytest.fixture(scope="module")
@@ -36,7 +27,7 @@ def flow_run(tmp_path_factory) -> Path:
 
 
 def test_error_is_the_masked_mean_of_the_sampled_chunks(flow_run: Path) -> None:
-    bench = _bench_module()
+    bench = load_bench("action_error")
     caches = sorted((flow_run.parent.parent / "cache" / "features").iterdir())
     assert len(caches) == 1  # written by the training run
     policy, batches, checkpoint = bench.validation_batches(flow_run, num_batches=2, batch_size=4)
@@ -63,7 +54,7 @@ def test_error_is_the_masked_mean_of_the_sampled_chunks(flow_run: Path) -> None:
 
 
 def test_main_prints_one_row_per_step_count(flow_run: Path, monkeypatch, capsys) -> None:
-    bench = _bench_module()
+    bench = load_bench("action_error")
     argv = ["action_error.py", str(flow_run), "--steps", "1", "4", "--batches", "1", "--batch-size", "4"]
     monkeypatch.setattr(sys, "argv", argv)
     bench.main()
@@ -74,4 +65,4 @@ def test_main_prints_one_row_per_step_count(flow_run: Path, monkeypatch, capsys)
 
 def test_a_directory_without_a_checkpoint_is_a_clear_error(tmp_path: Path) -> None:
     with pytest.raises(RecipeError, match=f"checkpoint not found: {tmp_path}"):
-        _bench_module().validation_batches(tmp_path, num_batches=1, batch_size=4)
+        load_bench("action_error").validation_batches(tmp_path, num_batches=1, batch_size=4)
