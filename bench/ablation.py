@@ -6,11 +6,12 @@ Every variant is one ``offline_bc`` run per seed (``<out_dir>/<variant>-<actor>/
 switch. ``--seeds 0 1 2`` trains each variant once per seed (the training seed: weights, the random
 frozen encoder, batches and the train/val split; the evaluation's init states and seed stay fixed)
 and adds a pooled row per variant; the pooled interval treats every episode as independent, so it
-is narrower than the spread between seeds, which the per-seed rows show. A variant whose run already has ``summary.json`` is read, not
-retrained; one that was interrupted continues from its latest checkpoint (``resume=true``, at most
-``checkpoint_every`` steps lost), so an interrupted sweep continues where it stopped, and variants
-run as separate processes (``--variants no_fsgwp`` in one, ``--variants no_history`` in another,
-``threads=1`` each) can be tabled afterwards by one more call that finds every summary. The budget
+is narrower than the spread between seeds, which the per-seed rows show. A run that already has
+``summary.json`` is read, not retrained; one that was interrupted continues from its latest
+checkpoint (``resume=true``, at most ``checkpoint_every`` steps lost), so an interrupted sweep
+continues where it stopped, and variants run as separate processes (``--variants no_fsgwp`` in
+one, ``--variants no_history`` in another, ``threads=1`` each) can be tabled afterwards by one more
+call that finds every summary (``--table-only`` trains nothing). The budget
 is whatever the preset and overrides say (``optim.max_steps``, ``eval.num_episodes`` ...): on 2 CPU
 cores the ``default`` preset takes ~45 min per variant with AMX, ~80-90 min without; ``quick``
 minutes (a smoke table whose numbers mean nothing).
