@@ -11,7 +11,10 @@ is narrower than the spread between seeds, which the per-seed rows show. A run t
 checkpoint (``resume=true``, at most ``checkpoint_every`` steps lost), so an interrupted sweep
 continues where it stopped, and variants run as separate processes (``--variants no_fsgwp`` in
 one, ``--variants no_history`` in another, ``threads=1`` each) can be tabled afterwards by one more
-call that finds every summary (``--table-only`` trains nothing). The budget
+call that finds every summary (``--table-only`` trains nothing). ``--eval-dir NAME`` tables a
+separate evaluation of a run where it has one (``python -m stemvla.recipes.evaluate <run>
+actor.num_inference_steps=2 out_dir=<run>/NAME`` writes ``<run>/NAME/results.json``) instead of the
+evaluation at the end of its training, and says which rows it took from there. The budget
 is whatever the preset and overrides say (``optim.max_steps``, ``eval.num_episodes`` ...): on 2 CPU
 cores the ``default`` preset takes ~45 min per variant with AMX, ~80-90 min without; ``quick``
 minutes (a smoke table whose numbers mean nothing).
@@ -22,6 +25,7 @@ Example:
     python bench/ablation.py --preset paper --variants intact no_fsgwp --actors dit device=cuda
     python bench/ablation.py --preset default --actors flow --variants intact no_history --seeds 0 1
     python bench/ablation.py --out-dir runs/ablation --table-only            # finished runs only
+    python bench/ablation.py --out-dir runs/ablation --actors flow --table-only --eval-dir eval-k2
 """
 
 from __future__ import annotations
@@ -96,6 +100,22 @@ def run_settings(run: Path, summary: dict) -> tuple[int | None, int | None]:
     return seed, steps
 
 
+def with_evaluation(run: Path, summary: dict, eval_dir: str | None) -> tuple[dict, bool]:
+    """The run's summary with its evaluation replaced by ``<run>/<eval_dir>/results.json`` where that
+    exists (a separate ``stemvla.recipes.evaluate`` of the run's checkpoint); ``True`` if replaced.
+
+    Raises ``ValueError`` if that evaluation was of another run's checkpoint.
+    """
+    path = run / eval_dir / "results.json" if eval_dir else None
+    if path is None or not path.is_file():
+        return summary, False
+    results = json.loads(path.read_text())
+    checkpoint = Path(results.get("checkpoint") or "")
+    if checkpoint.name and checkpoint.parent.parent.name != run.name:
+        raise ValueError(f"{path}: evaluated checkpoint {checkpoint}, not one of run {run.name}")
+    return {**summary, "eval": results}, True
+
+
 def _rate(k: int, n: int) -> str:
     lo, hi = wilson_interval(k, n)
     return f"{100 * k / n:.1f}% | [{100 * lo:.1f}, {100 * hi:.1f}]" if n else "- | -"  # final_eval=false
@@ -146,6 +166,7 @@ def main() -> None:
     p.add_argument("--actors", nargs="+", default=["dit", "flow"], choices=["dit", "flow"])
     p.add_argument("--seeds", nargs="+", type=int, default=None, help="training seeds (default: 0)")
     p.add_argument("--table-only", action="store_true", help="table the finished runs, train nothing")
+    p.add_argument("--eval-dir", default=None, help="use <run>/EVAL_DIR/results.json where a run has one")
     args, rest = p.parse_known_args()
     overrides = parse_overrides(rest)
     if "seed" in overrides:
@@ -153,7 +174,7 @@ def main() -> None:
             p.error(f"seed={overrides['seed']} and --seeds {args.seeds}: give the training seeds once")
         args.seeds = [int(overrides.pop("seed"))]
     out_dir = Path(args.out_dir).expanduser()
-    rows = []
+    rows, separate = [], []
     for actor in args.actors:
         for variant in args.variants:
             for seed in args.seeds or [0]:
@@ -162,10 +183,18 @@ def main() -> None:
                     print(f"{run}: no summary.json (not run or not finished), left out of the table")
                     continue
                 summary = run_variant(args.preset, variant, actor, out_dir, overrides, seed=seed)
+                try:
+                    summary, replaced = with_evaluation(run, summary, args.eval_dir)
+                except ValueError as err:
+                    p.error(str(err))
+                if replaced:
+                    separate.append(run.name)
                 rows.append((variant, actor, run, summary))
     if not rows:
         p.error(f"{out_dir}: no finished run of {args.variants} x {args.actors} x seeds {args.seeds or [0]}")
     text = table(rows)
+    if separate:
+        text += f"\n\nRows {separate}: the separate evaluation in <run>/{args.eval_dir}/results.json."
     first = rows[0][3].get("eval") or {}
     protocol = first.get("protocol", {})
     header = (

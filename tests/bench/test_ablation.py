@@ -1,4 +1,5 @@
-"""``bench/ablation.py``: a sweep skips finished variants and continues interrupted ones."""
+"""``bench/ablation.py``: a sweep skips finished variants and continues interrupted ones; the table's
+per-seed and pooled rows, steps column and warnings; ``--table-only``, ``--eval-dir`` and flag errors."""
 
 import json
 from pathlib import Path
@@ -76,3 +77,33 @@ def test_seed_override_and_seeds_flag_together_is_an_error(tmp_path: Path, monke
         ablation.main()
     assert "seed=2 and --seeds [0, 1]: give the training seeds once" in capsys.readouterr().err
     assert not any(tmp_path.iterdir())
+
+
+def test_eval_dir_replaces_a_runs_evaluation_where_it_has_one(tmp_path: Path, monkeypatch, capsys) -> None:
+    ablation = load_bench("ablation")
+    run = _finished_run(tmp_path, "intact-flow", seed=0, successes=3, steps=10)
+    _finished_run(tmp_path, "intact-flow-seed1", seed=1, successes=1, steps=2)
+    separate = {
+        "successes": 8,
+        "episodes": 10,
+        "suite": "libero_object",
+        "tasks": {"0": {}},
+        "actor": {"class": "FlowMatchingActor", "num_inference_steps": 2},
+        "checkpoint": str(run / "checkpoints" / "step_0003000"),
+    }
+    (run / "eval-k2").mkdir()
+    (run / "eval-k2" / "results.json").write_text(json.dumps(separate))
+    flags = "--actors flow --variants intact --seeds 0 1 --table-only --eval-dir eval-k2".split()
+    argv = ["ablation.py", "--out-dir", str(tmp_path), *flags]
+    monkeypatch.setattr("sys.argv", argv)
+    ablation.main()
+    out = capsys.readouterr().out
+    assert "| intact | flow | 0 | 2 | 80.0% |" in out and "| intact | flow | 1 | 2 | 10.0% |" in out
+    assert "| intact | flow | pooled (2) | | 45.0% |" in out and "different steps" not in out
+    assert "Rows ['intact-flow']: the separate evaluation in <run>/eval-k2/results.json." in out
+    # an evaluation of another run's checkpoint is refused, not tabled under this run's name
+    separate["checkpoint"] = str(tmp_path / "no_history-flow" / "checkpoints" / "step_0003000")
+    (run / "eval-k2" / "results.json").write_text(json.dumps(separate))
+    with pytest.raises(SystemExit):
+        ablation.main()
+    assert "not one of run intact-flow" in capsys.readouterr().err
