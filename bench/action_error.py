@@ -6,6 +6,12 @@ for each step count reports the mean ``|sampled chunk - label|`` in action units
 dimensions and the gripper's, padded steps past an episode's end left out. The sampler noise is
 seeded per batch, so every step count sees the same batches and the same initial noise.
 
+``--still-history`` asks how much a policy reads motion from its history: every batch is sampled
+again with each history frame replaced by the current one (``history/geometry`` and, if present,
+``history/image``; the mask all real), same seeds, and the table adds that error and the mean
+``|chunk with still history - chunk|`` (the shift, arm dimensions). A policy without the history
+encoder shifts by exactly 0.
+
 This is the offline check behind the "integration steps" figures in ``docs/training.md``; it does
 not predict LIBERO success (a policy can be closer to the labels and succeed less), so use it to
 choose what to evaluate, not instead of ``python -m stemvla.recipes.evaluate``.
@@ -13,6 +19,7 @@ choose what to evaluate, not instead of ``python -m stemvla.recipes.evaluate``.
 Example:
     python bench/action_error.py runs/ablation/intact-flow runs/ablation/no_fsgwp-dit
     python bench/action_error.py runs/my-run --steps 1 2 10 --batches 2 --batch-size 32
+    python bench/action_error.py runs/ablation/intact-flow runs/ablation/intact-dit --steps 2 --still-history
 """
 
 from __future__ import annotations
@@ -58,12 +65,31 @@ def validation_batches(run: str | Path, *, num_batches: int, batch_size: int) ->
     return policy, [val.sample() for _ in range(num_batches)], str(checkpoint)
 
 
+def still_history(batch: Any) -> Any:
+    """A copy of ``batch`` whose history frames are all its current (last) frame, every one real.
+
+    Example:
+        >>> from tensordict import TensorDict
+        >>> td = TensorDict({keys.HISTORY_GEOMETRY: torch.arange(6.0).view(1, 3, 1, 2)}, [1])
+        >>> still_history(td)[keys.HISTORY_GEOMETRY].flatten().tolist()
+        [4.0, 5.0, 4.0, 5.0, 4.0, 5.0]
+    """
+    out = batch.clone()
+    for key in (keys.HISTORY_GEOMETRY, keys.HISTORY_IMAGE):
+        frames = batch.get(key, None)  # [B, T, ...], the current frame last
+        if frames is not None:
+            out.set(key, frames[:, -1:].expand_as(frames).clone())
+    mask = batch.get(keys.HISTORY_MASK, None)
+    if mask is not None:
+        out.set(keys.HISTORY_MASK, torch.ones_like(mask))
+    return out
+
+
 @torch.no_grad()
-def chunk_error(policy: torch.nn.Module, batches: list, num_steps: int) -> dict[str, float]:
-    """Mean absolute error of the sampled chunks, ``{"arm": ..., "gripper": ...}`` (action units)."""
+def sampled_chunks(policy: torch.nn.Module, batches: list, num_steps: int) -> list[torch.Tensor]:
+    """The policy's chunk for every batch with ``num_steps`` steps, the sampler seeded per batch."""
     sampler = with_actor_settings(policy, {"num_inference_steps": str(num_steps)})
-    totals = {"arm": 0.0, "gripper": 0.0}
-    counts = {"arm": 0.0, "gripper": 0.0}
+    chunks = []
     for seed, batch in enumerate(batches):
         label = batch[keys.ACTION_CHUNK]
         predicted = sampler(batch.exclude(keys.ACTION_CHUNK), seed=seed)[keys.ACTION_CHUNK]
@@ -71,14 +97,41 @@ def chunk_error(policy: torch.nn.Module, batches: list, num_steps: int) -> dict[
             raise RecipeError(
                 f"sampled chunk {tuple(predicted.shape)} does not match the label {tuple(label.shape)}"
             )
+        chunks.append(predicted)
+    return chunks
+
+
+def masked_abs_mean(batches: list, chunks: list, targets: list | None = None) -> dict[str, float]:
+    """Mean ``|chunk - target|`` (target: the label) over unpadded steps, ``{"arm", "gripper"}``."""
+    totals = {"arm": 0.0, "gripper": 0.0}
+    counts = {"arm": 0.0, "gripper": 0.0}
+    for i, (batch, predicted) in enumerate(zip(batches, chunks, strict=True)):
+        target = batch[keys.ACTION_CHUNK] if targets is None else targets[i]
         pad = batch.get(keys.ACTION_IS_PAD, None)  # [B, n], True past the episode end
-        valid = (torch.ones(label.shape[:-1]) if pad is None else (~pad).float())[..., None]
-        error = (predicted - label).abs()
+        valid = (torch.ones(target.shape[:-1]) if pad is None else (~pad).float())[..., None]
+        error = (predicted - target).abs()
         for part, dims in (("arm", slice(0, -1)), ("gripper", slice(-1, None))):
             part_error = error[..., dims]
             totals[part] += float((part_error * valid).sum())
             counts[part] += float(valid.sum()) * part_error.shape[-1]
     return {part: totals[part] / max(counts[part], 1.0) for part in totals}
+
+
+def chunk_error(policy: torch.nn.Module, batches: list, num_steps: int) -> dict[str, float]:
+    """Mean absolute error of the sampled chunks, ``{"arm": ..., "gripper": ...}`` (action units)."""
+    return masked_abs_mean(batches, sampled_chunks(policy, batches, num_steps))
+
+
+def history_reliance(policy: torch.nn.Module, batches: list, num_steps: int) -> dict[str, float]:
+    """Error with the recorded and with a still history, and the arm shift between the two chunks."""
+    recorded = sampled_chunks(policy, batches, num_steps)
+    still_batches = [still_history(batch) for batch in batches]
+    still = sampled_chunks(policy, still_batches, num_steps)
+    return {
+        **masked_abs_mean(batches, recorded),
+        **{f"{part}_still": v for part, v in masked_abs_mean(batches, still).items()},
+        "arm_shift": masked_abs_mean(batches, still, recorded)["arm"],
+    }
 
 
 def main() -> None:
@@ -88,12 +141,13 @@ def main() -> None:
     p.add_argument("--batches", type=int, default=4)
     p.add_argument("--batch-size", type=int, default=64)
     p.add_argument("--threads", type=int, default=0, help="torch threads (0: the recipe's choice)")
+    p.add_argument("--still-history", action="store_true", help="also sample with a still history")
     args = p.parse_args()
     configure_threads(args.threads)
-    lines = [
-        "| run | actor | steps | arm mean abs error | gripper mean abs error |",
-        "|---|---|---|---|---|",
-    ]
+    header = "| run | actor | steps | arm mean abs error | gripper mean abs error |"
+    if args.still_history:
+        header += " arm error, still history | gripper error, still history | arm shift |"
+    lines = [header, "|---" * header.count(" | ") + "|---|"]
     for run in args.runs:
         policy, batches, checkpoint = validation_batches(
             run, num_batches=args.batches, batch_size=args.batch_size
@@ -101,8 +155,15 @@ def main() -> None:
         actor = (actor_settings(policy) or {}).get("class", "?")
         print(f"{run}: {checkpoint}, {len(batches)} x {args.batch_size} validation frames", flush=True)
         for steps in args.steps:
-            err = chunk_error(policy, batches, steps)
-            lines.append(f"| {run} | {actor} | {steps} | {err['arm']:.4f} | {err['gripper']:.4f} |")
+            if args.still_history:
+                err = history_reliance(policy, batches, steps)
+                cells = " | ".join(
+                    f"{err[k]:.4f}" for k in ("arm", "gripper", "arm_still", "gripper_still", "arm_shift")
+                )
+            else:
+                err = chunk_error(policy, batches, steps)
+                cells = f"{err['arm']:.4f} | {err['gripper']:.4f}"
+            lines.append(f"| {run} | {actor} | {steps} | {cells} |")
             print(lines[-1], flush=True)
     print("\n" + "\n".join(lines))
 

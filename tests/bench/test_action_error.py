@@ -14,16 +14,19 @@ from tests.bench._load import load_bench
 from tests.recipes.test_offline_bc import FAST, write_demo_file
 
 
-@pytest.fixture(scope="module")
-def flow_run(tmp_path_factory) -> Path:
-    root = tmp_path_factory.mktemp("action_error")
+def _train_flow(root: Path, name: str, **extra: str) -> Path:
     demos = write_demo_file(root / "data" / "pick_up_the_bowl_demo.hdf5", lengths=(14, 12, 13, 12, 15)).parent
     over = dict(item.split("=", 1) for item in FAST)
     over |= {"data.source": str(demos), "data.val_fraction": "0.4", "optim.max_steps": "3"}
     # the frozen encoder's features cached, as in the default run: the bench must find the same cache
     over |= {"data.cache_features": "true", "data.cache_dir": str(root / "cache")}
-    cfg = train_config("quick", actor="flow", out_dir=str(root / "runs"), run_name="flow", **over)
+    cfg = train_config("quick", actor="flow", out_dir=str(root / "runs"), run_name=name, **over, **extra)
     return Path(train(cfg, init_distributed("cpu"))["run_dir"])
+
+
+@pytest.fixture(scope="module")
+def flow_run(tmp_path_factory) -> Path:
+    return _train_flow(tmp_path_factory.mktemp("action_error"), "flow")
 
 
 def test_error_is_the_masked_mean_of_the_sampled_chunks(flow_run: Path) -> None:
@@ -53,6 +56,32 @@ def test_error_is_the_masked_mean_of_the_sampled_chunks(flow_run: Path) -> None:
     assert bench.chunk_error(policy, batches, num_steps=1) != err
 
 
+def _conditioned(policy: torch.nn.Module) -> torch.nn.Module:
+    """The policy with random (not adaLN-zero) actor weights, so that its chunks depend on the condition
+    well above the float32 resolution after 3 training steps (the shift is ~1e-5, ~1e-10 without)."""
+    torch.manual_seed(0)
+    for module in policy.actor.modules():
+        if isinstance(module, torch.nn.Linear):
+            torch.nn.init.normal_(module.weight, std=0.05)
+    return policy
+
+
+def test_still_history_moves_the_chunks_only_of_a_policy_that_reads_history(flow_run: Path) -> None:
+    bench = load_bench("action_error")
+    policy, batches, _ = bench.validation_batches(flow_run, num_batches=1, batch_size=4)
+    still = bench.still_history(batches[0])
+    frames = still[keys.HISTORY_GEOMETRY]
+    assert torch.equal(frames, batches[0][keys.HISTORY_GEOMETRY][:, -1:].expand_as(frames))
+    assert bool(still[keys.HISTORY_MASK].all())
+    intact = bench.history_reliance(_conditioned(policy), batches, num_steps=2)
+    assert intact["arm"] == bench.chunk_error(policy, batches, num_steps=2)["arm"]
+    assert intact["arm_shift"] > 1e-6 and intact["arm_still"] != intact["arm"]
+    blind_run = _train_flow(flow_run.parent.parent, "no_history", **{"model.use_history": "false"})
+    blind, blind_batches, _ = bench.validation_batches(blind_run, num_batches=1, batch_size=4)
+    blind_err = bench.history_reliance(_conditioned(blind), blind_batches, num_steps=2)
+    assert blind_err["arm_shift"] == 0.0 and blind_err["arm_still"] == blind_err["arm"]
+
+
 def test_main_prints_one_row_per_step_count(flow_run: Path, monkeypatch, capsys) -> None:
     bench = load_bench("action_error")
     argv = ["action_error.py", str(flow_run), "--steps", "1", "4", "--batches", "1", "--batch-size", "4"]
@@ -61,6 +90,12 @@ def test_main_prints_one_row_per_step_count(flow_run: Path, monkeypatch, capsys)
     rows = [line for line in capsys.readouterr().out.splitlines() if line.startswith(f"| {flow_run} ")]
     assert [row.split(" | ")[2] for row in rows[-2:]] == ["1", "4"]
     assert all("FlowMatchingActor" in row for row in rows)
+    monkeypatch.setattr(
+        sys, "argv", [*argv[:2], "--steps", "2", "--batches", "1", "--batch-size", "4", "--still-history"]
+    )
+    bench.main()
+    rows = [line for line in capsys.readouterr().out.splitlines() if line.startswith(f"| {flow_run} ")]
+    assert len(rows[-1].split(" | ")) == 8  # run, actor, steps, two errors, two with a still history, shift
 
 
 def test_a_directory_without_a_checkpoint_is_a_clear_error(tmp_path: Path) -> None:
