@@ -7,8 +7,8 @@ dimensions and the gripper's, padded steps past an episode's end left out. The s
 seeded per batch, so every step count sees the same batches and the same initial noise.
 
 ``--still-history`` asks how much a policy reads motion from its history: every batch is sampled
-again with each history frame replaced by the current one (``history/geometry`` and, if present,
-``history/image``; the mask all real), same seeds, and the table adds that error and the mean
+again with each history frame replaced by the current one (``stemvla.recipes.evaluate.still_history``,
+what ``python -m stemvla.recipes.evaluate <run> still_history=true`` does in closed loop), same seeds, and the table adds that error and the mean
 ``|chunk with still history - chunk|`` (the shift, arm dimensions). A policy without the history
 encoder shifts by exactly 0.
 
@@ -41,7 +41,7 @@ from stemvla.recipes.common import (
     read_checkpoint_config,
     resolve_checkpoint,
 )
-from stemvla.recipes.evaluate import actor_settings, with_actor_settings
+from stemvla.recipes.evaluate import actor_settings, still_history, with_actor_settings
 from stemvla.recipes.offline_bc import frame_features, make_validation_buffer, resolve_source
 
 
@@ -63,26 +63,6 @@ def validation_batches(run: str | Path, *, num_batches: int, batch_size: int) ->
     features = frame_features(cfg, policy, split.store)
     val = make_validation_buffer(cfg, split.store, split.split.val, features=features, **kwargs)
     return policy, [val.sample() for _ in range(num_batches)], str(checkpoint)
-
-
-def still_history(batch: Any) -> Any:
-    """A copy of ``batch`` whose history frames are all its current (last) frame, every one real.
-
-    Example:
-        >>> from tensordict import TensorDict
-        >>> td = TensorDict({keys.HISTORY_GEOMETRY: torch.arange(6.0).view(1, 3, 1, 2)}, [1])
-        >>> still_history(td)[keys.HISTORY_GEOMETRY].flatten().tolist()
-        [4.0, 5.0, 4.0, 5.0, 4.0, 5.0]
-    """
-    out = batch.clone()
-    for key in (keys.HISTORY_GEOMETRY, keys.HISTORY_IMAGE):
-        frames = batch.get(key, None)  # [B, T, ...], the current frame last
-        if frames is not None:
-            out.set(key, frames[:, -1:].expand_as(frames).clone())
-    mask = batch.get(keys.HISTORY_MASK, None)
-    if mask is not None:
-        out.set(keys.HISTORY_MASK, torch.ones_like(mask))
-    return out
 
 
 @torch.no_grad()

@@ -100,6 +100,7 @@ class EvalConfig:
     num_videos: int = 3  # episodes per task saved as MP4
     video_fps: int = 20
     amp: bool = False  # bf16 autocast for inference (slower than fp32 for small models on these CPUs)
+    still_history: bool = False  # diagnostic: the policy sees every history frame as the current one
 
 
 @dataclass

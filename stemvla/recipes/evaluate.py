@@ -65,8 +65,37 @@ def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, flo
     return max(0.0, centre - half), min(1.0, centre + half)
 
 
+def still_history(td: TensorDictBase) -> TensorDictBase:
+    """A copy of ``td`` whose history frames are all its current (last) one, every one marked real.
+
+    The diagnostic behind ``still_history=true`` (evaluation) and ``bench/action_error.py
+    --still-history``: a policy that reads motion from its past frames acts differently on it, one
+    without the history encoder exactly the same. Applies to ``history/geometry`` and
+    ``history/image`` (``[*batch, T, ...]``, the current frame last) and ``history/mask``.
+
+    Example:
+        >>> from tensordict import TensorDict
+        >>> td = TensorDict({keys.HISTORY_GEOMETRY: torch.arange(6.0).view(1, 3, 1, 2)}, [1])
+        >>> still_history(td)[keys.HISTORY_GEOMETRY].flatten().tolist()
+        [4.0, 5.0, 4.0, 5.0, 4.0, 5.0]
+    """
+    out = td.clone(False)  # new containers, shared tensors: the caller's entries stay as they are
+    time_dim = td.batch_dims
+    for key in (keys.HISTORY_GEOMETRY, keys.HISTORY_IMAGE):
+        frames = td.get(key, None)
+        if frames is not None:
+            current = frames.narrow(time_dim, frames.shape[time_dim] - 1, 1)
+            out.set(key, current.expand_as(frames).clone())
+    mask = td.get(keys.HISTORY_MASK, None)
+    if mask is not None:
+        out.set(keys.HISTORY_MASK, torch.ones_like(mask))
+    return out
+
+
 class InferencePolicy(TensorDictModuleBase):
     """The policy's inference path for rollouts: no grad, eval mode, optional bf16 autocast, float32 chunk.
+
+    ``still_history=True`` shows the policy :func:`still_history` of its inputs (a diagnostic).
 
     Example:
         >>> from stemvla import make_stemvla
@@ -76,16 +105,19 @@ class InferencePolicy(TensorDictModuleBase):
         torch.Size([1, 4, 7])
     """
 
-    def __init__(self, policy: torch.nn.Module, *, amp: bool = True) -> None:
+    def __init__(self, policy: torch.nn.Module, *, amp: bool = True, still_history: bool = False) -> None:
         super().__init__()
         self.policy = policy.eval()
         self.amp = amp
+        self.still_history = still_history
         self.in_keys = list(policy.in_keys)
         self.out_keys = [keys.ACTION_CHUNK]
 
     def forward(self, td: TensorDictBase) -> TensorDictBase:
         device = next(self.policy.parameters()).device
         inputs = td.select(*self.in_keys, strict=False)
+        if self.still_history:
+            inputs = still_history(inputs)
         if inputs.device != device:  # env on the CPU, policy on a GPU: move the inputs, not the env
             inputs = inputs.to(device)
         with torch.no_grad(), autocast(device, self.amp):
@@ -144,7 +176,7 @@ def rollout_task(
         wrist_every=cfg.replan_every,  # the policy reads the wrist image only where it re-plans
     )
     actor = receding_horizon(
-        InferencePolicy(policy, amp=cfg.amp),
+        InferencePolicy(policy, amp=cfg.amp, still_history=cfg.still_history),
         replan_interval=cfg.replan_every,
         chunk_size=model_cfg.chunk_size,
     )
@@ -265,6 +297,7 @@ def summarize(results: list[EpisodeResult], cfg: EvalConfig, **extra: Any) -> di
             "seed": cfg.seed,
             "num_envs": cfg.num_envs,
             "render_mode": cfg.render_mode,
+            **({"still_history": True} if cfg.still_history else {}),  # absent: the recorded history
         },
         "episodes_detail": [dataclasses.asdict(r) for r in results],
         **extra,
@@ -283,6 +316,11 @@ def markdown_table(summary: dict[str, Any]) -> str:
         f"Replan every {p['replan_every']} steps, max {p['max_steps']} steps, {p['settle_steps']} settle steps, "
         f"init states {p['init_states']}, seed {p['seed']}, render mode {p.get('render_mode', 'default')}.",
         *([f"Actor: {_settings_text(summary['actor'])}."] if summary.get("actor") else []),
+        *(
+            ["Still history: every history frame was the current one (a diagnostic)."]
+            if p.get("still_history")
+            else []
+        ),
         "",
         "| suite | task | success | 95% CI | episodes | mean steps |",
         "|---|---|---|---|---|---|",

@@ -34,6 +34,42 @@ def test_summary_and_markdown_report_the_protocol() -> None:
     assert "Replan every 3 steps" in table and "| libero_object | 1 | 50.0% |" in table
 
 
+def test_still_history_hides_the_past_frames_from_the_policy_and_is_reported() -> None:
+    import torch
+
+    from stemvla import keys, make_stemvla
+    from stemvla.synthetic import synthetic_batch
+
+    policy = make_stemvla("tiny", actor="flow")
+    torch.manual_seed(0)
+    for module in policy.actor.modules():  # off adaLN-zero, so the chunk depends on the condition
+        if isinstance(module, torch.nn.Linear):
+            torch.nn.init.normal_(module.weight, std=0.05)
+    batch = synthetic_batch(policy.config, 2)
+    moved = batch.clone()
+    moved[keys.HISTORY_IMAGE][:, :-1] = torch.randint(
+        0, 256, moved[keys.HISTORY_IMAGE][:, :-1].shape, dtype=torch.uint8
+    )
+
+    def chunk(module, td):
+        torch.manual_seed(1)  # the same initial noise
+        return module(td.clone())[keys.ACTION_CHUNK]
+
+    plain = evaluate.InferencePolicy(policy, amp=False)
+    still = evaluate.InferencePolicy(policy, amp=False, still_history=True)
+    assert not torch.equal(chunk(plain, batch), chunk(plain, moved))  # the past frames matter ...
+    assert torch.equal(chunk(still, batch), chunk(still, moved))  # ... and are not seen
+    assert torch.equal(chunk(still, batch), chunk(plain, evaluate.still_history(batch)))
+    before = moved[keys.HISTORY_IMAGE].clone()
+    evaluate.still_history(moved)
+    assert torch.equal(moved[keys.HISTORY_IMAGE], before)  # the caller's entries are left as they were
+    cfg = EvalConfig(num_episodes=1, still_history=True)
+    summary = evaluate.summarize([evaluate.EpisodeResult("libero_object", 0, 0, True, 10, 1.0)], cfg)
+    assert summary["protocol"]["still_history"] is True
+    assert "Still history" in evaluate.markdown_table(summary)
+    assert "still_history" not in evaluate.summarize([], EvalConfig())["protocol"]
+
+
 def test_eval_config_and_cli_errors(tmp_path: Path, capsys) -> None:
     cfg = evaluate.eval_config_from({"suite": "libero_goal", "tasks": [1, 2]}, {"num_episodes": "5"})
     assert (cfg.suite, cfg.tasks, cfg.num_episodes, evaluate.max_steps_for(cfg)) == (
