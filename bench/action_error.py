@@ -7,10 +7,11 @@ dimensions and the gripper's, padded steps past an episode's end left out. The s
 seeded per batch, so every step count sees the same batches and the same initial noise.
 
 ``--still-history`` asks how much a policy reads motion from its history: every batch is sampled
-again with each history frame replaced by the current one (``stemvla.recipes.evaluate.still_history``,
-what ``python -m stemvla.recipes.evaluate <run> still_history=true`` does in closed loop), same seeds, and the table adds that error and the mean
-``|chunk with still history - chunk|`` (the shift, arm dimensions). A policy without the history
-encoder shifts by exactly 0.
+again, same seeds, with each history frame replaced by the current one
+(``stemvla.recipes.evaluate.still_history``, what ``python -m stemvla.recipes.evaluate <run>
+still_history=true`` does in closed loop), and the table adds that error and the mean ``|chunk with
+still history - chunk|`` (the shift, arm dimensions). A policy without the history encoder shifts
+by exactly 0.
 
 This is the offline check behind the "integration steps" figures in ``docs/training.md``; it does
 not predict LIBERO success (a policy can be closer to the labels and succeed less), so use it to
@@ -19,7 +20,7 @@ choose what to evaluate, not instead of ``python -m stemvla.recipes.evaluate``.
 Example:
     python bench/action_error.py runs/ablation/intact-flow runs/ablation/no_fsgwp-dit
     python bench/action_error.py runs/my-run --steps 1 2 10 --batches 2 --batch-size 32
-    python bench/action_error.py runs/ablation/intact-flow runs/ablation/intact-dit --steps 2 --still-history
+    python bench/action_error.py runs/ablation/intact-flow-seed1 --steps 2 --still-history
 """
 
 from __future__ import annotations
