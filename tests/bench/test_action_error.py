@@ -10,6 +10,7 @@ from stemvla import keys
 from stemvla.configs.train import train_config
 from stemvla.recipes.common import RecipeError, init_distributed
 from stemvla.recipes.offline_bc import train
+from tests._actors import condition_sensitive
 from tests.bench._load import load_bench
 from tests.recipes.test_offline_bc import FAST, write_demo_file
 
@@ -56,16 +57,6 @@ def test_error_is_the_masked_mean_of_the_sampled_chunks(flow_run: Path) -> None:
     assert bench.chunk_error(policy, batches, num_steps=1) != err
 
 
-def _conditioned(policy: torch.nn.Module) -> torch.nn.Module:
-    """The policy with random (not adaLN-zero) actor weights, so that its chunks depend on the condition
-    well above the float32 resolution after 3 training steps (the shift is ~1e-5, ~1e-10 without)."""
-    torch.manual_seed(0)
-    for module in policy.actor.modules():
-        if isinstance(module, torch.nn.Linear):
-            torch.nn.init.normal_(module.weight, std=0.05)
-    return policy
-
-
 def test_still_history_moves_the_chunks_only_of_a_policy_that_reads_history(flow_run: Path) -> None:
     bench = load_bench("action_error")
     policy, batches, _ = bench.validation_batches(flow_run, num_batches=1, batch_size=4)
@@ -73,12 +64,12 @@ def test_still_history_moves_the_chunks_only_of_a_policy_that_reads_history(flow
     frames = still[keys.HISTORY_GEOMETRY]
     assert torch.equal(frames, batches[0][keys.HISTORY_GEOMETRY][:, -1:].expand_as(frames))
     assert bool(still[keys.HISTORY_MASK].all())
-    intact = bench.history_reliance(_conditioned(policy), batches, num_steps=2)
+    intact = bench.history_reliance(condition_sensitive(policy), batches, num_steps=2)
     assert intact["arm"] == bench.chunk_error(policy, batches, num_steps=2)["arm"]
     assert intact["arm_shift"] > 1e-6 and intact["arm_still"] != intact["arm"]
     blind_run = _train_flow(flow_run.parent.parent, "no_history", **{"model.use_history": "false"})
     blind, blind_batches, _ = bench.validation_batches(blind_run, num_batches=1, batch_size=4)
-    blind_err = bench.history_reliance(_conditioned(blind), blind_batches, num_steps=2)
+    blind_err = bench.history_reliance(condition_sensitive(blind), blind_batches, num_steps=2)
     assert blind_err["arm_shift"] == 0.0 and blind_err["arm_still"] == blind_err["arm"]
 
 

@@ -39,12 +39,9 @@ def test_still_history_hides_the_past_frames_from_the_policy_and_is_reported() -
 
     from stemvla import keys, make_stemvla
     from stemvla.synthetic import synthetic_batch
+    from tests._actors import condition_sensitive
 
-    policy = make_stemvla("tiny", actor="flow")
-    torch.manual_seed(0)
-    for module in policy.actor.modules():  # off adaLN-zero, so the chunk depends on the condition
-        if isinstance(module, torch.nn.Linear):
-            torch.nn.init.normal_(module.weight, std=0.05)
+    policy = condition_sensitive(make_stemvla("tiny", actor="flow"))
     batch = synthetic_batch(policy.config, 2)
     moved = batch.clone()
     moved[keys.HISTORY_IMAGE][:, :-1] = torch.randint(
