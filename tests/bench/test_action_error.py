@@ -7,27 +7,10 @@ import pytest
 import torch
 
 from stemvla import keys
-from stemvla.configs.train import train_config
-from stemvla.recipes.common import RecipeError, init_distributed
-from stemvla.recipes.offline_bc import train
+from stemvla.recipes.common import RecipeError
 from tests._actors import condition_sensitive
 from tests.bench._load import load_bench
-from tests.recipes.test_offline_bc import FAST, write_demo_file
-
-
-def _train_flow(root: Path, name: str, **extra: str) -> Path:
-    demos = write_demo_file(root / "data" / "pick_up_the_bowl_demo.hdf5", lengths=(14, 12, 13, 12, 15)).parent
-    over = dict(item.split("=", 1) for item in FAST)
-    over |= {"data.source": str(demos), "data.val_fraction": "0.4", "optim.max_steps": "3"}
-    # the frozen encoder's features cached, as in the default run: the bench must find the same cache
-    over |= {"data.cache_features": "true", "data.cache_dir": str(root / "cache")}
-    cfg = train_config("quick", actor="flow", out_dir=str(root / "runs"), run_name=name, **over, **extra)
-    return Path(train(cfg, init_distributed("cpu"))["run_dir"])
-
-
-@pytest.fixture(scope="module")
-def flow_run(tmp_path_factory) -> Path:
-    return _train_flow(tmp_path_factory.mktemp("action_error"), "flow")
+from tests.bench._runs import train_flow_run
 
 
 def test_error_is_the_masked_mean_of_the_sampled_chunks(flow_run: Path) -> None:
@@ -57,7 +40,9 @@ def test_error_is_the_masked_mean_of_the_sampled_chunks(flow_run: Path) -> None:
     assert bench.chunk_error(policy, batches, num_steps=1) != err
 
 
-def test_still_history_moves_the_chunks_only_of_a_policy_that_reads_history(flow_run: Path) -> None:
+def test_still_history_moves_the_chunks_only_of_a_policy_that_reads_history(
+    flow_run: Path, tmp_path: Path
+) -> None:
     bench = load_bench("action_error")
     policy, batches, _ = bench.validation_batches(flow_run, num_batches=1, batch_size=4)
     still = bench.still_history(batches[0])
@@ -67,7 +52,7 @@ def test_still_history_moves_the_chunks_only_of_a_policy_that_reads_history(flow
     intact = bench.history_reliance(condition_sensitive(policy), batches, num_steps=2)
     assert intact["arm"] == bench.chunk_error(policy, batches, num_steps=2)["arm"]
     assert intact["arm_shift"] > 1e-6 and intact["arm_still"] != intact["arm"]
-    blind_run = _train_flow(flow_run.parent.parent, "no_history", **{"model.use_history": "false"})
+    blind_run = train_flow_run(tmp_path, "no_history", **{"model.use_history": "false"})
     blind, blind_batches, _ = bench.validation_batches(blind_run, num_batches=1, batch_size=4)
     blind_err = bench.history_reliance(condition_sensitive(blind), blind_batches, num_steps=2)
     assert blind_err["arm_shift"] == 0.0 and blind_err["arm_still"] == blind_err["arm"]
