@@ -5,11 +5,12 @@ run's own training objective (``offline_bc.make_loss_module``: its loss weights,
 flow time distribution) and, for every batch, takes the gradient of each weighted ``loss_*`` term
 on its own. For every block of the policy (the encoder's modules by class, the action head, the
 FSGWP head, the pixel head) the table gives the L2 norm of each term's gradient, averaged over the
-batches, and the cosine between the action term's and the geometry term's gradients.
+batches, the cosine between the action term's and the geometry term's gradients, and the share of
+the block's weights whose FSGWP gradient is larger in magnitude than their action gradient.
 
 Why a table of this: AdamW scales each parameter's step by its own gradient history, so what
 decides how much a small loss term shapes a block that several terms share (the GPT-2 backbone)
-is its share of that block's gradient, not the size of its loss value. The loss values alone
+is its share of that block's gradient, weight by weight, not the size of its loss value. The loss values alone
 (FSGWP about 1e-4 weighted against 0.07-0.14 for the action term in the default run) do not say.
 The action term's noise draws are seeded per batch, so two runs see the same draws.
 
@@ -38,17 +39,27 @@ TERMS = ("loss_action", "loss_geometry", "loss_image")
 
 
 def policy_blocks(policy: torch.nn.Module) -> dict[str, list[torch.nn.Parameter]]:
-    """Trainable parameters of ``policy`` grouped by block: each encoder module by its class name,
-    then ``actor``, ``geometry_head``, ``image_head`` (the ones it has).
+    """Trainable parameters of ``policy`` grouped by block: each encoder module by its class name (its
+    learned query tokens, parameters named ``*_queries``, as rows of their own), then ``actor``,
+    ``geometry_head``, ``image_head`` (the ones it has).
 
     Example:
         >>> from stemvla import make_stemvla
-        >>> list(policy_blocks(make_stemvla("tiny")))
-        ['HistoryEncoder', 'TextEncoder', 'StateEncoder', 'ImageEncoder', 'StemBackbone', 'actor', 'geometry_head', 'image_head']
+        >>> list(policy_blocks(make_stemvla("tiny")))[3:]
+        ['ImageEncoder', 'StemBackbone', 'StemBackbone.geometry_queries', 'StemBackbone.action_queries', 'actor', 'geometry_head', 'image_head']
     """
     blocks: dict[str, list[torch.nn.Parameter]] = {}
     for module in policy.encoder:
-        blocks[type(module).__name__] = [p for p in module.parameters() if p.requires_grad]
+        name = type(module).__name__
+        blocks[name] = []
+        for param_name, p in module.named_parameters():
+            if not p.requires_grad:
+                continue
+            leaf = param_name.rsplit(".", 1)[-1]
+            if leaf.endswith("_queries"):  # learned query tokens get their own row (few weights, one role)
+                blocks[f"{name}.{leaf}"] = [p]
+            else:
+                blocks[name].append(p)
     for name in ("actor", "geometry_head", "image_head"):
         module = getattr(policy, name, None)
         if module is not None:
@@ -63,7 +74,8 @@ def _flat(grads: tuple[torch.Tensor | None, ...], params: list[torch.nn.Paramete
 
 
 def term_gradients(loss_module: Any, policy: torch.nn.Module, batches: list) -> dict[str, dict[str, float]]:
-    """``{block: {"<term>": mean grad norm, ..., "cos_action_geometry": mean cosine}}`` over ``batches``.
+    """``{block: {"<term>": mean grad norm, ..., "cos_action_geometry": mean cosine, "geometry_larger":
+    share of weights with |FSGWP grad| > |action grad|}}``, means over ``batches``.
 
     A term the objective does not have (a run without FSGWP) is absent from every row.
 
@@ -99,6 +111,8 @@ def term_gradients(loss_module: Any, policy: torch.nn.Module, batches: list) -> 
                 row["cos_action_geometry"] = row.get("cos_action_geometry", 0.0) + (
                     float(a @ g) / denom if denom > 0 else 0.0
                 )
+                share = float((g.abs() > a.abs()).float().mean())  # Adam steps each weight on its own
+                row["geometry_larger"] = row.get("geometry_larger", 0.0) + share
     return {name: {k: v / len(batches) for k, v in row.items()} for name, row in sums.items()}
 
 
@@ -112,7 +126,7 @@ def main() -> None:
     configure_threads(args.threads)
     header = (
         "| run | block | grad norm, action | grad norm, geometry (FSGWP) | grad norm, pixel "
-        "| geometry / action | cos(action, geometry) |"
+        "| geometry / action | cos(action, geometry) | weights with geometry grad > action grad |"
     )
     lines = [header, "|---" * header.count(" | ") + "|---|"]
     for run in args.runs:
@@ -130,6 +144,7 @@ def main() -> None:
                 "-" if "loss_image" not in row else f"{row['loss_image']:.3g}",
                 "-" if geometry is None or action == 0 else f"{geometry / action:.3g}",
                 "-" if "cos_action_geometry" not in row else f"{row['cos_action_geometry']:+.3f}",
+                "-" if "geometry_larger" not in row else f"{100 * row['geometry_larger']:.1f}%",
             ]
             lines.append(f"| {run} | {block} | " + " | ".join(cells) + " |")
             print(lines[-1], flush=True)

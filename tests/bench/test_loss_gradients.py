@@ -23,6 +23,8 @@ def test_each_term_reaches_only_the_blocks_it_flows_through_with_its_weight() ->
     assert rows["geometry_head"]["loss_action"] == 0.0 and rows["image_head"]["loss_geometry"] == 0.0
     backbone = rows["StemBackbone"]
     assert all(backbone[t] > 0 for t in bench.TERMS) and -1.0 <= backbone["cos_action_geometry"] <= 1.0
+    assert rows["actor"]["geometry_larger"] == 0.0 and rows["geometry_head"]["geometry_larger"] > 0.9
+    assert 0.0 < backbone["geometry_larger"] < 1.0
     # the norms are those of the weighted terms, as the optimiser sees them: doubling the FSGWP weight
     # doubles its gradient and leaves the action term's alone (the action term's draws are seeded)
     doubled = bench.term_gradients(StemVLALoss(policy, geometry_coeff=0.2), policy, batches)["StemBackbone"]
