@@ -13,6 +13,11 @@ from tests.bench._load import load_bench
 from tests.bench._runs import train_flow_run
 
 
+@pytest.fixture(scope="module")
+def flow_run(tmp_path_factory) -> Path:
+    return train_flow_run(tmp_path_factory.mktemp("action_error"), "flow")
+
+
 def test_error_is_the_masked_mean_of_the_sampled_chunks(flow_run: Path) -> None:
     bench = load_bench("action_error")
     caches = sorted((flow_run.parent.parent / "cache" / "features").iterdir())

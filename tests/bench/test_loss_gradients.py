@@ -11,6 +11,12 @@ from stemvla.objectives import StemVLALoss
 from stemvla.synthetic import synthetic_batch
 from tests._actors import condition_sensitive
 from tests.bench._load import load_bench
+from tests.bench._runs import train_flow_run
+
+
+@pytest.fixture(scope="module")
+def flow_run(tmp_path_factory) -> Path:
+    return train_flow_run(tmp_path_factory.mktemp("loss_gradients"), "flow")
 
 
 def test_each_term_reaches_only_the_blocks_it_flows_through_with_its_weight() -> None:
