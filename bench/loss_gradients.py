@@ -23,10 +23,12 @@ from __future__ import annotations
 
 import argparse
 import sys
+from collections import defaultdict
 from pathlib import Path
 from typing import Any
 
 import torch
+import torch.nn.functional as F
 
 from stemvla.configs.train import TrainConfig
 from stemvla.recipes.common import configure_threads, read_checkpoint_config
@@ -90,7 +92,7 @@ def term_gradients(loss_module: Any, policy: torch.nn.Module, batches: list) -> 
     """
     blocks = policy_blocks(policy)
     params = [p for block in blocks.values() for p in block]
-    sums: dict[str, dict[str, float]] = {name: {} for name in blocks}
+    sums: dict[str, defaultdict[str, float]] = {name: defaultdict(float) for name in blocks}
     for seed, batch in enumerate(batches):
         torch.manual_seed(seed)  # the action term's time and noise draws
         losses = loss_module(batch.clone())
@@ -104,15 +106,11 @@ def term_gradients(loss_module: Any, policy: torch.nn.Module, batches: list) -> 
             start += len(block)
             row = sums[name]
             for t in terms:
-                row[t] = row.get(t, 0.0) + float(flat[t].norm())
+                row[t] += float(flat[t].norm())
             if "loss_geometry" in flat:
                 a, g = flat["loss_action"], flat["loss_geometry"]
-                denom = float(a.norm() * g.norm())
-                row["cos_action_geometry"] = row.get("cos_action_geometry", 0.0) + (
-                    float(a @ g) / denom if denom > 0 else 0.0
-                )
-                share = float((g.abs() > a.abs()).float().mean())  # Adam steps each weight on its own
-                row["geometry_larger"] = row.get("geometry_larger", 0.0) + share
+                row["cos_action_geometry"] += float(F.cosine_similarity(a, g, dim=0))  # 0 if either is 0
+                row["geometry_larger"] += float((g.abs() > a.abs()).float().mean())  # Adam: weight by weight
     return {name: {k: v / len(batches) for k, v in row.items()} for name, row in sums.items()}
 
 
