@@ -40,10 +40,20 @@ def test_each_term_reaches_only_the_blocks_it_flows_through_with_its_weight() ->
     torch.manual_seed(0)
     losses = StemVLALoss(policy)(batches[0].clone())
     params = [p for p in policy.actor.parameters() if p.requires_grad]
-    grads = torch.autograd.grad(losses["loss_action"], params, allow_unused=True)
+    grads = torch.autograd.grad(losses["loss_action"], params, retain_graph=True, allow_unused=True)
     norm = torch.cat([g.reshape(-1) for g in grads if g is not None]).norm()
     one = bench.term_gradients(StemVLALoss(policy), policy, batches[:1])
     assert one["actor"]["loss_action"] == pytest.approx(float(norm), rel=1e-5)
+    # by hand, the same batch: the backbone's cosine and the share of weights where FSGWP is larger
+    backbone_params = bench.policy_blocks(policy)["StemBackbone"]
+    action, geometry = (
+        torch.cat([g.reshape(-1) for g in torch.autograd.grad(losses[t], backbone_params, retain_graph=True)])
+        for t in ("loss_action", "loss_geometry")
+    )
+    cos = float(action @ geometry / (action.norm() * geometry.norm()))
+    assert one["StemBackbone"]["cos_action_geometry"] == pytest.approx(cos, rel=1e-4, abs=1e-6)
+    share = float((geometry.abs() > action.abs()).float().mean())
+    assert one["StemBackbone"]["geometry_larger"] == pytest.approx(share)
 
 
 def test_main_prints_a_row_per_block_of_the_run(flow_run: Path, monkeypatch, capsys) -> None:
