@@ -75,7 +75,7 @@ class OptimConfig:
     epochs: float = 40.0  # passes over the training frames; max_steps wins when > 0
     max_steps: int = 0
     action_coeff: float = 1.0
-    geometry_coeff: float = 0.1
+    geometry_coeff: float | None = None  # None: the actor's own, GEOMETRY_COEFF (dit 0.1, flow 0.3)
     image_coeff: float = 0.1
     noise_draws: int = 1  # noise draws per sample in the action loss, averaged (DreamVLA: 8)
     flow_time: str = "uniform"  # flow actor's training time distribution: uniform | beta (pi0)
@@ -220,6 +220,32 @@ def _paper() -> TrainConfig:
 
 PRESETS = {"quick": _quick, "default": _default, "paper": _paper}
 
+# The FSGWP loss weight each actor gets unless ``optim.geometry_coeff`` is set. The DiT keeps the
+# paper's 0.1. The flow head's velocity loss pulls on the backbone 2-3x harder than the DiT's
+# epsilon loss, so at 0.1 FSGWP keeps a third of its DiT share. At 0.3 the intact flow policy of
+# the default run solves 90 of 100 episodes over two seeds, against 23 of 100 at 0.1
+# (docs/training.md, "The flow actor's FSGWP weight"). The DiT at 0.3 is not measured.
+GEOMETRY_COEFF = {"dit": 0.1, "flow": 0.3}
+
+
+def geometry_coeff(cfg: TrainConfig) -> float:
+    """The FSGWP loss weight of a run: ``optim.geometry_coeff`` when set, else the actor's own.
+
+    Example:
+        >>> geometry_coeff(train_config("default")), geometry_coeff(train_config("default", actor="flow"))
+        (0.1, 0.3)
+        >>> geometry_coeff(train_config("default", actor="flow", **{"optim.geometry_coeff": "0.1"}))
+        0.1
+    """
+    if cfg.optim.geometry_coeff is not None:
+        return cfg.optim.geometry_coeff
+    if cfg.actor not in GEOMETRY_COEFF:
+        raise ConfigError(
+            f"actor={cfg.actor!r} has no default optim.geometry_coeff; choose one of "
+            f"{sorted(GEOMETRY_COEFF)} or set optim.geometry_coeff"
+        )
+    return GEOMETRY_COEFF[cfg.actor]
+
 
 # ------------------------------------------------------------------------------------------ overrides
 def parse_overrides(argv: list[str]) -> dict[str, Any]:
@@ -246,6 +272,7 @@ def train_config(preset: str = "default", **overrides: Any) -> TrainConfig:
     cfg = PRESETS[preset]()
     for key, value in overrides.items():
         _set(cfg, key, value, parse=True)
+    cfg.optim.geometry_coeff = geometry_coeff(cfg)  # the run's config.json records the number
     return cfg
 
 

@@ -40,7 +40,7 @@ from torch import nn
 from tqdm.auto import tqdm
 
 from stemvla import keys, make_stemvla
-from stemvla.configs.train import ConfigError, TrainConfig, parse_overrides, train_config
+from stemvla.configs.train import ConfigError, TrainConfig, geometry_coeff, parse_overrides, train_config
 from stemvla.data.augment import RandomShift
 from stemvla.data.feature_cache import FeatureCache, precompute_frame_features
 from stemvla.data.replay_buffer import make_replay_buffer, make_train_val_buffers
@@ -360,7 +360,7 @@ def make_loss_module(policy: nn.Module, cfg: TrainConfig) -> StemVLALoss:
         policy,
         action_loss,
         action_coeff=cfg.optim.action_coeff,
-        geometry_coeff=cfg.optim.geometry_coeff,
+        geometry_coeff=geometry_coeff(cfg),
         image_coeff=cfg.optim.image_coeff,
     )
 

@@ -12,7 +12,7 @@ import torch
 
 import stemvla
 from stemvla import keys, make_stemvla
-from stemvla.configs.train import ConfigError, parse_overrides, train_config
+from stemvla.configs.train import ConfigError, TrainConfig, parse_overrides, train_config
 from stemvla.data.stats import DatasetStats, FieldStats
 from stemvla.recipes import offline_bc
 from stemvla.recipes.common import (
@@ -105,6 +105,17 @@ def test_loss_module_follows_optim() -> None:
     loss = offline_bc.make_loss_module(offline_bc.build_policy(flow), flow)
     assert (loss.action_loss.time_sampling, loss.action_loss.repeated_diffusion_steps) == ("beta", 4)
     assert loss.action_coeff == flow.optim.action_coeff
+    # FSGWP weight: the actor's own unless set (the flow actor needs 3x the DiT's, docs/training.md)
+    assert (loss.geometry_coeff.item(), flow.optim.geometry_coeff) == pytest.approx((0.3, 0.3))
+    set_flow = train_config("quick", actor="flow", **{"optim.geometry_coeff": "0.1"})
+    assert offline_bc.make_loss_module(offline_bc.build_policy(set_flow), set_flow).geometry_coeff.item() == (
+        pytest.approx(0.1)
+    )
+    bare = TrainConfig(model="tiny")  # built without train_config: resolved when the loss is made
+    assert bare.optim.geometry_coeff is None
+    assert offline_bc.make_loss_module(offline_bc.build_policy(bare), bare).geometry_coeff.item() == (
+        pytest.approx(0.1)
+    )
     default = train_config("quick", actor="flow")
     assert (
         offline_bc.make_loss_module(offline_bc.build_policy(default), default).action_loss.time_sampling
