@@ -272,7 +272,6 @@ def train_config(preset: str = "default", **overrides: Any) -> TrainConfig:
     cfg = PRESETS[preset]()
     for key, value in overrides.items():
         _set(cfg, key, value, parse=True)
-    cfg.optim.geometry_coeff = geometry_coeff(cfg)  # the run's config.json records the number
     return cfg
 
 

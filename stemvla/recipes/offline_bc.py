@@ -388,6 +388,8 @@ def evaluate_batches(
 def train(cfg: TrainConfig, info: DistInfo) -> dict[str, Any]:
     """The whole recipe; returns ``{"run_dir", "checkpoint", "step", "val", "eval"}``."""
     t_start = time.time()
+    # the run's config.json and checkpoints record the FSGWP weight it trains with, not None
+    cfg = dataclasses.replace(cfg, optim=dataclasses.replace(cfg.optim, geometry_coeff=geometry_coeff(cfg)))
     code = code_version()  # now, not when training ends: the checkout may change during a long run
     run_dir = resolve_run_dir(cfg, info)
     device = info.device

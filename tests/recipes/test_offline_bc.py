@@ -106,13 +106,12 @@ def test_loss_module_follows_optim() -> None:
     assert (loss.action_loss.time_sampling, loss.action_loss.repeated_diffusion_steps) == ("beta", 4)
     assert loss.action_coeff == flow.optim.action_coeff
     # FSGWP weight: the actor's own unless set (the flow actor needs 3x the DiT's, docs/training.md)
-    assert (loss.geometry_coeff.item(), flow.optim.geometry_coeff) == pytest.approx((0.3, 0.3))
+    assert flow.optim.geometry_coeff is None and loss.geometry_coeff.item() == pytest.approx(0.3)
     set_flow = train_config("quick", actor="flow", **{"optim.geometry_coeff": "0.1"})
     assert offline_bc.make_loss_module(offline_bc.build_policy(set_flow), set_flow).geometry_coeff.item() == (
         pytest.approx(0.1)
     )
-    bare = TrainConfig(model="tiny")  # built without train_config: resolved when the loss is made
-    assert bare.optim.geometry_coeff is None
+    bare = TrainConfig(model="tiny")  # built without train_config
     assert offline_bc.make_loss_module(offline_bc.build_policy(bare), bare).geometry_coeff.item() == (
         pytest.approx(0.1)
     )
@@ -209,6 +208,8 @@ def test_end_to_end_writes_run_dir_then_resumes(demo_dir: Path, tmp_path: Path, 
     assert len(summary["data"]["fingerprint"]) >= 16 and summary["data"]["train_frames"] > 0
     assert summary["data"]["train_episodes"] < summary["data"]["episodes"]  # val_fraction=0.25
     assert summary["code"]["version"] == stemvla.__version__
+    config = json.loads((run / "config.json").read_text())["train"]
+    assert config["optim"]["geometry_coeff"] == 0.1  # the DiT's weight, recorded as a number
     # resume continues from the saved step, with the saved optimizer and schedule
     assert (
         offline_bc.main([*base, "optim.max_steps=6", "checkpoint_every=2", "val_every=2", "resume=true"]) == 0
