@@ -14,6 +14,7 @@ Example:
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 from dataclasses import dataclass, field
 from typing import Any
@@ -159,6 +160,29 @@ class RLConfig:
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
 
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> RLConfig:
+        """Inverse of :meth:`to_dict` (reads a checkpoint's ``config.json["train"]``).
+
+        Example:
+            >>> cfg = rl_config("quick", **{"train.iterations": 3})
+            >>> RLConfig.from_dict(cfg.to_dict()) == cfg
+            True
+        """
+        cfg = cls()
+        _fill(cfg, data, "")
+        return cfg
+
+
+def _fill(section: Any, data: dict[str, Any], prefix: str) -> None:
+    """Set ``section``'s fields from ``data``, recursing into nested sections (dict fields are leaves)."""
+    for key, value in data.items():
+        current = getattr(section, key, None) if isinstance(key, str) else None
+        if isinstance(value, dict) and dataclasses.is_dataclass(current):
+            _fill(current, value, f"{prefix}{key}.")
+        else:
+            apply_override(section, key, value)  # KeyError naming the field for a key that is gone
+
 
 def _toy() -> RLConfig:
     """The learnability setting (bench/rl_learnability.py, docs/rl.md): ToyVLAEnv tracking mode with a
@@ -232,7 +256,7 @@ def rl_config(preset: str | RLConfig = "toy", **overrides: Any) -> RLConfig:
         'process'
     """
     if isinstance(preset, RLConfig):
-        cfg = dataclasses.replace(preset)
+        cfg = copy.deepcopy(preset)  # the overrides below must not reach into the caller's sections
     else:
         if preset not in RL_PRESETS:
             raise ValueError(f"unknown RL preset {preset!r}; choose one of {sorted(RL_PRESETS)}")

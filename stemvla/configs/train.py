@@ -23,6 +23,7 @@ Example:
 from __future__ import annotations
 
 import ast
+import copy
 import dataclasses
 import types
 import typing
@@ -269,7 +270,18 @@ def train_config(preset: str = "default", **overrides: Any) -> TrainConfig:
     """A preset with dotted overrides applied (strings are parsed to the field's type)."""
     if preset not in PRESETS:
         raise ConfigError(f"unknown train preset {preset!r}; choose one of {sorted(PRESETS)}")
-    cfg = PRESETS[preset]()
+    return apply_overrides(PRESETS[preset](), overrides)
+
+
+def apply_overrides(cfg: TrainConfig, overrides: dict[str, Any]) -> TrainConfig:
+    """A copy of ``cfg`` with dotted overrides applied (strings are parsed to the field's type).
+
+    Example:
+        >>> base = train_config("quick")
+        >>> apply_overrides(base, {"seed": "3", "optim.lr": "1e-3"}).seed, base.seed
+        (3, 0)
+    """
+    cfg = copy.deepcopy(cfg)
     for key, value in overrides.items():
         _set(cfg, key, value, parse=True)
     return cfg

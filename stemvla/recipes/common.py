@@ -230,6 +230,29 @@ def latest_run_dir(out_dir: str | Path) -> Path | None:
     return max(runs, key=lambda p: (p / "checkpoints" / LATEST).stat().st_mtime) if runs else None
 
 
+def resume_run_name(out_dir: str | Path, run_name: str = "", *, name_key: str = "run_name") -> str:
+    """The run ``resume=true`` continues: ``run_name``, else the newest run under ``out_dir`` with a
+    checkpoint; a one-line :class:`RecipeError` (naming ``name_key``) when there is none.
+
+    Example:
+        >>> resume_run_name("/nonexistent")
+        Traceback (most recent call last):
+        ...
+        stemvla.recipes.common.RecipeError: resume=true but no run with a checkpoint under /nonexistent; pass run_name=<run>
+    """
+    name = run_name
+    if not name:
+        latest = latest_run_dir(out_dir)
+        if latest is None:
+            raise RecipeError(
+                f"resume=true but no run with a checkpoint under {out_dir}; pass {name_key}=<run>"
+            )
+        name = latest.name
+    if read_pointer(Path(out_dir).expanduser() / name, LATEST) is None:
+        raise RecipeError(f"resume=true but {Path(out_dir) / name} has no checkpoint (checkpoints/LATEST)")
+    return name
+
+
 # ------------------------------------------------------------------------------------------------ checkpoints
 def code_version() -> dict[str, Any]:
     """The StemVLA code a run used: the package version and, from a git checkout, the commit and

@@ -3,7 +3,7 @@
 ``python -m stemvla.recipes.offline_bc [preset] [key=value ...]`` with no arguments runs the
 embedded default: scripted demos of LIBERO-Object task 0 (generated once into
 ``~/.cache/stemvla/demos``), the ``small`` model trained on the CPU (AdamW, two parameter groups,
-cosine with 5% warm-up, bf16 autocast), then the standard evaluation on the task's 50 fixed init
+cosine with 5% warm-up, fp32), then the standard evaluation on the task's 50 fixed init
 states. Presets and keys: :mod:`stemvla.configs.train` (``quick`` is a smoke run of minutes).
 
 The run directory ``<out_dir>/<run_name>/`` gets ``checkpoints/step_<n>/`` (see
@@ -40,7 +40,14 @@ from torch import nn
 from tqdm.auto import tqdm
 
 from stemvla import keys, make_stemvla
-from stemvla.configs.train import ConfigError, TrainConfig, geometry_coeff, parse_overrides, train_config
+from stemvla.configs.train import (
+    ConfigError,
+    TrainConfig,
+    apply_overrides,
+    geometry_coeff,
+    parse_overrides,
+    train_config,
+)
 from stemvla.data.augment import RandomShift
 from stemvla.data.feature_cache import FeatureCache, precompute_frame_features
 from stemvla.data.replay_buffer import make_replay_buffer, make_train_val_buffers
@@ -49,6 +56,7 @@ from stemvla.modules.actors import FlowMatchingActor
 from stemvla.objectives import StemVLALoss, total_loss
 from stemvla.recipes.common import (
     BEST,
+    CONFIG_FILE,
     LATEST,
     TRAIN_WEIGHTS_FILE,
     DistInfo,
@@ -59,11 +67,11 @@ from stemvla.recipes.common import (
     check_compatible,
     close_distributed,
     code_version,
+    config_differences,
     configure_threads,
     fused_adamw_ok,
     generator_state,
     init_distributed,
-    latest_run_dir,
     load_training_state,
     make_logger,
     make_normalizers,
@@ -71,9 +79,9 @@ from stemvla.recipes.common import (
     plot_curves,
     prune_checkpoints,
     read_checkpoint_config,
-    read_pointer,
     read_scalars,
     resolve_checkpoint,
+    resume_run_name,
     rng_state,
     run_cli,
     save_checkpoint,
@@ -84,6 +92,9 @@ from stemvla.recipes.common import (
     sigterm_as_interrupt,
 )
 from stemvla.recipes.ema import WeightEMA
+
+# Keys that name or steer the run rather than what it trains; resume does not report them as changed.
+_RUN_KEYS = ("resume", "run_name", "out_dir", "threads", "device", "log.progress")
 
 _DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16, "float16": torch.float16}
 
@@ -303,18 +314,7 @@ class TrainStep(nn.Module):
 # ------------------------------------------------------------------------------------------------ run
 def resolve_run_dir(cfg: TrainConfig, info: DistInfo) -> Path:
     """The run directory; with ``resume=true`` the named run, else the newest one with a checkpoint."""
-    name = cfg.run_name
-    if cfg.resume and not name:
-        latest = latest_run_dir(cfg.out_dir)
-        if latest is None:
-            raise RecipeError(
-                f"resume=true but no run with a checkpoint under {cfg.out_dir}; pass run_name=<run>"
-            )
-        name = latest.name
-    if cfg.resume and read_pointer(Path(cfg.out_dir).expanduser() / name, LATEST) is None:
-        raise RecipeError(
-            f"resume=true but {Path(cfg.out_dir) / name} has no checkpoint (checkpoints/LATEST)"
-        )
+    name = resume_run_name(cfg.out_dir, cfg.run_name) if cfg.resume else cfg.run_name
     if not name:
         name = f"{cfg.preset}-{cfg.model}-{cfg.actor}-{time.strftime('%Y%m%d-%H%M%S')}"
     if info.distributed:
@@ -451,7 +451,7 @@ def train(cfg: TrainConfig, info: DistInfo) -> dict[str, Any]:
     ema = WeightEMA(policy, cfg.optim.ema_decay) if cfg.optim.ema_decay > 0 else None
     step, best = 0, None
     if cfg.resume:
-        step, best = _resume(run_dir, policy, optimizer, scheduler, train_rb, ema)
+        step, best = _resume(run_dir, cfg, policy, optimizer, scheduler, train_rb, ema)
 
     def averaged() -> Any:
         """Evaluate / checkpoint with the EMA weights when the run keeps them."""
@@ -644,12 +644,25 @@ def _storage(t: torch.Tensor) -> int:
 
 
 def _resume(
-    run_dir: Path, policy: nn.Module, optimizer: Any, scheduler: Any, train_rb: Any, ema: WeightEMA | None
+    run_dir: Path,
+    cfg: TrainConfig,
+    policy: nn.Module,
+    optimizer: Any,
+    scheduler: Any,
+    train_rb: Any,
+    ema: WeightEMA | None,
 ) -> tuple[int, Any]:
     from safetensors.torch import load_file, load_model
 
     ckpt = resolve_checkpoint(run_dir, prefer=LATEST)
-    check_compatible(ckpt, read_checkpoint_config(ckpt)["model"], policy.config.to_dict())
+    saved = read_checkpoint_config(ckpt)
+    check_compatible(ckpt, saved["model"], policy.config.to_dict())
+    if isinstance(saved.get("train"), dict):  # say what the resumed run does differently
+        changed = [
+            d for d in config_differences(saved["train"], cfg.to_dict()) if d.split(":")[0] not in _RUN_KEYS
+        ]
+        if changed:
+            print(f"[offline_bc] resume: changed since {ckpt.name} (saved vs now): {'; '.join(changed)}")
     load_model(policy, str(ckpt / "model.safetensors"), strict=True)
     state = load_training_state(ckpt, optimizer, scheduler)
     raw_file = ckpt / TRAIN_WEIGHTS_FILE
@@ -777,16 +790,49 @@ def _check_ranks_agree(policy: nn.Module, run_dir: Path, info: DistInfo) -> dict
 def parse_cli(argv: list[str]) -> TrainConfig:
     """``[preset] key=value ...`` -> :class:`TrainConfig` (``preset=quick`` works too).
 
+    With ``resume=true`` the run's own config (see :func:`resumed_config`) is the base instead of
+    the preset.
+
     Example:
         >>> parse_cli(["quick", "seed=3"]).seed
         3
     """
-    preset = "default"
+    preset = None
     if argv and "=" not in argv[0] and not argv[0].startswith("-"):
         preset, argv = argv[0], argv[1:]
     overrides = parse_overrides(argv)
     preset = overrides.pop("preset", preset)
-    return train_config(preset, **overrides)
+    cfg = train_config(preset or "default", **overrides)
+    return resumed_config(cfg, overrides, preset=preset) if cfg.resume else cfg
+
+
+def resumed_config(cfg: TrainConfig, overrides: dict[str, Any], *, preset: str | None = None) -> TrainConfig:
+    """The config ``resume=true`` continues with: the one saved in the run's latest checkpoint, with
+    the command line's ``overrides`` applied on top (as LeRobot's ``--resume`` does).
+
+    So ``resume=true run_name=<run>`` alone continues the run as it was started, whatever the
+    defaults of the code are now (an FSGWP weight, a step count), and ``optim.max_steps=6000``
+    added to it extends the run. A checkpoint without a ``train`` section (saved from user code)
+    leaves ``cfg`` as the command line made it. ``preset``, when the command line names one, must
+    be the run's.
+    """
+    name = resume_run_name(cfg.out_dir, cfg.run_name)
+    ckpt = resolve_checkpoint(Path(cfg.out_dir).expanduser() / name, prefer=LATEST)
+    saved = read_checkpoint_config(ckpt).get("train")
+    if not isinstance(saved, dict):
+        print(f"[offline_bc] resume: {ckpt / CONFIG_FILE} has no train config; using the command line's")
+        return cfg
+    if preset is not None and preset != saved.get("preset"):
+        raise ConfigError(
+            f"resume=true: run {name!r} was trained with preset {saved.get('preset')!r}, not {preset!r}; "
+            "drop the preset to continue it, or pass another run_name to start a new run"
+        )
+    try:
+        resumed = apply_overrides(TrainConfig.from_dict(saved), overrides)
+    except ConfigError as exc:
+        raise ConfigError(f"resume: {ckpt / CONFIG_FILE}: {exc}") from exc
+    resumed.resume, resumed.run_name, resumed.out_dir = True, name, cfg.out_dir
+    return resumed
 
 
 def main(argv: list[str]) -> int:

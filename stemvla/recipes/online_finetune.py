@@ -567,18 +567,7 @@ def resolve_run_dir(cfg: RLConfig) -> Path:
     """``run.out_dir/run.run_name`` (offline_bc's convention); ``resume`` picks the newest run with a
     checkpoint when no name is given."""
     r = cfg.run
-    name = r.run_name
-    if r.resume and not name:
-        latest = common.latest_run_dir(r.out_dir)
-        if latest is None:
-            raise common.RecipeError(
-                f"resume=true but no run with a checkpoint under {r.out_dir}; pass run.run_name"
-            )
-        name = latest.name
-    if r.resume and common.read_pointer(Path(r.out_dir).expanduser() / name, common.LATEST) is None:
-        raise common.RecipeError(
-            f"resume=true but {Path(r.out_dir) / name} has no checkpoint (checkpoints/LATEST)"
-        )
+    name = common.resume_run_name(r.out_dir, r.run_name, name_key="run.run_name") if r.resume else r.run_name
     if not name:
         name = f"{cfg.preset}-{cfg.env.kind}-{cfg.model.actor}-{time.strftime('%Y%m%d-%H%M%S')}"
     return common.make_run_dir(r.out_dir, name)
@@ -834,12 +823,37 @@ def parse_args(argv: Sequence[str]) -> RLConfig:
         2
     """
     args = list(argv)
-    preset = args.pop(0) if args and "=" not in args[0] else "toy"
+    preset = args.pop(0) if args and "=" not in args[0] else None
     overrides = parse_overrides(args)
     try:
-        return rl_config(preset, **overrides)
+        cfg = rl_config(preset or "toy", **overrides)
+        return resumed_config(cfg, overrides, preset=preset) if cfg.run.resume else cfg
     except (KeyError, ValueError) as exc:
         raise common.RecipeError(" ".join(str(exc).strip("'\"").split())) from exc
+
+
+def resumed_config(cfg: RLConfig, overrides: dict[str, Any], *, preset: str | None = None) -> RLConfig:
+    """``run.resume=true``: the config saved in the run's latest checkpoint with the command line's
+    ``overrides`` on top (offline_bc's and LeRobot's convention); ``preset``, when named, must be the run's."""
+    run_dir = resolve_run_dir(cfg)
+    ckpt = common.resolve_checkpoint(run_dir, prefer=common.LATEST)
+    saved = common.read_checkpoint_config(ckpt).get("train")
+    if not isinstance(saved, dict):
+        print(
+            f"[online_finetune] resume: {ckpt / common.CONFIG_FILE} has no train config; using the command line's"
+        )
+        return cfg
+    if preset is not None and preset != saved.get("preset"):
+        raise common.RecipeError(
+            f"run.resume=true: run {run_dir.name!r} was trained with preset {saved.get('preset')!r}, not "
+            f"{preset!r}; drop the preset to continue it, or pass another run.run_name to start a new run"
+        )
+    try:
+        resumed = rl_config(RLConfig.from_dict(saved), **overrides)
+    except KeyError as exc:
+        raise common.RecipeError(f"resume: {ckpt / common.CONFIG_FILE}: {exc}") from exc
+    resumed.run.resume, resumed.run.run_name, resumed.run.out_dir = True, run_dir.name, cfg.run.out_dir
+    return resumed
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -28,6 +28,7 @@ from stemvla.recipes.common import (
     make_normalizers,
     run_cli,
     save_checkpoint,
+    set_pointer,
 )
 from stemvla.synthetic import synthetic_batch
 
@@ -210,13 +211,16 @@ def test_end_to_end_writes_run_dir_then_resumes(demo_dir: Path, tmp_path: Path, 
     assert summary["code"]["version"] == stemvla.__version__
     config = json.loads((run / "config.json").read_text())["train"]
     assert config["optim"]["geometry_coeff"] == 0.1  # the DiT's weight, recorded as a number
-    # resume continues from the saved step, with the saved optimizer and schedule
-    assert (
-        offline_bc.main([*base, "optim.max_steps=6", "checkpoint_every=2", "val_every=2", "resume=true"]) == 0
-    )
-    assert "resumed from" in capsys.readouterr().out
+    # resume continues from the saved step, with the saved optimizer, schedule and config: only the
+    # run and the new step count are on the command line
+    capsys.readouterr()
+    assert offline_bc.main([f"out_dir={runs}", "run_name=r", "resume=true", "optim.max_steps=6"]) == 0
+    out = capsys.readouterr().out
+    assert "resumed from" in out and "(saved vs now): optim.max_steps: 4 vs 6" in out
     state = json.loads((run / "checkpoints" / "step_0000006" / TRAINER_FILE).read_text())
     assert state["step"] == 6
+    resumed = json.loads((run / "config.json").read_text())["train"]
+    assert (resumed["preset"], resumed["data"]["image_shift"], resumed["checkpoint_every"]) == ("quick", 4, 2)
     steps = [int(line.split(",")[0]) for line in (run / "logs/scalars/train_loss.csv").read_text().split()]
     assert max(steps) == 6 and steps.count(6) == 1
     # fine-tuning from that checkpoint; a mismatched architecture is refused in one line
@@ -226,6 +230,22 @@ def test_end_to_end_writes_run_dir_then_resumes(demo_dir: Path, tmp_path: Path, 
         offline_bc.main, [*base[:3], "run_name=x", *FAST, f"init_from={run}", "model.hidden_size=48"], capsys
     )
     assert "hidden_size: 32 vs 48" in err
+
+
+def test_resume_takes_the_runs_saved_config(tmp_path: Path, capsys) -> None:
+    """A flow run saved at FSGWP weight 0.1 resumes at 0.1, though the flow default is now 0.3."""
+    runs = tmp_path / "runs"
+    saved = train_config("quick", actor="flow", **{"optim.geometry_coeff": "0.1", "seed": "5"})
+    run = runs / "old"
+    ckpt = save_checkpoint(
+        run / "checkpoints" / "step_0000002", make_stemvla("tiny", actor="flow"), train_config=saved
+    )
+    set_pointer(run, "LATEST", ckpt)
+    cfg = offline_bc.parse_cli([f"out_dir={runs}", "resume=true", "optim.max_steps=9"])  # newest run
+    assert (cfg.run_name, cfg.resume, cfg.actor, cfg.seed) == ("old", True, "flow", 5)
+    assert (cfg.optim.geometry_coeff, cfg.optim.max_steps, cfg.out_dir) == (0.1, 9, str(runs))
+    err = _cli_error(offline_bc.main, ["default", f"out_dir={runs}", "run_name=old", "resume=true"], capsys)
+    assert "preset 'quick', not 'default'" in err
 
 
 def test_ema_run_saves_averaged_weights_and_resumes_from_raw_ones(

@@ -54,12 +54,12 @@ def _tiny_cfg(tmp_path, **kw):
 class TestConfigAndCli:
     def test_parse_args_and_bad_keys(self):
         cfg = parse_args(
-            ["quick", "model.actor=flow", "algo.ft_steps=5", "run.resume=true", "algo.clip_epsilon_base=none"]
+            ["quick", "model.actor=flow", "algo.ft_steps=5", "run.seed=2", "algo.clip_epsilon_base=none"]
         )
-        assert (cfg.model.actor, cfg.algo.ft_steps, cfg.run.resume, cfg.algo.clip_epsilon_base) == (
+        assert (cfg.model.actor, cfg.algo.ft_steps, cfg.run.seed, cfg.algo.clip_epsilon_base) == (
             "flow",
             5,
-            True,
+            2,
             None,
         )
         with pytest.raises(common.RecipeError, match="unknown config key"):
@@ -145,8 +145,12 @@ class TestToyRun:
         assert json.loads((run / "summary.json").read_text())["iterations"] == 2
         # an online_finetune checkpoint loads like an offline_bc one (evaluate / init_from)
         assert type(common.load_policy(ckpt)).__name__ == "StemVLAPolicy"
-        # resume continues from the LATEST iteration
-        cfg2 = _tiny_cfg(tmp_path, **{"train.iterations": 3, "run.resume": True})
+        # resume continues from the LATEST iteration, with the run's saved config and the new
+        # iteration count on top
+        cfg2 = parse_args([f"run.out_dir={tmp_path}", "run.resume=true", "train.iterations=3"])
+        assert cfg2 == _tiny_cfg(tmp_path, **{"train.iterations": 3, "run.resume": True})
+        with pytest.raises(common.RecipeError, match="preset 'quick', not 'toy'"):
+            parse_args(["toy", f"run.out_dir={tmp_path}", "run.resume=true"])
         out = train(cfg2)
         assert out["iterations"] == 3 and out["before"] == summary["before"]
 
