@@ -170,16 +170,16 @@ class RLConfig:
             True
         """
         cfg = cls()
-        _fill(cfg, data, "")
+        _fill(cfg, data)
         return cfg
 
 
-def _fill(section: Any, data: dict[str, Any], prefix: str) -> None:
+def _fill(section: Any, data: dict[str, Any]) -> None:
     """Set ``section``'s fields from ``data``, recursing into nested sections (dict fields are leaves)."""
     for key, value in data.items():
         current = getattr(section, key, None) if isinstance(key, str) else None
         if isinstance(value, dict) and dataclasses.is_dataclass(current):
-            _fill(current, value, f"{prefix}{key}.")
+            _fill(current, value)
         else:
             apply_override(section, key, value)  # KeyError naming the field for a key that is gone
 

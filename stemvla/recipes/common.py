@@ -40,7 +40,7 @@ from collections.abc import Callable, Iterator
 from contextlib import contextmanager, nullcontext
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 import torch
@@ -58,6 +58,7 @@ OPTIMIZER_FILE = "optimizer.pt"
 TRAINER_FILE = "trainer_state.json"
 TRAIN_WEIGHTS_FILE = "train_weights.safetensors"
 LATEST, BEST = "LATEST", "BEST"
+ConfigT = TypeVar("ConfigT")
 
 
 class RecipeError(StemVLAInputError):
@@ -435,6 +436,60 @@ def config_differences(saved: dict[str, Any], current: dict[str, Any], prefix: s
 
 def _norm(value: Any) -> Any:
     return json.loads(json.dumps(value, default=_json_default))
+
+
+def resumed_train_config(
+    run_dir: Path,
+    rebuild: Callable[[dict[str, Any]], ConfigT],
+    *,
+    preset: str | None,
+    recipe: str,
+    run_name_key: str = "run_name",
+) -> ConfigT | None:
+    """The config a resumed run continues with: ``rebuild(saved)``, where ``saved`` is the ``train``
+    section of ``run_dir``'s latest checkpoint and ``rebuild`` puts the command line's keys on top
+    (LeRobot's ``--resume``). ``None``, with a note, for a checkpoint saved without one (from user
+    code). ``preset``, when the command line names one, must be the run's.
+
+    Example (offline_bc's use; tests/recipes run it on real checkpoints)::
+
+        resumed_train_config(run_dir, lambda saved: apply_overrides(TrainConfig.from_dict(saved), keys),
+                             preset=None, recipe="offline_bc")
+    """
+    ckpt = resolve_checkpoint(run_dir, prefer=LATEST)
+    saved = read_checkpoint_config(ckpt).get("train")
+    if not isinstance(saved, dict):
+        print(f"[{recipe}] resume: {ckpt / CONFIG_FILE} has no train config; using the command line's")
+        return None
+    if preset is not None and preset != saved.get("preset"):
+        raise RecipeError(
+            f"resume: run {run_dir.name!r} was trained with preset {saved.get('preset')!r}, not {preset!r}; "
+            f"drop the preset to continue it, or pass another {run_name_key}=<run> to start a new run"
+        )
+    try:
+        return rebuild(saved)
+    except (StemVLAInputError, KeyError, ValueError) as exc:
+        detail = " ".join(str(exc).strip("'\"").split())
+        raise RecipeError(f"resume: {ckpt / CONFIG_FILE}: {detail}") from exc
+
+
+def report_config_changes(
+    recipe: str, checkpoint: Path, saved_train: Any, current: dict[str, Any], ignore: tuple[str, ...]
+) -> list[str]:
+    """Print (and return) the settings a resumed run changes against its checkpoint's ``train``
+    config, leaving out the keys in ``ignore`` (where the run lives, threads, device).
+
+    Example:
+        >>> report_config_changes("r", Path("step_4"), {"lr": 1, "seed": 0}, {"lr": 2, "seed": 1}, ("seed",))
+        [r] resume: changed since step_4 (saved vs now): lr: 1 vs 2
+        ['lr: 1 vs 2']
+    """
+    if not isinstance(saved_train, dict):
+        return []
+    changed = [d for d in config_differences(saved_train, current) if d.split(":")[0] not in ignore]
+    if changed:
+        print(f"[{recipe}] resume: changed since {checkpoint.name} (saved vs now): {'; '.join(changed)}")
+    return changed
 
 
 def check_compatible(checkpoint: Path, saved_model: dict[str, Any], current_model: dict[str, Any]) -> None:

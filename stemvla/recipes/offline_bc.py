@@ -56,7 +56,6 @@ from stemvla.modules.actors import FlowMatchingActor
 from stemvla.objectives import StemVLALoss, total_loss
 from stemvla.recipes.common import (
     BEST,
-    CONFIG_FILE,
     LATEST,
     TRAIN_WEIGHTS_FILE,
     DistInfo,
@@ -67,7 +66,6 @@ from stemvla.recipes.common import (
     check_compatible,
     close_distributed,
     code_version,
-    config_differences,
     configure_threads,
     fused_adamw_ok,
     generator_state,
@@ -80,8 +78,10 @@ from stemvla.recipes.common import (
     prune_checkpoints,
     read_checkpoint_config,
     read_scalars,
+    report_config_changes,
     resolve_checkpoint,
     resume_run_name,
+    resumed_train_config,
     rng_state,
     run_cli,
     save_checkpoint,
@@ -657,12 +657,7 @@ def _resume(
     ckpt = resolve_checkpoint(run_dir, prefer=LATEST)
     saved = read_checkpoint_config(ckpt)
     check_compatible(ckpt, saved["model"], policy.config.to_dict())
-    if isinstance(saved.get("train"), dict):  # say what the resumed run does differently
-        changed = [
-            d for d in config_differences(saved["train"], cfg.to_dict()) if d.split(":")[0] not in _RUN_KEYS
-        ]
-        if changed:
-            print(f"[offline_bc] resume: changed since {ckpt.name} (saved vs now): {'; '.join(changed)}")
+    report_config_changes("offline_bc", ckpt, saved.get("train"), cfg.to_dict(), ignore=_RUN_KEYS)
     load_model(policy, str(ckpt / "model.safetensors"), strict=True)
     state = load_training_state(ckpt, optimizer, scheduler)
     raw_file = ckpt / TRAIN_WEIGHTS_FILE
@@ -817,20 +812,14 @@ def resumed_config(cfg: TrainConfig, overrides: dict[str, Any], *, preset: str |
     be the run's.
     """
     name = resume_run_name(cfg.out_dir, cfg.run_name)
-    ckpt = resolve_checkpoint(Path(cfg.out_dir).expanduser() / name, prefer=LATEST)
-    saved = read_checkpoint_config(ckpt).get("train")
-    if not isinstance(saved, dict):
-        print(f"[offline_bc] resume: {ckpt / CONFIG_FILE} has no train config; using the command line's")
+    resumed = resumed_train_config(
+        Path(cfg.out_dir).expanduser() / name,
+        lambda saved: apply_overrides(TrainConfig.from_dict(saved), overrides),
+        preset=preset,
+        recipe="offline_bc",
+    )
+    if resumed is None:
         return cfg
-    if preset is not None and preset != saved.get("preset"):
-        raise ConfigError(
-            f"resume=true: run {name!r} was trained with preset {saved.get('preset')!r}, not {preset!r}; "
-            "drop the preset to continue it, or pass another run_name to start a new run"
-        )
-    try:
-        resumed = apply_overrides(TrainConfig.from_dict(saved), overrides)
-    except ConfigError as exc:
-        raise ConfigError(f"resume: {ckpt / CONFIG_FILE}: {exc}") from exc
     resumed.resume, resumed.run_name, resumed.out_dir = True, name, cfg.out_dir
     return resumed
 

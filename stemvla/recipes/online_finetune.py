@@ -574,6 +574,8 @@ def resolve_run_dir(cfg: RLConfig) -> Path:
 
 
 RL_STATE_FILE = "rl_state.pt"
+# Keys that name or steer the run rather than what it trains; resume does not report them as changed.
+_RUN_KEYS = ("run.resume", "run.run_name", "run.out_dir", "run.threads", "run.device", "run.log")
 
 
 def _checkpoint(run_dir: Path, it: int, parts: dict[str, Any], cfg: RLConfig, history: dict) -> Path:
@@ -599,10 +601,12 @@ def _checkpoint(run_dir: Path, it: int, parts: dict[str, Any], cfg: RLConfig, hi
     return path
 
 
-def _resume(run_dir: Path, parts: dict[str, Any], device: torch.device) -> tuple[int, dict]:
+def _resume(run_dir: Path, cfg: RLConfig, parts: dict[str, Any], device: torch.device) -> tuple[int, dict]:
     from safetensors.torch import load_model
 
     ckpt = common.resolve_checkpoint(run_dir, prefer=common.LATEST)
+    saved = common.read_checkpoint_config(ckpt).get("train")
+    common.report_config_changes("online_finetune", ckpt, saved, cfg.to_dict(), ignore=_RUN_KEYS)
     load_model(parts["policy"], str(ckpt / common.MODEL_FILE), strict=True, device=str(device))
     state = torch.load(ckpt / RL_STATE_FILE, weights_only=True, map_location=device)
     if parts["critic"] is not None:
@@ -701,7 +705,7 @@ def train(cfg: RLConfig, *, log_fn: Callable[[dict], None] | None = None) -> dic
     )
     it, history = (0, {})
     if cfg.run.resume:
-        it, history = _resume(run_dir, parts, device)
+        it, history = _resume(run_dir, cfg, parts, device)
     if "before" not in history:
         history["before"] = evaluate(cfg, greedy_policy)
         if cfg.eval.train_episodes:
@@ -836,22 +840,15 @@ def resumed_config(cfg: RLConfig, overrides: dict[str, Any], *, preset: str | No
     """``run.resume=true``: the config saved in the run's latest checkpoint with the command line's
     ``overrides`` on top (offline_bc's and LeRobot's convention); ``preset``, when named, must be the run's."""
     run_dir = resolve_run_dir(cfg)
-    ckpt = common.resolve_checkpoint(run_dir, prefer=common.LATEST)
-    saved = common.read_checkpoint_config(ckpt).get("train")
-    if not isinstance(saved, dict):
-        print(
-            f"[online_finetune] resume: {ckpt / common.CONFIG_FILE} has no train config; using the command line's"
-        )
+    resumed = common.resumed_train_config(
+        run_dir,
+        lambda saved: rl_config(RLConfig.from_dict(saved), **overrides),
+        preset=preset,
+        recipe="online_finetune",
+        run_name_key="run.run_name",
+    )
+    if resumed is None:
         return cfg
-    if preset is not None and preset != saved.get("preset"):
-        raise common.RecipeError(
-            f"run.resume=true: run {run_dir.name!r} was trained with preset {saved.get('preset')!r}, not "
-            f"{preset!r}; drop the preset to continue it, or pass another run.run_name to start a new run"
-        )
-    try:
-        resumed = rl_config(RLConfig.from_dict(saved), **overrides)
-    except KeyError as exc:
-        raise common.RecipeError(f"resume: {ckpt / common.CONFIG_FILE}: {exc}") from exc
     resumed.run.resume, resumed.run.run_name, resumed.run.out_dir = True, run_dir.name, cfg.run.out_dir
     return resumed
 

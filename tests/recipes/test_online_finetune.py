@@ -132,7 +132,7 @@ class TestConfigAndCli:
 
 
 class TestToyRun:
-    def test_run_checkpoint_resume(self, tmp_path):
+    def test_run_checkpoint_resume(self, tmp_path, capsys):
         cfg = _tiny_cfg(tmp_path)
         rows = []
         summary = train(cfg, log_fn=rows.append)
@@ -151,8 +151,12 @@ class TestToyRun:
         assert cfg2 == _tiny_cfg(tmp_path, **{"train.iterations": 3, "run.resume": True})
         with pytest.raises(common.RecipeError, match="preset 'quick', not 'toy'"):
             parse_args(["toy", f"run.out_dir={tmp_path}", "run.resume=true"])
+        capsys.readouterr()
         out = train(cfg2)
         assert out["iterations"] == 3 and out["before"] == summary["before"]
+        # the resumed run says what it does differently, not where it lives
+        printed = capsys.readouterr().out
+        assert "(saved vs now): train.iterations: 2 vs 3\n" in printed and "run.resume" not in printed
 
     def test_grpo_run(self, tmp_path):
         cfg = _tiny_cfg(
