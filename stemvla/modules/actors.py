@@ -269,6 +269,48 @@ class _ChunkActor(TensorDictModuleBase):
             return torch.randn(shape, device=device, dtype=dtype)
         return torch.randn(shape, generator=generator, device=generator.device, dtype=dtype).to(device)
 
+    def _flat_cond(self, cond: torch.Tensor) -> tuple[torch.Tensor, torch.Size, torch.dtype]:
+        """``cond [..., q, D]`` -> ``(cond [M, q, D], lead dims, sampling dtype)`` (float64 stays)."""
+        cond = self._check_cond(cond)
+        dtype = torch.float64 if cond.dtype == torch.float64 else torch.float32
+        return cond.reshape(-1, self.num_cond_tokens, self.cond_dim), cond.shape[:-2], dtype
+
+    def _draw(
+        self,
+        loc: torch.Tensor,
+        scale: torch.Tensor,
+        k: int,
+        *,
+        explore: bool,
+        generator: torch.Generator | None,
+        dtype: torch.dtype,
+    ) -> torch.Tensor:
+        """``x_{k+1}``: ``loc``, or with ``explore`` ``loc + scale * z`` (``z`` clamped to
+        ``noise_clip``); the last step is clamped to ``clip_sample``. Shared by :meth:`sample` and the
+        RL chain of :class:`~stemvla.objectives.rl.ChainActor`."""
+        x = loc
+        if explore:
+            z = self._randn(tuple(loc.shape), generator, loc.device, dtype)
+            if self.noise_clip is not None:
+                z = z.clamp(-self.noise_clip, self.noise_clip)
+            x = loc + scale * z
+        if k == self.num_inference_steps - 1 and self.clip_sample is not None:
+            x = x.clamp(-self.clip_sample, self.clip_sample)
+        return x
+
+    @staticmethod
+    def _chain_output(
+        chain: list[torch.Tensor], log_probs: list[torch.Tensor], lead: torch.Size, rl: bool
+    ) -> dict[str, torch.Tensor]:
+        """``{"chunk"}`` and, with ``rl``, ``"chain"``, ``"chain_log_prob"``, ``"noise"`` in ``lead`` shape."""
+        n, a = chain[0].shape[-2:]
+        out = {"chunk": chain[-1].reshape(*lead, n, a)}
+        if rl:
+            out["chain"] = torch.stack(chain, dim=1).reshape(*lead, len(chain), n, a)
+            out["chain_log_prob"] = torch.stack(log_probs, dim=1).reshape(*lead, len(log_probs), n)
+            out["noise"] = chain[0].reshape(*lead, n, a)
+        return out
+
     @torch.no_grad()
     def sample(
         self,
@@ -293,15 +335,10 @@ class _ChunkActor(TensorDictModuleBase):
             (torch.Size([3, 2, 7]), True)
         """
         rl = self.return_chain if return_chain is None else bool(return_chain)
-        cond = self._check_cond(cond)
+        c, lead, dtype = self._flat_cond(cond)
         if seed is not None:
             generator = torch.Generator().manual_seed(int(seed))
-        lead = cond.shape[:-2]
-        n, a, q = self.chunk_len, self.action_dim, self.num_cond_tokens
-        dtype = torch.float64 if cond.dtype == torch.float64 else torch.float32
-        device = cond.device
-        c = cond.reshape(-1, q, self.cond_dim)
-        m = c.shape[0]
+        n, a, m, device = self.chunk_len, self.action_dim, c.shape[0], c.device
         if noise is None:
             x = self._randn((m, n, a), generator, device, dtype)
         else:
@@ -312,28 +349,14 @@ class _ChunkActor(TensorDictModuleBase):
         grid = self._grid(rl, device, dtype)
         deterministic = not rl and self._deterministic()
         chain, log_probs = [x], []
-        steps = self.num_inference_steps
-        for k in range(steps):
+        for k in range(self.num_inference_steps):
             kk = torch.full((m,), k, dtype=torch.long, device=device)
             loc, scale = self._transition(x, kk, c, grid)
-            if deterministic:
-                x = loc
-            else:
-                z = self._randn((m, n, a), generator, device, dtype)
-                if self.noise_clip is not None:
-                    z = z.clamp(-self.noise_clip, self.noise_clip)
-                x = loc + scale * z
-            if k == steps - 1 and self.clip_sample is not None:
-                x = x.clamp(-self.clip_sample, self.clip_sample)
+            x = self._draw(loc, scale, k, explore=not deterministic, generator=generator, dtype=dtype)
             if rl:
                 log_probs.append(gaussian_log_prob(x, loc, scale).sum(-1))
             chain.append(x)
-        out = {"chunk": x.reshape(*lead, n, a)}
-        if rl:
-            out["chain"] = torch.stack(chain, dim=1).reshape(*lead, steps + 1, n, a)
-            out["chain_log_prob"] = torch.stack(log_probs, dim=1).reshape(*lead, steps, n)
-            out["noise"] = chain[0].reshape(*lead, n, a)
-        return out
+        return self._chain_output(chain, log_probs, lead, rl)
 
     def forward(
         self,

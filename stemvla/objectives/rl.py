@@ -226,15 +226,10 @@ class ChainActor(TensorDictModuleBase):
     ) -> dict[str, torch.Tensor]:
         """Tensor-level sampling; returns ``"chunk"`` and (if not deterministic) the chain entries."""
         actor = self.actor
-        cond = actor._check_cond(cond)
+        c, lead, dtype = actor._flat_cond(cond)
         if seed is not None:
             generator = torch.Generator().manual_seed(int(seed))
-        lead = cond.shape[:-2]
-        n, a, q = actor.chunk_len, actor.action_dim, actor.num_cond_tokens
-        dtype = torch.float64 if cond.dtype == torch.float64 else torch.float32
-        device = cond.device
-        c = cond.reshape(-1, q, actor.cond_dim)
-        m = c.shape[0]
+        n, a, m, device = actor.chunk_len, actor.action_dim, c.shape[0], c.device
         rl = not deterministic
         x = actor._randn((m, n, a), generator, device, dtype)
         sources = [actor] if self.frozen is None else [self.frozen, actor]
@@ -246,24 +241,12 @@ class ChainActor(TensorDictModuleBase):
             src = self.frozen if (self.frozen is not None and frozen_step) else actor
             kk = torch.full((m,), k, dtype=torch.long, device=device)
             loc, scale = rl_transition(src, x, kk, c, grids[id(src)], self.x0_clip)
-            if deterministic or (frozen_step and not self.explore_frozen):
-                x = loc
-            else:
-                z = actor._randn((m, n, a), generator, device, dtype)
-                if actor.noise_clip is not None:
-                    z = z.clamp(-actor.noise_clip, actor.noise_clip)
-                x = loc + scale * z
-            if k == steps - 1 and actor.clip_sample is not None:
-                x = x.clamp(-actor.clip_sample, actor.clip_sample)
+            explore = not (deterministic or (frozen_step and not self.explore_frozen))
+            x = actor._draw(loc, scale, k, explore=explore, generator=generator, dtype=dtype)
             if rl:
                 log_probs.append(gaussian_log_prob(x, loc, scale).sum(-1))
             chain.append(x)
-        out = {"chunk": x.reshape(*lead, n, a)}
-        if rl:
-            out["chain"] = torch.stack(chain, dim=1).reshape(*lead, steps + 1, n, a)
-            out["chain_log_prob"] = torch.stack(log_probs, dim=1).reshape(*lead, steps, n)
-            out["noise"] = chain[0].reshape(*lead, n, a)
-        return out
+        return actor._chain_output(chain, log_probs, lead, rl)
 
     def forward(
         self,
