@@ -417,6 +417,7 @@ def train(cfg: TrainConfig, info: DistInfo) -> dict[str, Any]:
     if not info.is_main:
         features = frame_features(cfg, policy, store, progress=False)
     feature_kwargs = _feature_kwargs(features)
+    t_prepared = time.time()  # demos, frame store, statistics and feature cache are ready
     # after the demo generation and feature precompute, so "auto" sees the cores free for training
     configure_threads(cfg.threads, world_size=info.world_size)
     train_rb = make_replay_buffer(
@@ -580,13 +581,12 @@ def train(cfg: TrainConfig, info: DistInfo) -> dict[str, Any]:
             )
         raise
     bar.close()
-    train_time = time.time() - t_start
-
     result: dict[str, Any] = {
         "run_dir": str(run_dir),
         "step": step,
         "val": val_metrics,
-        "train_time_s": train_time,
+        "prepare_time_s": round(t_prepared - t_start, 1),  # demos (when generated), stats, features
+        "train_time_s": round(time.time() - t_prepared, 1),  # the training loop and its evaluations
         "data": {  # what was trained on: runs with the same fingerprint saw the same frames
             "fingerprint": store.fingerprint,
             "episodes": store.num_episodes,

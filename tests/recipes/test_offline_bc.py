@@ -209,6 +209,9 @@ def test_end_to_end_writes_run_dir_then_resumes(demo_dir: Path, tmp_path: Path, 
     assert len(summary["data"]["fingerprint"]) >= 16 and summary["data"]["train_frames"] > 0
     assert summary["data"]["train_episodes"] < summary["data"]["episodes"]  # val_fraction=0.25
     assert summary["code"]["version"] == stemvla.__version__
+    # the phases are timed apart: data preparation, then the training loop, inside the whole run
+    assert summary["prepare_time_s"] >= 0 and summary["train_time_s"] > 0
+    assert summary["prepare_time_s"] + summary["train_time_s"] <= summary["wall_time_s"] + 0.2
     config = json.loads((run / "config.json").read_text())["train"]
     assert config["optim"]["geometry_coeff"] == 0.1  # the DiT's weight, recorded as a number
     # resume continues from the saved step, with the saved optimizer, schedule and config: only the
