@@ -224,9 +224,10 @@ PRESETS = {"quick": _quick, "default": _default, "paper": _paper}
 # The FSGWP loss weight each actor gets unless ``optim.geometry_coeff`` is set. The DiT keeps the
 # paper's 0.1. The flow head's velocity loss pulls on the backbone 2-3x harder than the DiT's
 # epsilon loss, so at 0.1 FSGWP keeps a third of its DiT share. On the default run the intact flow
-# policy gave 86% and 94% at 0.3 (two seeds) and 4-100% at 0.1 (seed 1 4% and 4% on two demo
-# draws, seed 0 42% and 100%): 0.3 is the setting with no failing run, not one shown better on
-# average (docs/training.md, "The FSGWP weight on the new demos"). The DiT at 0.3 is not measured.
+# policy gave 86%, 94% and 26% at 0.3 and 4-100% at 0.1 (seed 1 4% and 4% on two demo draws,
+# seed 0 42% and 100%); on the same demos the weights are level (56 vs 52 of 100), so 0.3 is kept,
+# not shown better (docs/training.md, "Seed 1 at 0.3 on the new demos"). The DiT at 0.3 is not
+# measured.
 GEOMETRY_COEFF = {"dit": 0.1, "flow": 0.3}
 
 
