@@ -453,7 +453,7 @@ def resumed_train_config(
 
     Example (offline_bc's use; tests/recipes run it on real checkpoints)::
 
-        resumed_train_config(run_dir, lambda saved: apply_overrides(TrainConfig.from_dict(saved), keys),
+        resumed_train_config(run_dir, lambda saved: apply_overrides(TrainConfig.from_dict(saved), overrides),
                              preset=None, recipe="offline_bc")
     """
     ckpt = resolve_checkpoint(run_dir, prefer=LATEST)
@@ -468,7 +468,7 @@ def resumed_train_config(
         )
     try:
         return rebuild(saved)
-    except (StemVLAInputError, KeyError, ValueError) as exc:
+    except (KeyError, ValueError) as exc:  # ConfigError / RecipeError are ValueErrors
         detail = " ".join(str(exc).strip("'\"").split())
         raise RecipeError(f"resume: {ckpt / CONFIG_FILE}: {detail}") from exc
 
