@@ -83,7 +83,7 @@ class EnvConfig:
     eval_init_states: int = 10  # the first k init states are held out for evaluation, the rest train
     settle_steps: int = 10
     max_env_steps: int | None = None  # None: the suite's standard limit
-    render_mode: str = "default"  # "fast": Mesa CPU rendering without reflections / MSAA
+    render_mode: str = "default"  # "fast": no reflections / MSAA; "lowpoly": fast + decimated visual meshes
     # ray backend
     ray_address: str | None = None  # None: a local ray instance; "auto" or "<head>:6379": a running cluster
     ray_worker_memory_gb: float = 2.0  # memory reserved per ray collector worker
@@ -232,7 +232,7 @@ def _libero() -> RLConfig:
     cfg.env.num_workers = 2
     cfg.env.backend = "process"
     cfg.env.task_suite = "libero_object"
-    cfg.env.render_mode = "fast"  # as the default offline_bc run's demos and evaluation
+    cfg.env.render_mode = "lowpoly"  # as the default offline_bc run's demos and evaluation
     cfg.algo.num_exec_steps = 2  # each decision runs 2 actions: the default run's replanning interval
     cfg.env.max_decisions = 140  # LIBERO-Object's 280 env steps / 2
     cfg.algo.gamma = 0.999

@@ -55,7 +55,7 @@ class DataConfig:
     feature_dtype: str = "bfloat16"  # storage dtype of the feature cache
     action_norm: str = "min_max"  # min_max | quantile | mean_std (the gripper stays +-1)
     image_shift: int = 0  # training-time random shift of the camera images, in pixels (0: off)
-    render_mode: str = "default"  # generated demos: "default" (LIBERO's) or "fast" (no MSAA/reflections)
+    render_mode: str = "default"  # generated demos: "default" (LIBERO's), "fast" or "lowpoly" (docs/envs.md)
     action_noise: float = 0.0  # generated demos: DART noise on the executed arm command (labels stay clean)
     # generated demos: release this high (m) above the basket's rim (0: at its floor; docs/expert.md)
     drop_height: float = 0.0
@@ -93,7 +93,7 @@ class EvalConfig:
     init_state_offset: int = 0
     max_steps: int = 0  # 0: the suite's standard limit (SUITE_MAX_STEPS)
     settle_steps: int = 10
-    render_mode: str = "default"  # "fast" for policies trained on fast-rendered demos (docs/envs.md)
+    render_mode: str = "default"  # the demos' render mode ("fast" / "lowpoly" for such demos; docs/envs.md)
     hard_reset: bool = False  # rebuild the MuJoCo model at every reset (LIBERO's default; ~5 s each)
     replan_every: int = 4  # env steps executed from each predicted chunk before replanning
     num_envs: int = 1  # parallel envs (torchrl ParallelEnv) per task
@@ -173,8 +173,8 @@ def _flatten(data: dict[str, Any], prefix: str = "") -> dict[str, Any]:
 def _quick() -> TrainConfig:
     cfg = TrainConfig(preset="quick", model="tiny")
     cfg.data.num_demos = 4
-    cfg.data.render_mode = "fast"
-    cfg.eval.render_mode = "fast"
+    cfg.data.render_mode = "lowpoly"
+    cfg.eval.render_mode = "lowpoly"
     cfg.optim.max_steps = 30
     cfg.optim.batch_size = 8
     cfg.checkpoint_every = 15
@@ -192,7 +192,7 @@ def _default() -> TrainConfig:
     """The embedded CPU run: 50 scripted DART demos of LIBERO-Object task 0, ``small``, fast rendering."""
     cfg = TrainConfig(preset="default")
     cfg.data.num_demos = 50
-    cfg.data.render_mode = "fast"  # demos and evaluation: ~3.5x cheaper frames (docs/envs.md)
+    cfg.data.render_mode = "lowpoly"  # demos and evaluation: ~4-6x cheaper frames (docs/envs.md)
     cfg.data.action_noise = 0.2  # DART: 0/10 -> 6/10 on the first init states (docs/training.md)
     cfg.data.image_shift = 6
     cfg.optim.batch_size = 32
@@ -202,7 +202,7 @@ def _default() -> TrainConfig:
     cfg.val_every = 500
     cfg.select_by = "last"
     cfg.eval.num_envs = 2
-    cfg.eval.render_mode = "fast"
+    cfg.eval.render_mode = "lowpoly"
     cfg.eval.replan_every = 2  # 2/10, 6/10, 8/10 success at 8, 4, 2 on the same checkpoint
     return cfg
 

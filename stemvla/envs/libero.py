@@ -13,7 +13,9 @@ What this adds to torchrl's ``LiberoEnv`` (everything else is torchrl's):
   HDF5 ``agentview_rgb`` / ``eye_in_hand_rgb``) are upside down and need the same
   ``img[::-1, ::-1]``; see ``docs/envs.md``;
 - the 8-D dataset state, frame/feature history, gripper snapping (:mod:`stemvla.envs.transforms`);
-- an opt-in ``render_mode="fast"`` (Mesa CPU rendering; see ``docs/envs.md`` for what it changes).
+- opt-in cheaper rendering for Mesa on the CPU: ``render_mode="fast"`` (no reflections, no MSAA) and
+  ``render_mode="lowpoly"`` (fast plus visual meshes decimated to 15%, :mod:`stemvla.envs.lowpoly`);
+  ``docs/envs.md`` says what each changes.
 
 ``MUJOCO_GL`` defaults to ``egl`` (Mesa on the CPU here, the NVIDIA driver on GPU machines); it is set
 when this module is imported, before robosuite picks its GL backend.
@@ -43,6 +45,7 @@ from tensordict.nn import TensorDictModuleBase  # noqa: E402
 from torchrl.envs import Compose, EnvBase, InitTracker, LiberoEnv, TransformedEnv  # noqa: E402
 from torchrl.envs.transforms import Transform  # noqa: E402
 
+from stemvla.envs.lowpoly import decimate_visual_meshes  # noqa: E402
 from stemvla.envs.parallel import YieldingParallelEnv  # noqa: E402
 from stemvla.envs.render_gate import RenderGate  # noqa: E402
 from stemvla.envs.suites import SUITE_MAX_STEPS  # noqa: E402
@@ -55,8 +58,12 @@ from stemvla.envs.transforms import (  # noqa: E402
 
 __all__ = [
     "AGENTVIEW_CAMERA",
+    "RENDER_MODES",
     "SUITE_MAX_STEPS",
     "WRIST_CAMERA",
+    "apply_render_mode",
+    "check_render_mode",
+    "fast_render",
     "has_libero",
     "make_libero_env",
     "num_tasks",
@@ -68,7 +75,8 @@ __all__ = [
 AGENTVIEW_CAMERA = "agentview"
 WRIST_CAMERA = "robot0_eye_in_hand"
 InitStateMode = Literal["cycle", "random", "fixed"]
-RenderMode = Literal["default", "fast"]
+RenderMode = Literal["default", "fast", "lowpoly"]
+RENDER_MODES: tuple[str, ...] = ("default", "fast", "lowpoly")
 
 
 def has_libero() -> bool:
@@ -149,9 +157,32 @@ def _resolve_ids(init_state_ids: Sequence[int] | None, mode: InitStateMode, n_st
     return ids
 
 
-def _fast_render(env: LiberoEnv) -> None:
-    """Turn off planar reflections and MSAA in the env's offscreen MuJoCo context (see docs/envs.md)."""
-    fast_render(env._env.env.sim)
+def check_render_mode(mode: str, what: str = "render_mode") -> str:
+    """``mode`` if it is one of :data:`RENDER_MODES`, else a ``ValueError`` naming ``what``.
+
+    Example:
+        >>> check_render_mode("lowpoly")
+        'lowpoly'
+    """
+    if mode not in RENDER_MODES:
+        raise ValueError(f"{what} must be one of {', '.join(map(repr, RENDER_MODES))}, got {mode!r}")
+    return mode
+
+
+def apply_render_mode(sim: Any, mode: RenderMode) -> None:
+    """Set up a robosuite ``MjSim``'s offscreen rendering for ``mode`` (after each hard reset).
+
+    ``default`` leaves LIBERO's; ``fast`` is :func:`fast_render`; ``lowpoly`` first decimates the
+    visual-only meshes (:func:`stemvla.envs.lowpoly.decimate_visual_meshes`), then does ``fast``.
+
+    Example:
+        >>> apply_render_mode(make_expert_env("libero_object", 0, camera_size=128).sim, "lowpoly")  # doctest: +SKIP
+    """
+    if check_render_mode(mode) == "default":
+        return
+    if mode == "lowpoly":
+        decimate_visual_meshes(sim.model._model)
+    fast_render(sim)
 
 
 def fast_render(sim: Any) -> None:
@@ -244,8 +275,7 @@ def _make_worker(
     ``ParallelEnv``: see :func:`make_libero_env`).
     """
     env = _LiberoEnv(**kwargs)
-    if render_mode == "fast":
-        _fast_render(env)
+    apply_render_mode(env._env.env.sim, render_mode)
     stack = _per_env_transforms(dataset_state, binarize_gripper)
     return TransformedEnv(env, Compose(*stack)) if stack else env
 
@@ -296,7 +326,8 @@ def make_libero_env(
     Init states: ``cycle`` walks ``init_state_ids`` (default all 50) in order, dealt round-robin over
     ``num_workers``; ``random`` draws from them (seeded by ``seed``); ``fixed`` uses the one id given.
     ``binarize_gripper`` snaps the last action dim to -1 (open) / +1 (close) before LIBERO sees it.
-    ``render_mode="fast"`` turns reflections and MSAA off and keeps one MuJoCo model for the env's
+    ``render_mode="fast"`` turns reflections and MSAA off, ``"lowpoly"`` also decimates the visual
+    meshes to 15% of their triangles (physics untouched); both keep one MuJoCo model for the env's
     lifetime (``hard_reset=False``); ``transforms`` are appended last (e.g. ``macro_step()``).
     ``wrist_every=k`` renders the wrist camera only for the observations at steps ``0, k, 2k, ...`` of
     an episode, where a policy re-planning every ``k`` steps reads it; the other steps carry the last
@@ -318,13 +349,12 @@ def make_libero_env(
         max_episode_steps = SUITE_MAX_STEPS[suite]
     if init_state_mode not in ("cycle", "random", "fixed"):
         raise ValueError(f"init_state_mode must be 'cycle', 'random' or 'fixed', got {init_state_mode!r}")
-    if render_mode not in ("default", "fast"):
-        raise ValueError(f"render_mode must be 'default' or 'fast', got {render_mode!r}")
+    check_render_mode(render_mode)
     if hard_reset is None:
         hard_reset = render_mode == "default"  # LIBERO's default; fast settings live in the kept model
-    elif hard_reset and render_mode == "fast":
+    elif hard_reset and render_mode != "default":
         raise ValueError(
-            "render_mode='fast' needs hard_reset=False: a hard reset rebuilds the render context"
+            f"render_mode={render_mode!r} needs hard_reset=False: a hard reset rebuilds the model and its render context"
         )
     if feature_encoder is not None and history is None:
         raise ValueError("feature_encoder needs history=T (the number of cached frames to stack)")

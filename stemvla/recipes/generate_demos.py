@@ -53,7 +53,7 @@ from stemvla.envs.expert import (
     run_expert_episode,
     task_bddl_path,
 )
-from stemvla.envs.libero import fast_render
+from stemvla.envs.libero import RENDER_MODES, apply_render_mode, check_render_mode
 
 CAMERAS = {"agentview": "agentview_rgb", "robot0_eye_in_hand": "eye_in_hand_rgb"}
 PARTIAL_DIR = ".partial"
@@ -93,8 +93,9 @@ class GenerateConfig:
     stored ``actions`` stay the expert's clean commands, the states and images follow the noisy
     execution, so the demos show recoveries (replaying ``actions`` then does not reproduce the states)."""
     render_mode: str = "default"
-    """Camera rendering: "default" (LIBERO's) or "fast" (no MSAA or reflections, ~3.5x cheaper per frame;
-    train and evaluate with the same mode, see docs/envs.md)."""
+    """Camera rendering: "default" (LIBERO's), "fast" (no MSAA or reflections, ~3.5x cheaper per frame) or
+    "lowpoly" (fast plus visual meshes decimated to 15%, ~4-6x cheaper than fast); train and evaluate
+    with the same mode, see docs/envs.md."""
     compression: str | None = None
     """HDF5 compression of the images: None (like the released files), "gzip" or "lzf"."""
     overwrite: bool = False
@@ -367,8 +368,8 @@ def collect_slot(job: SlotJob) -> SlotOutcome:
             )
             return SlotOutcome(job.task_id, job.slot, False, result.num_steps)
         extra["fixture_poses"] = json.dumps(fixture_poses(env))
-        if job.render_mode == "fast":
-            fast_render(env.sim)  # a hard reset rebuilt the render context: set it up again each time
+        # a hard reset rebuilt the model and its render context: set them up again each time
+        apply_render_mode(env.sim, job.render_mode)
         obs = render_states(env, result.states)
         quat = obs.pop("_quat")
         robot_states = np.concatenate([obs["gripper_states"], obs["ee_pos"], quat], axis=1)
@@ -522,8 +523,7 @@ def generate(cfg: GenerateConfig) -> dict[int, Path | None]:
         raise ValueError(f"--init-states must be 'random' or 'benchmark', got {cfg.init_states!r}")
     if not 0.0 <= cfg.action_noise <= 1.0:
         raise ValueError(f"--action-noise must be in [0, 1] (action units), got {cfg.action_noise}")
-    if cfg.render_mode not in ("default", "fast"):
-        raise ValueError(f"--render-mode must be 'default' or 'fast', got {cfg.render_mode!r}")
+    check_render_mode(cfg.render_mode, "--render-mode")
     bench = get_benchmark(cfg.suite)
     task_ids = list(range(bench.n_tasks)) if cfg.tasks is None else list(cfg.tasks)
     results: dict[int, Path | None] = {}
@@ -613,7 +613,7 @@ def parse_args(argv: Sequence[str] | None = None) -> GenerateConfig:
     p.add_argument("--max-attempts", type=float, default=d.max_attempts, help="episode budget / num-demos")
     p.add_argument("--max-steps", type=int, default=None, help="episode step limit (default: suite's)")
     p.add_argument("--action-noise", type=float, default=d.action_noise, help="DART noise std (0: none)")
-    p.add_argument("--render-mode", default=d.render_mode, choices=["default", "fast"])
+    p.add_argument("--render-mode", default=d.render_mode, choices=list(RENDER_MODES))
     p.add_argument(
         "--drop-height", type=float, default=d.expert.drop_height,
         help="release this high (m) above a basket's rim instead of at its floor (0: floor)",
