@@ -123,12 +123,19 @@ def _mesh_arrays(model: Any, mesh: int) -> tuple[np.ndarray, ...]:
         look = model.mesh_texcoord[int(model.mesh_texcoordadr[mesh]) + texcoords.ravel()]
     else:
         look = model.mesh_normal[int(model.mesh_normaladr[mesh]) + normals.ravel()]
-    return faces, normals, texcoords, positions, np.asarray(look, np.float64)
+    return (
+        faces,
+        normals,
+        texcoords,
+        positions,
+        np.asarray(look, np.float64),
+        int(model.mesh_texcoordadr[mesh]) >= 0,
+    )
 
 
 def _digest(model: Any, mesh: int) -> str:
     """The mesh as drawn (corner positions and looks, in face order), hashed."""
-    faces, _, _, positions, look = _mesh_arrays(model, mesh)
+    faces, _, _, positions, look, _ = _mesh_arrays(model, mesh)
     return hashlib.sha1(positions.tobytes() + faces.tobytes() + look.tobytes()).hexdigest()
 
 
@@ -138,15 +145,24 @@ def _decimate(
     texcoords: np.ndarray,
     positions: np.ndarray,
     look: np.ndarray,
+    textured: bool,
     target: int,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     import fast_simplification
 
-    # MuJoCo stores a vertex per corner; weld corners at one position so the decimation sees a surface
-    unique, point = np.unique(positions, axis=0, return_inverse=True)
+    # MuJoCo stores a vertex per corner; weld corners at one position (and, when textured, one texture
+    # coordinate) so the decimation sees a surface. A textured mesh is thereby cut along its texture
+    # seams, and their border vertices are kept: a collapse across a seam would stretch the texture
+    # over the face, and two sides decimated apart would open cracks.
+    weld = np.concatenate([positions, look], axis=1) if textured else positions
+    unique, point = np.unique(weld, axis=0, return_inverse=True)
     point = point.reshape(-1, 3)
     _, _, collapses = fast_simplification.simplify(
-        unique.astype(np.float64), point, target_count=target, return_collapses=True
+        unique[:, :3].astype(np.float64),
+        point,
+        target_count=target,
+        return_collapses=True,
+        preserve_border=textured,
     )
     survivor = np.arange(len(unique))
     for kept, removed in np.asarray(collapses, np.int64).reshape(-1, 2):  # in order: removed -> kept

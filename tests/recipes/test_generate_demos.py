@@ -295,32 +295,34 @@ def test_second_run_skips_finished_work(generated):
 
 
 @pytest.mark.libero
-def test_fast_rendered_demo_frames_match_the_fast_eval_env():
-    """Train/eval consistency of render_mode="fast": a demo frame rendered the way collect_slot does
-    (fast_render + render_states) equals the frame make_libero_env(render_mode="fast") shows at that state."""
+@pytest.mark.parametrize("mode", ["fast", "lowpoly"])
+def test_demo_frames_match_the_eval_env_in_each_render_mode(mode):
+    """Train/eval consistency of the cheaper render modes: a demo frame rendered the way collect_slot
+    does (apply_render_mode + render_states) equals the frame make_libero_env(render_mode=mode) shows
+    at that state."""
     from stemvla.data.libero_hdf5 import _to_chw
     from stemvla.envs.expert import make_expert_env
-    from stemvla.envs.libero import fast_render, make_libero_env
+    from stemvla.envs.libero import apply_render_mode, make_libero_env
     from stemvla.recipes.generate_demos import CAMERAS, render_states
 
     expert_env = make_expert_env("libero_object", 0, camera_size=IMAGE, camera_names=tuple(CAMERAS))
-    eval_env = make_libero_env("libero_object", 0, image_size=IMAGE, render_mode="fast", init_state_ids=[0])
+    eval_env = make_libero_env("libero_object", 0, image_size=IMAGE, render_mode=mode, init_state_ids=[0])
     try:
         _expert_steps(expert_env, 8)
         state = expert_env.sim.get_state().flatten()
         expert_env.sim._render_context_offscreen.gl_ctx.make_current()
         default = render_states(expert_env, state[None])
-        fast_render(expert_env.sim)
-        fast = render_states(expert_env, state[None])
+        apply_render_mode(expert_env.sim, mode)
+        cheap = render_states(expert_env, state[None])
 
         eval_env.reset()
         lib = eval_env.base_env
         lib._make_current()
         shown = lib._read_obs(lib._env.regenerate_obs_from_state(state), success=False)
         for cam, key in (("agentview_rgb", "image"), ("eye_in_hand_rgb", "wrist_image")):
-            demo_frame = _to_chw(fast[cam], flip=True)[0]  # how the HDF5 reader loads it
+            demo_frame = _to_chw(cheap[cam], flip=True)[0]  # how the HDF5 reader loads it
             assert torch_equal(demo_frame, shown["observation", key]), cam
-            assert not np.array_equal(default[cam], fast[cam])  # the mode really changed the pixels
+            assert not np.array_equal(default[cam], cheap[cam])  # the mode really changed the pixels
     finally:
         eval_env.close()
         expert_env.close()
