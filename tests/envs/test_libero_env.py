@@ -1,7 +1,7 @@
 """``make_libero_env`` on the real LIBERO simulator (``-m libero``), plus its pure helpers.
 
 The simulator tests build three envs once per module (one plain, one fast-render, one 2-worker
-``ParallelEnv``) at 64x64 with one settle step, to stay within a few minutes on 2 CPU cores.
+``ParallelEnv``), and a fast / lowpoly pair for the render modes, at 64x64 with one settle step, to stay within a few minutes on 2 CPU cores.
 """
 
 from __future__ import annotations
@@ -199,6 +199,42 @@ def test_fast_render_mode_and_two_envs_in_one_process(env):
         other.close()
     with pytest.raises(ValueError, match="hard_reset"):
         make_libero_env(SUITE, TASK, render_mode="fast", hard_reset=True)
+
+
+@pytest.mark.libero
+def test_lowpoly_render_mode_draws_fewer_triangles_with_the_same_physics():
+    kwargs = dict(
+        image_size=SIZE, wrist_camera=False, settle_steps=1, init_state_mode="fixed", init_state_ids=[0]
+    )
+    envs = {
+        mode: make_libero_env("libero_object", 0, render_mode=mode, **kwargs) for mode in ("fast", "lowpoly")
+    }
+    try:
+        actions = torch.tensor([0.6, 0.3, -0.5, 0.0, 0.0, 0.2, -1.0])
+        seen = {}
+        for mode, e in envs.items():
+            td = e.reset()
+            for _ in range(6):
+                td = e.step(td.set("action", actions))["next"]
+            sim = e.base_env._env.env.sim
+            seen[mode] = (
+                td[keys.IMAGE].float(),
+                sim.data.qpos.copy(),
+                int(sim.model._model.mesh_facenum.sum()),
+            )
+        (fast_img, fast_qpos, fast_faces), (low_img, low_qpos, low_faces) = seen["fast"], seen["lowpoly"]
+        assert low_faces < 0.5 * fast_faces
+        np.testing.assert_allclose(
+            low_qpos, fast_qpos, atol=1e-9
+        )  # physics untouched (builds differ by ~1e-15)
+        assert 0.2 < (low_img - fast_img).abs().mean() < 8  # a little different, the same scene
+    finally:
+        for e in envs.values():
+            e.close()
+    with pytest.raises(ValueError, match="hard_reset"):
+        make_libero_env(SUITE, TASK, render_mode="lowpoly", hard_reset=True)
+    with pytest.raises(ValueError, match="render_mode must be one of"):
+        make_libero_env(SUITE, TASK, render_mode="wireframe")
 
 
 @pytest.mark.libero

@@ -131,7 +131,8 @@ def test_parallel_envs_run_each_worker_through_its_own_init_states(
     tmp_path: Path, tiny_checkpoint: Path
 ) -> None:
     ckpt = tiny_checkpoint
-    args = ["max_steps=5", "replan_every=2", "num_videos=3", "amp=false", "render_mode=fast"]
+    # lowpoly, as the default run: each worker decimates its own model
+    args = ["max_steps=5", "replan_every=2", "num_videos=3", "amp=false", "render_mode=lowpoly"]
     assert evaluate.main([str(ckpt), "num_episodes=4", "num_envs=2", *args, f"out_dir={tmp_path / 'p'}"]) == 0
     summary = json.loads((tmp_path / "p" / "results.json").read_text())
     detail = summary["episodes_detail"]

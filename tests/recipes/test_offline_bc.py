@@ -92,10 +92,10 @@ def test_config_presets_and_overrides() -> None:
     )
     assert (paper.optim.weight_decay, paper.optim.warmup_fraction) == (1e-4, 0.05)
     default = train_config("default")  # trained and evaluated on frames rendered the same way
-    assert default.data.render_mode == default.eval.render_mode == "fast"
-    assert offline_bc.demo_dir(default, 128).name == "libero_object-n50-128px-fast-noise0.2"
+    assert default.data.render_mode == default.eval.render_mode == "lowpoly"
+    assert offline_bc.demo_dir(default, 128).name == "libero_object-n50-128px-lowpoly-noise0.2"
     drop = train_config("default", **{"data.drop_height": "0.02"})
-    assert offline_bc.demo_dir(drop, 128).name == "libero_object-n50-128px-fast-noise0.2-drop0.02"
+    assert offline_bc.demo_dir(drop, 128).name == "libero_object-n50-128px-lowpoly-noise0.2-drop0.02"
     cfg = offline_bc.parse_cli(["quick", "model.backbone.num_layers=3"])
     assert cfg.model_overrides["backbone.num_layers"] == 3
     assert type(cfg).from_dict(cfg.to_dict()) == cfg
