@@ -2,11 +2,13 @@
 
 Sections (``--sections``, default all):
 
-- ``render``: why a LIBERO camera frame is slow under Mesa, per camera and render setting: CPU and
-  wall ms per frame, and the pixel change against the default images.
+- ``render``: why a LIBERO camera frame is slow under Mesa, per camera and render setting (the last
+  one ``render_mode="lowpoly"``'s decimated meshes): CPU and wall ms per frame, and the pixel change
+  against the default images.
 - ``step``: raw torchrl ``LiberoEnv`` vs :func:`stemvla.envs.make_libero_env` with history and the
   feature cache, steps/s and ratio (target >= 0.95); encoder cost reported separately.
-- ``parallel``: one in-process env vs a 2-worker ``ParallelEnv`` (env steps/s), and the fast render mode.
+- ``parallel``: one in-process env vs a 2-worker ``ParallelEnv`` (env steps/s), and the fast and
+  lowpoly render modes.
 - ``reset``: hard vs soft reset and the settle steps.
 
 CPU ms come from ``time.process_time`` (all threads of this process, llvmpipe's included): they do not
@@ -36,6 +38,7 @@ from stemvla.envs.libero import (
     make_libero_env,
     task_init_states,
 )
+from stemvla.envs.lowpoly import decimate_visual_meshes
 
 
 def _load() -> str:
@@ -58,14 +61,16 @@ def _sim(env):
     return env.base_env._env.env.sim
 
 
-def _set_render(sim, *, msaa: int, reflections: bool, buffer: tuple[int, int] = (640, 480)) -> None:
+def _set_render(
+    sim, *, msaa: int, reflections: bool, buffer: tuple[int, int] = (640, 480), rebuild: bool = False
+) -> None:
     import mujoco
 
     ctx = sim._render_context_offscreen
     ctx.scn.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = int(reflections)
     model = sim.model._model
     vis = model.vis
-    if (vis.quality.offsamples, vis.global_.offwidth, vis.global_.offheight) != (msaa, *buffer):
+    if rebuild or (vis.quality.offsamples, vis.global_.offwidth, vis.global_.offheight) != (msaa, *buffer):
         vis.quality.offsamples = msaa
         vis.global_.offwidth, vis.global_.offheight = buffer
         ctx.gl_ctx.make_current()
@@ -134,9 +139,9 @@ def bench_render(args) -> None:
         ("no MSAA", 0, True, (640, 480)),
         ("fast: no MSAA, no reflections", 0, False, (640, 480)),
     ]
-    rows, ref = [], {}
-    for name, msaa, refl, buffer in configs:
-        _set_render(sim, msaa=msaa, reflections=refl, buffer=buffer)
+    rows, by_size, ref = [], [], {}
+
+    def measure(name: str) -> None:
         for cam in (AGENTVIEW_CAMERA, WRIST_CAMERA):
             wall, cpu, img = _frame_cost(sim, cam, args.size, args.frames)
             ref.setdefault(cam, img.astype(np.int16))
@@ -151,21 +156,32 @@ def bench_render(args) -> None:
                     f"{100 * (diff.max(-1) > 10).mean():.1f}%",
                 ]
             )
+
+    def measure_sizes(name: str) -> None:
+        for size in (32, args.size, 256):
+            _, cpu, _ = _frame_cost(sim, AGENTVIEW_CAMERA, size, args.frames)
+            by_size.append([name, f"{size}x{size}", f"{cpu:.1f}"])
+
+    for name, msaa, refl, buffer in configs:
+        _set_render(sim, msaa=msaa, reflections=refl, buffer=buffer)
+        measure(name)
+    for name, msaa, refl, buffer in (configs[0], configs[-1]):
+        _set_render(sim, msaa=msaa, reflections=refl, buffer=buffer)
+        measure_sizes(name)
+    # last, as it rewrites the model in place: what render_mode="lowpoly" does
+    report = decimate_visual_meshes(sim.model._model)
+    _set_render(sim, msaa=0, reflections=False, rebuild=True)  # the context uploads the meshes when made
+    measure(f"lowpoly: fast + visual meshes {report.faces_before:,} -> {report.faces_after:,} triangles")
+    measure_sizes("lowpoly")
     _table(
         f"Render cost per camera frame, {args.size}x{args.size} ({_load()})",
         ["setting", "camera", "CPU ms", "wall ms", "mean |diff| /255", "px changed >10"],
         rows,
     )
-    rows = []
-    for name, msaa, refl, buffer in (configs[0], configs[-1]):
-        _set_render(sim, msaa=msaa, reflections=refl, buffer=buffer)
-        for size in (32, args.size, 256):
-            _, cpu, _ = _frame_cost(sim, AGENTVIEW_CAMERA, size, args.frames)
-            rows.append([name, f"{size}x{size}", f"{cpu:.1f}"])
     _table(
         "Cost vs resolution (agentview): a fixed per-frame cost, not pixels",
         ["setting", "size", "CPU ms"],
-        rows,
+        by_size,
     )
     env.close()
 
@@ -349,6 +365,8 @@ def bench_parallel(args) -> None:
         ("ParallelEnv, 2 workers, LP_NUM_THREADS=1", dict(num_workers=2), "1"),
         ("1 env, render_mode='fast'", dict(num_workers=1, render_mode="fast"), None),
         ("ParallelEnv, 2 workers, render_mode='fast'", dict(num_workers=2, render_mode="fast"), None),
+        ("1 env, render_mode='lowpoly'", dict(num_workers=1, render_mode="lowpoly"), None),
+        ("ParallelEnv, 2 workers, render_mode='lowpoly'", dict(num_workers=2, render_mode="lowpoly"), None),
     ]
     for name, kw, lp in cases:
         old = os.environ.get("LP_NUM_THREADS")
@@ -367,7 +385,7 @@ def bench_parallel(args) -> None:
         rows.append([name, str(batch), f"{sps:.2f}", f"{cpu:.0f}", _load()])
         print(f"  {name}: {sps:.2f} env steps/s", flush=True)
     _table(
-        f"Parallel scaling and fast render, {args.size}x{args.size}, 2 cameras, history T={args.history}",
+        f"Parallel scaling and the cheaper render modes, {args.size}x{args.size}, 2 cameras, history T={args.history}",
         ["setup", "envs", "env steps/s (wall)", "CPU ms per env step (all processes)", "machine load"],
         rows,
     )

@@ -17,6 +17,7 @@ Each variant runs ``--rounds`` times, interleaved with the others (these machine
 Example:
     python bench/eval_throughput.py                       # small, 4 episodes x 60 steps, replan 2
     python bench/eval_throughput.py --episodes 2 --max-steps 30 --rounds 1
+    python bench/eval_throughput.py --render-mode lowpoly  # the default run's render mode
 """
 
 from __future__ import annotations
@@ -107,6 +108,12 @@ def main() -> None:
     p.add_argument("--replan", type=int, default=2)
     p.add_argument("--rounds", type=int, default=2)
     p.add_argument("--threads", type=int, default=2)
+    p.add_argument(
+        "--render-mode",
+        default="fast",
+        choices=list(libero_mod.RENDER_MODES),
+        help="fast: the mode of the table in docs/benchmarks.md; lowpoly: the default run's",
+    )
     args = p.parse_args()
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
@@ -118,12 +125,12 @@ def main() -> None:
         max_steps=args.max_steps,
         num_envs=2,
         replan_every=args.replan,
-        render_mode="fast",
+        render_mode=args.render_mode,
         num_videos=0,
     )
     print(
         f"# eval_throughput: {args.model}, {args.suite} task {args.task}, {args.episodes} episodes x "
-        f"{args.max_steps} steps + {cfg.settle_steps} settle, replan {args.replan}, 2 workers, fast render"
+        f"{args.max_steps} steps + {cfg.settle_steps} settle, replan {args.replan}, 2 workers, {args.render_mode} render"
     )
     walls: dict[str, list[float]] = {n: [] for n in VARIANTS}
     steps: dict[str, int] = {}
