@@ -121,6 +121,7 @@ def build_policy(cfg: RLConfig, *, pretrain: bool = True) -> nn.Module:
     m = cfg.model
     if m.init_from:
         policy = common.load_policy(m.init_from)
+        _warn_render_mode_mismatch(cfg)
     else:
         warnings.warn(
             f"online_finetune: model.init_from is not set, fine-tuning a fresh {m.preset!r} StemVLA "
@@ -212,6 +213,19 @@ def executed_prefix(policy: nn.Module, cfg: RLConfig) -> nn.Module:
     if m is None or m >= policy.config.chunk_size:
         return policy
     return TensorDictSequential(policy, ChunkPrefix(m))
+
+
+def _warn_render_mode_mismatch(cfg: RLConfig) -> None:
+    """Warn when a LIBERO env renders in another mode than the offline_bc run evaluated in."""
+    saved = common.read_checkpoint_config(cfg.model.init_from).get("train") or {}  # None: not an offline_bc run
+    mode = (saved.get("eval") or {}).get("render_mode")
+    if cfg.env.kind == "libero" and mode is not None and mode != cfg.env.render_mode:
+        warnings.warn(
+            f"online_finetune: {cfg.model.init_from} was evaluated on {mode!r} frames but env.render_mode="
+            f"{cfg.env.render_mode!r}; the policy sees other images than it learned from "
+            f"(set env.render_mode={mode} to match, docs/envs.md)",
+            stacklevel=3,
+        )
 
 
 def policy_model_config(cfg: RLConfig) -> StemVLAConfig:

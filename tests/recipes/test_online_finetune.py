@@ -108,6 +108,23 @@ class TestConfigAndCli:
         ev, tr = set(libero_init_ids(cfg, "eval")), set(libero_init_ids(cfg, "train"))
         assert ev.isdisjoint(tr) and len(ev | tr) == 50 and len(ev) == cfg.env.eval_init_states
 
+    def test_warns_when_the_env_renders_other_frames_than_the_policy_learned_from(self, tmp_path):
+        from stemvla.configs.train import train_config
+
+        bc = train_config("default")
+        bc.eval.render_mode = "fast"  # a run of the seventeenth session or earlier
+        ckpt = common.save_checkpoint(tmp_path / "ckpt", make_stemvla("tiny"), train_config=bc)
+        hits = {}
+        for mode in ("lowpoly", "fast"):
+            cfg = rl_config("libero", **{"model.init_from": str(ckpt), "env.render_mode": mode})
+            with warnings.catch_warnings(record=True) as rec:
+                warnings.simplefilter("always")
+                build_policy(cfg)
+            hits[mode] = [str(w.message) for w in rec if "render_mode" in str(w.message)]
+        assert hits["fast"] == []
+        assert len(hits["lowpoly"]) == 1
+        assert "evaluated on 'fast' frames but env.render_mode='lowpoly'" in hits["lowpoly"][0]
+
     def test_toy_policy_reads_the_toy_env(self):
         cfg = rl_config("quick")
         with warnings.catch_warnings(record=True) as rec:
