@@ -189,10 +189,10 @@ def _quick() -> TrainConfig:
 
 
 def _default() -> TrainConfig:
-    """The embedded CPU run: 50 scripted DART demos of LIBERO-Object task 0, ``small``, fast rendering."""
+    """The embedded CPU run: 50 scripted DART demos of LIBERO-Object task 0, ``small``, lowpoly rendering."""
     cfg = TrainConfig(preset="default")
     cfg.data.num_demos = 50
-    cfg.data.render_mode = "lowpoly"  # demos and evaluation: ~4-6x cheaper frames (docs/envs.md)
+    cfg.data.render_mode = "lowpoly"  # demos and evaluation: ~5-6x cheaper frames than LIBERO's (docs/envs.md)
     cfg.data.action_noise = 0.2  # DART: 0/10 -> 6/10 on the first init states (docs/training.md)
     cfg.data.image_shift = 6
     cfg.optim.batch_size = 32

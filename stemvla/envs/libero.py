@@ -14,7 +14,7 @@ What this adds to torchrl's ``LiberoEnv`` (everything else is torchrl's):
   ``img[::-1, ::-1]``; see ``docs/envs.md``;
 - the 8-D dataset state, frame/feature history, gripper snapping (:mod:`stemvla.envs.transforms`);
 - opt-in cheaper rendering for Mesa on the CPU: ``render_mode="fast"`` (no reflections, no MSAA) and
-  ``render_mode="lowpoly"`` (fast plus visual meshes decimated to 15%, :mod:`stemvla.envs.lowpoly`);
+  ``render_mode="lowpoly"`` (fast plus decimated visual meshes, :mod:`stemvla.envs.lowpoly`);
   ``docs/envs.md`` says what each changes.
 
 ``MUJOCO_GL`` defaults to ``egl`` (Mesa on the CPU here, the NVIDIA driver on GPU machines); it is set
@@ -327,7 +327,7 @@ def make_libero_env(
     ``num_workers``; ``random`` draws from them (seeded by ``seed``); ``fixed`` uses the one id given.
     ``binarize_gripper`` snaps the last action dim to -1 (open) / +1 (close) before LIBERO sees it.
     ``render_mode="fast"`` turns reflections and MSAA off, ``"lowpoly"`` also decimates the visual
-    meshes to 15% of their triangles (physics untouched); both keep one MuJoCo model for the env's
+    meshes (LIBERO-Object: 308k -> 80k triangles; physics untouched); both keep one MuJoCo model for the env's
     lifetime (``hard_reset=False``); ``transforms`` are appended last (e.g. ``macro_step()``).
     ``wrist_every=k`` renders the wrist camera only for the observations at steps ``0, k, 2k, ...`` of
     an episode, where a policy re-planning every ``k`` steps reads it; the other steps carry the last

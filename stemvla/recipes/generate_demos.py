@@ -94,7 +94,7 @@ class GenerateConfig:
     execution, so the demos show recoveries (replaying ``actions`` then does not reproduce the states)."""
     render_mode: str = "default"
     """Camera rendering: "default" (LIBERO's), "fast" (no MSAA or reflections, ~3.5x cheaper per frame) or
-    "lowpoly" (fast plus visual meshes decimated to 15%, ~4-6x cheaper than fast); train and evaluate
+    "lowpoly" (fast plus decimated visual meshes, ~3.2x cheaper than fast); train and evaluate
     with the same mode, see docs/envs.md."""
     compression: str | None = None
     """HDF5 compression of the images: None (like the released files), "gzip" or "lzf"."""
