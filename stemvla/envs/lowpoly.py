@@ -149,7 +149,13 @@ def _decimate(
     textured: bool,
     target: int,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    import fast_simplification
+    try:
+        import fast_simplification
+    except ImportError as exc:  # installed with the libero extra
+        raise ImportError(
+            "render_mode='lowpoly' decimates meshes with fast_simplification, which is not installed: "
+            "pip install 'stemvla[libero]' (or pip install fast-simplification)"
+        ) from exc
 
     # MuJoCo stores a vertex per corner; weld corners at one position (and, when textured, one texture
     # coordinate) so the decimation sees a surface. A textured mesh is thereby cut along its texture
