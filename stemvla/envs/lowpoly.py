@@ -13,7 +13,7 @@ in texture space, or in normal space for untextured meshes, so texture seams sta
 
 Written here because no library decimates a compiled ``MjModel`` in place; the decimation itself is
 ``fast_simplification``'s. Results are cached per process by mesh content, so the hard reset of a
-demo generator (which recompiles the model every episode) pays the decimation (3.6 s for
+demo generator (which recompiles the model every episode) pays the decimation (2-3.6 s for
 LIBERO-Object's scene) once, not every episode.
 
 Example:
