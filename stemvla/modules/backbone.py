@@ -42,6 +42,7 @@ from torch import nn
 
 from stemvla import keys
 from stemvla._checks import StemVLAInputError, check_tensor
+from stemvla.modules.attention import HF_ATTENTION
 
 NestedKey = str | tuple[str, ...]
 
@@ -123,7 +124,7 @@ class StemBackboneNet(nn.Module):
         self.config = config
         if config.pretrained is not None:
             self.gpt2 = GPT2Model.from_pretrained(
-                config.pretrained, attn_implementation="sdpa", activation_function=_GELU
+                config.pretrained, attn_implementation=HF_ATTENTION, activation_function=_GELU
             )
             if self.gpt2.config.n_embd != config.hidden_size:
                 raise ValueError(
@@ -144,7 +145,7 @@ class StemBackboneNet(nn.Module):
                 attn_pdrop=config.dropout,
                 activation_function=_GELU,
             )
-            gcfg._attn_implementation = "sdpa"
+            gcfg._attn_implementation = HF_ATTENTION  # SDPA, matmuls when training on CPU
             self.gpt2 = GPT2Model(gcfg)
         self.gpt2.wte.weight.requires_grad_(False)
         d = config.hidden_size

@@ -22,8 +22,9 @@ from __future__ import annotations
 import math
 
 import torch
-import torch.nn.functional as F
 from torch import nn
+
+from stemvla.modules.attention import attention
 
 __all__ = ["ChunkDiT", "TimestepEmbedder", "DiTBlock", "timestep_embedding"]
 
@@ -110,7 +111,7 @@ class DiTBlock(nn.Module):
         b, s, h = x.shape
         q, k, v = self.qkv(x).view(b, s, 3, self.num_heads, h // self.num_heads).permute(2, 0, 3, 1, 4)
         drop = self.dropout if self.training else 0.0
-        out = F.scaled_dot_product_attention(q, k, v, dropout_p=drop)
+        out = attention(q, k, v, dropout_p=drop)
         return self.proj(out.transpose(1, 2).reshape(b, s, h))
 
     def forward(self, x: torch.Tensor, c: torch.Tensor | None = None) -> torch.Tensor:

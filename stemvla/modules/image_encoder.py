@@ -42,6 +42,7 @@ from transformers import ViTMAEConfig, ViTMAEModel
 
 from stemvla import keys
 from stemvla._checks import NestedKey, StemVLAInputError, check_tensor
+from stemvla.modules.attention import HF_ATTENTION
 from stemvla.modules.resampler import PerceiverResampler, PerceiverResamplerConfig
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
@@ -109,7 +110,9 @@ def build_vit(config: ImageEncoderConfig) -> ViTMAEModel:
         0.0
     """
     if config.pretrained is not None:
-        return ViTMAEModel.from_pretrained(config.pretrained, mask_ratio=0.0)
+        return ViTMAEModel.from_pretrained(
+            config.pretrained, mask_ratio=0.0, attn_implementation=HF_ATTENTION
+        )
     vit_config = ViTMAEConfig(
         hidden_size=config.hidden_size,
         num_hidden_layers=config.num_layers,
@@ -119,6 +122,7 @@ def build_vit(config: ImageEncoderConfig) -> ViTMAEModel:
         patch_size=config.patch_size,
         mask_ratio=0.0,
     )
+    vit_config._attn_implementation = HF_ATTENTION  # SDPA, matmuls when training on CPU
     return ViTMAEModel(vit_config)
 
 

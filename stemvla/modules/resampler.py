@@ -18,12 +18,12 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import torch
-import torch.nn.functional as F
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torch import nn
 
 from stemvla._checks import NestedKey, check_tensor, check_value
+from stemvla.modules.attention import attention
 
 
 @dataclass
@@ -102,7 +102,7 @@ class PerceiverAttention(nn.Module):
         if media_mask is not None:
             keep_latents = media_mask.new_ones(media_mask.shape[0], latents.shape[1])
             attn_mask = torch.cat([media_mask, keep_latents], dim=1)[:, None, None, :]
-        out = F.scaled_dot_product_attention(q, k, v, attn_mask=attn_mask)
+        out = attention(q, k, v, attn_mask=attn_mask)
         b, _, n, _ = out.shape
         return self.to_out(out.transpose(1, 2).reshape(b, n, self.heads * self.dim_head))
 

@@ -39,6 +39,7 @@ from transformers import CLIPTextConfig, CLIPTextModel
 
 from stemvla import keys
 from stemvla._checks import NestedKey, StemVLAInputError, check_tensor
+from stemvla.modules.attention import HF_ATTENTION
 from stemvla.modules.image_encoder import split_config_overrides
 
 
@@ -136,7 +137,7 @@ def build_clip_text(config: TextEncoderConfig, tokenizer: Any | None = None) -> 
         258
     """
     if config.pretrained is not None:
-        return CLIPTextModel.from_pretrained(config.pretrained)
+        return CLIPTextModel.from_pretrained(config.pretrained, attn_implementation=HF_ATTENTION)
     tokenizer = tokenizer if tokenizer is not None else ByteTokenizer(config.max_length)
     needed = len(tokenizer) if hasattr(tokenizer, "__len__") else tokenizer.vocab_size
     if config.vocab_size < needed:
@@ -154,6 +155,7 @@ def build_clip_text(config: TextEncoderConfig, tokenizer: Any | None = None) -> 
         bos_token_id=tokenizer.bos_token_id,
         eos_token_id=tokenizer.eos_token_id,
     )
+    text_config._attn_implementation = HF_ATTENTION  # SDPA, matmuls when training on CPU
     return CLIPTextModel(text_config)
 
 

@@ -30,13 +30,13 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import torch
-import torch.nn.functional as F
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torch import nn
 
 from stemvla import keys
 from stemvla._checks import NestedKey, StemVLAInputError, check_tensor, check_value
+from stemvla.modules.attention import attention
 from stemvla.modules.resampler import PerceiverAttention, feed_forward
 
 
@@ -95,7 +95,7 @@ class TemporalAttention(nn.Module):
         if key_mask is not None:
             eye = torch.eye(t, dtype=torch.bool, device=x.device)
             attn_mask = (key_mask[:, None, :] | eye)[:, None]  # [B, 1, T, T]
-        out = F.scaled_dot_product_attention(q, k, v, attn_mask=attn_mask)
+        out = attention(q, k, v, attn_mask=attn_mask)
         return self.to_out(out.transpose(1, 2).reshape(b, t, self.heads * self.dim_head))
 
 
