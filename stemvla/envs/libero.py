@@ -188,6 +188,10 @@ def apply_render_mode(sim: Any, mode: RenderMode) -> None:
 def fast_render(sim: Any) -> None:
     """Turn off planar reflections and MSAA in a robosuite ``MjSim``'s offscreen context (docs/envs.md).
 
+    The MSAA sample count is fixed when the ``MjrContext`` is made, so a context made with MSAA is
+    rebuilt; one made from a model that already had ``offsamples = 0`` (see
+    :func:`render_mode_at_compile`) is kept.
+
     Example:
         >>> fast_render(make_expert_env("libero_object", 0, camera_size=128).sim)  # doctest: +SKIP
     """
@@ -195,12 +199,46 @@ def fast_render(sim: Any) -> None:
 
     ctx = sim._render_context_offscreen
     ctx.scn.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
+    if ctx.con.offSamples == 0:
+        return
     model = sim.model._model
-    model.vis.quality.offsamples = 0  # MSAA samples are fixed when the MjrContext is made: rebuild it
+    model.vis.quality.offsamples = 0
     ctx.gl_ctx.make_current()
     ctx.con.free()
     ctx.con = mujoco.MjrContext(model, mujoco.mjtFontScale.mjFONTSCALE_150)
     mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN, ctx.con)
+
+
+def render_mode_at_compile(env: Any, mode: RenderMode) -> None:
+    """Make every model a robosuite env compiles from now on ready for ``mode`` before its render
+    context exists: visual meshes decimated (``lowpoly``) and MSAA off (``fast``, ``lowpoly``).
+
+    A robosuite hard reset compiles a new model (``_initialize_sim``) and then makes its render
+    context, uploading every mesh (~1-1.6 s for LIBERO-Object's full meshes here). Applying the mode
+    afterwards (:func:`apply_render_mode`) meant a second context and the reset's own renders at full
+    cost. This wraps the env's ``_initialize_sim`` (robosuite has no hook between compile and context
+    besides XML processing, and decimation needs the compiled model), so the one context made per
+    reset is the cheap one. The reflection flag belongs to the context's scene: call
+    :func:`apply_render_mode` after each reset as before (it then only sets that flag). ``env`` is a
+    LIBERO ``OffScreenRenderEnv`` or the robosuite env inside it.
+
+    Example:
+        >>> env = make_expert_env("libero_object", 0, camera_size=128, hard_reset=True)  # doctest: +SKIP
+        >>> render_mode_at_compile(env, "lowpoly")  # doctest: +SKIP
+    """
+    if check_render_mode(mode) == "default":
+        return
+    base = getattr(env, "env", env)
+    compile_sim = base._initialize_sim  # the bound method of robosuite's class (or a wrapper of it)
+
+    def initialize_sim(*args: Any, **kwargs: Any) -> None:
+        compile_sim(*args, **kwargs)
+        model = base.sim.model._model
+        if mode == "lowpoly":
+            decimate_visual_meshes(model)
+        model.vis.quality.offsamples = 0
+
+    base._initialize_sim = initialize_sim
 
 
 class _LiberoEnv(LiberoEnv):

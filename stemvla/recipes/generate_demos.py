@@ -53,7 +53,7 @@ from stemvla.envs.expert import (
     run_expert_episode,
     task_bddl_path,
 )
-from stemvla.envs.libero import RENDER_MODES, apply_render_mode, check_render_mode
+from stemvla.envs.libero import RENDER_MODES, apply_render_mode, check_render_mode, render_mode_at_compile
 
 CAMERAS = {"agentview": "agentview_rgb", "robot0_eye_in_hand": "eye_in_hand_rgb"}
 PARTIAL_DIR = ".partial"
@@ -266,20 +266,23 @@ def _provenance(cfg: GenerateConfig, task_id: int) -> dict[str, Any]:
 _ENV_CACHE: dict[tuple[str, int, int, bool], Any] = {}
 
 
-def _worker_env(suite: str, task_id: int, image_size: int, hard_reset: bool) -> Any:
+def _worker_env(suite: str, task_id: int, image_size: int, hard_reset: bool, render_mode: str) -> Any:
     """This process's env for a task (one at a time: switching tasks closes the previous one).
 
     Random placements need robosuite's hard reset (a soft one places objects that stand on others from
     stale positions); from benchmark init states a soft reset is equivalent and 4-8 s faster.
     """
-    key = (suite, task_id, image_size, hard_reset)
+    key = (suite, task_id, image_size, hard_reset, render_mode)
     if key not in _ENV_CACHE:
         for old in _ENV_CACHE.values():
             old.close()
         _ENV_CACHE.clear()
-        _ENV_CACHE[key] = make_expert_env(
+        env = make_expert_env(
             suite, task_id, camera_size=image_size, camera_names=tuple(CAMERAS), hard_reset=hard_reset
         )
+        # each hard reset's model gets the render mode before its render context is made
+        render_mode_at_compile(env, render_mode)
+        _ENV_CACHE[key] = env
     return _ENV_CACHE[key]
 
 
@@ -342,7 +345,9 @@ def collect_slot(job: SlotJob) -> SlotOutcome:
         SlotOutcome(task_id=0, slot=0, success=True, ...)
     """
     try:
-        env = _worker_env(job.suite, job.task_id, job.image_size, hard_reset=job.init_states == "random")
+        env = _worker_env(
+            job.suite, job.task_id, job.image_size, job.init_states == "random", job.render_mode
+        )
         extra: dict[str, Any] = {"slot": job.slot, "init_source": job.init_states}
         seed = slot_seed(job.seed, job.task_id, job.slot)
         np.random.seed(seed)  # reset() places fixtures (and, for "random", objects) from np.random
@@ -368,7 +373,8 @@ def collect_slot(job: SlotJob) -> SlotOutcome:
             )
             return SlotOutcome(job.task_id, job.slot, False, result.num_steps)
         extra["fixture_poses"] = json.dumps(fixture_poses(env))
-        # a hard reset rebuilt the model and its render context: set them up again each time
+        # the first model (built with the env) and each context's reflection flag; a hard reset's
+        # model already has the rest (render_mode_at_compile), so this only sets the flag then
         apply_render_mode(env.sim, job.render_mode)
         obs = render_states(env, result.states)
         quat = obs.pop("_quat")

@@ -328,5 +328,47 @@ def test_demo_frames_match_the_eval_env_in_each_render_mode(mode):
         expert_env.close()
 
 
+@pytest.mark.libero
+def test_render_mode_at_compile_makes_one_cheap_context_per_hard_reset_with_the_same_frames():
+    """The demo workers' hard resets: with render_mode_at_compile the context a reset makes already
+    has MSAA off and the decimated meshes (no second context), and the frames equal those of
+    applying the mode after the reset (the previous way)."""
+    from stemvla.envs.expert import make_expert_env
+    from stemvla.envs.libero import apply_render_mode, render_mode_at_compile
+    from stemvla.recipes.generate_demos import CAMERAS, render_states
+
+    def hard_reset_env(hooked: bool):
+        env = make_expert_env(
+            "libero_object", 0, camera_size=IMAGE, camera_names=tuple(CAMERAS), hard_reset=True
+        )
+        if hooked:
+            render_mode_at_compile(env, "lowpoly")
+        np.random.seed(3)  # the same object and fixture placements in both envs
+        env.reset()
+        return env
+
+    hooked, plain = hard_reset_env(True), hard_reset_env(False)
+    try:
+        context = hooked.sim._render_context_offscreen
+        assert context.con.offSamples == 0  # made without MSAA: fast_render keeps it
+        faces = int(hooked.sim.model._model.mesh_facenum.sum())
+        assert faces < int(plain.sim.model._model.mesh_facenum.sum())  # decimated before the context
+        apply_render_mode(hooked.sim, "lowpoly")
+        assert hooked.sim._render_context_offscreen.con is context.con  # not rebuilt
+        assert int(hooked.sim.model._model.mesh_facenum.sum()) == faces  # not decimated twice
+        apply_render_mode(plain.sim, "lowpoly")
+        state = hooked.sim.get_state().flatten()
+        np.testing.assert_array_equal(state, plain.sim.get_state().flatten())
+        hooked.sim._render_context_offscreen.gl_ctx.make_current()  # two GL contexts in one process
+        frames_hooked = render_states(hooked, state[None])
+        plain.sim._render_context_offscreen.gl_ctx.make_current()
+        frames_plain = render_states(plain, state[None])
+        for cam in ("agentview_rgb", "eye_in_hand_rgb"):
+            np.testing.assert_array_equal(frames_hooked[cam], frames_plain[cam], err_msg=cam)
+    finally:
+        hooked.close()
+        plain.close()
+
+
 def torch_equal(a, b) -> bool:
     return bool((a == b).all())
