@@ -125,47 +125,6 @@ def autocast(device: torch.device, enabled: bool) -> Any:
     return torch.autocast(device.type, dtype=torch.bfloat16)
 
 
-def frame_feature_encoder(policy: nn.Module) -> nn.Module | None:
-    """The policy's frozen per-frame geometry encoder (history inputs and FSGWP targets), or ``None``.
-
-    Example:
-        >>> from stemvla import make_stemvla
-        >>> type(frame_feature_encoder(make_stemvla("tiny"))).__name__
-        'VGGTFeatureEncoder'
-    """
-    if getattr(policy, "geometry_encoder", None) is not None:
-        return policy.geometry_encoder
-    for block in policy.encoder.module:
-        enc = getattr(block, "feature_encoder", None)
-        if enc is not None:
-            return enc
-    return None
-
-
-class AmpFrameEncoder(nn.Module):
-    """A frozen frame encoder run under no_grad (and bf16 autocast when ``amp``), float32 out.
-
-    The frames may live on another device than the encoder (env on the CPU, policy on a GPU): they
-    are moved to it and the features come back to the frames' device. The weights are the wrapped
-    encoder's (this module's state dict).
-
-    Example:
-        >>> enc = AmpFrameEncoder(nn.Flatten(-2), amp=False)
-        >>> enc(torch.zeros(2, 3, 4, 4, dtype=torch.uint8).float()).shape
-        torch.Size([2, 3, 16])
-    """
-
-    def __init__(self, encoder: nn.Module, amp: bool) -> None:
-        super().__init__()
-        self.encoder, self.amp = encoder, amp
-
-    def forward(self, frames: torch.Tensor) -> torch.Tensor:
-        param = next(self.encoder.parameters(), None)
-        device = frames.device if param is None else param.device
-        with torch.no_grad(), autocast(device, self.amp):
-            return self.encoder(frames.to(device)).float().to(frames.device)
-
-
 def configure_threads(threads: int = 0, *, world_size: int = 1) -> int:
     """Set torch's intra-op threads; ``0`` = auto: the cores free right now, shared by the processes.
 

@@ -38,12 +38,10 @@ from stemvla import keys
 from stemvla.configs.train import ConfigError, EvalConfig, _coerce, _literal, parse_overrides
 from stemvla.envs.suites import SUITE_MAX_STEPS
 from stemvla.recipes.common import (
-    AmpFrameEncoder,
     RecipeError,
     atomic_write_text,
     autocast,
     configure_threads,
-    frame_feature_encoder,
     load_policy,
     read_checkpoint_config,
     resolve_checkpoint,
@@ -163,10 +161,6 @@ def rollout_task(
     ids = [(cfg.init_state_offset + i) % 50 for i in range(cfg.num_episodes)]
     num_envs = max(d for d in range(1, max(1, min(cfg.num_envs, len(ids))) + 1) if len(ids) % d == 0)
     max_steps = max_steps_for(cfg)
-    # The history's frozen VGGT features are computed by the env, one new frame per env step (the
-    # feature-cache transform), not for all T history frames at every decision: on the default run
-    # that is 2 frames per decision instead of 8 (docs/envs.md, "The evaluation loop").
-    geometry = frame_feature_encoder(policy) if model_cfg.use_history else None
     env = make_libero_env(
         cfg.suite,
         task_id,
@@ -180,7 +174,6 @@ def rollout_task(
         hard_reset=cfg.hard_reset,
         render_mode=cfg.render_mode,
         wrist_every=cfg.replan_every,  # the policy reads the wrist image only where it re-plans
-        feature_encoder=None if geometry is None else AmpFrameEncoder(geometry, cfg.amp),
     )
     actor = receding_horizon(
         InferencePolicy(policy, amp=cfg.amp, still_history=cfg.still_history),

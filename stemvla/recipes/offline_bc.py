@@ -58,7 +58,6 @@ from stemvla.recipes.common import (
     BEST,
     LATEST,
     TRAIN_WEIGHTS_FILE,
-    AmpFrameEncoder,
     DistInfo,
     RecipeError,
     atomic_write_text,
@@ -68,7 +67,6 @@ from stemvla.recipes.common import (
     close_distributed,
     code_version,
     configure_threads,
-    frame_feature_encoder,
     fused_adamw_ok,
     generator_state,
     init_distributed,
@@ -203,6 +201,29 @@ def resolve_source(cfg: TrainConfig, info: DistInfo, image_size: int) -> Any:
     return path
 
 
+def _feature_encoder(policy: nn.Module) -> nn.Module | None:
+    """The frozen per-frame geometry encoder (shared by the history encoder and the FSGWP targets)."""
+    if policy.geometry_encoder is not None:
+        return policy.geometry_encoder
+    for block in policy.encoder.module:
+        enc = getattr(block, "feature_encoder", None)
+        if enc is not None:
+            return enc
+    return None
+
+
+class _AmpEncoder(nn.Module):
+    """Runs a frozen frame encoder under bf16 autocast (its weights are this module's state dict)."""
+
+    def __init__(self, encoder: nn.Module, amp: bool) -> None:
+        super().__init__()
+        self.encoder, self.amp = encoder, amp
+
+    def forward(self, frames: torch.Tensor) -> torch.Tensor:
+        with torch.no_grad(), autocast(frames.device, self.amp):
+            return self.encoder(frames).float()
+
+
 def frame_features(
     cfg: TrainConfig, policy: nn.Module, store: Any, *, progress: bool = False
 ) -> FeatureCache | None:
@@ -212,14 +233,14 @@ def frame_features(
     The cache key covers the frames, the encoder's weights and config and ``amp``, so the recipe and
     a later script (``bench/action_error.py``) given the same config share one cache.
     """
-    encoder = frame_feature_encoder(policy)
+    encoder = _feature_encoder(policy)
     if not cfg.data.cache_features or encoder is None:
         return None
     cache_root = Path(cfg.data.cache_dir).expanduser() / "features"
     config = {"model": policy.config.to_dict()["geometry"], "amp": cfg.amp}
     return precompute_frame_features(
         store,
-        AmpFrameEncoder(encoder, cfg.amp),
+        _AmpEncoder(encoder, cfg.amp),
         cache_root,
         dtype=_DTYPES[cfg.data.feature_dtype],
         config=config,
