@@ -2,15 +2,19 @@
 
 Runs the evaluation recipe's own episode loop (2 LIBERO workers, receding-horizon policy; the env
 start-up is not timed) with a random-init policy of the chosen preset on fixed init states and a
-short step limit, so every variant steps the same number of env steps, and prints a table. The variants undo, cumulatively, the
-three changes to the loop (``docs/envs.md``):
+short step limit, so every variant steps the same number of env steps, and prints a table. The
+variants add, cumulatively, the three changes of today's loop to torchrl's, and one change that was
+tried and not adopted (``docs/envs.md``):
 
 - ``torchrl``: torchrl's ``ParallelEnv`` (the parent spin-waits for the workers and drops to
   ``cores - workers`` torch threads), every camera rendered at every step, reset and settle step;
 - ``+ yielding wait``: :class:`stemvla.envs.parallel.YieldingParallelEnv`'s sleep-polling wait;
 - ``+ parent threads``: the parent keeps its torch threads for the policy;
 - ``+ render gate`` (the recipe's loop today): the wrist camera only at decision steps, only the
-  last settle step rendered (``stemvla.envs.render_gate``).
+  last settle step rendered (``stemvla.envs.render_gate``);
+- ``+ env history features`` (tried, not adopted: 0.92x, ``docs/envs.md``): the env computes the
+  history's VGGT features, one new frame per env step, instead of the policy encoding all T frames
+  per decision.
 
 Each variant runs ``--rounds`` times, interleaved with the others (these machines are noisy).
 
@@ -18,6 +22,7 @@ Example:
     python bench/eval_throughput.py                       # small, 4 episodes x 60 steps, replan 2
     python bench/eval_throughput.py --episodes 2 --max-steps 30 --rounds 1
     python bench/eval_throughput.py --render-mode lowpoly  # the default run's render mode
+    python bench/eval_throughput.py --render-mode lowpoly --rounds 3 --variants "+ render gate" "+ env history features"
 """
 
 from __future__ import annotations
@@ -37,7 +42,7 @@ from stemvla.configs.train import EvalConfig
 from stemvla.envs.parallel import YieldingParallelEnv
 from stemvla.recipes.evaluate import InferencePolicy, run_episodes
 
-VARIANTS = ("torchrl", "+ yielding wait", "+ parent threads", "+ render gate")
+VARIANTS = ("torchrl", "+ yielding wait", "+ parent threads", "+ render gate", "+ env history features")
 
 
 class _TorchrlThreadsYieldingEnv(YieldingParallelEnv):
@@ -65,7 +70,8 @@ def run_once(policy: torch.nn.Module, cfg: EvalConfig, name: str) -> tuple[float
 
     threads = torch.get_num_threads()
     ids = list(range(cfg.num_episodes))
-    gate = name == VARIANTS[-1]
+    gate = VARIANTS.index(name) >= 3
+    features = VARIANTS.index(name) >= 4
     with parallel_env_class(name):
         env = libero_mod.make_libero_env(
             cfg.suite,
@@ -80,6 +86,7 @@ def run_once(policy: torch.nn.Module, cfg: EvalConfig, name: str) -> tuple[float
             render_mode=cfg.render_mode,
             wrist_every=cfg.replan_every if gate else None,
             render_settle_steps=not gate,
+            feature_encoder=policy.geometry_encoder if features else None,  # run under no_grad by the env
         )
         actor = receding_horizon(
             InferencePolicy(policy, amp=False),
@@ -108,6 +115,7 @@ def main() -> None:
     p.add_argument("--replan", type=int, default=2)
     p.add_argument("--rounds", type=int, default=2)
     p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
     p.add_argument(
         "--render-mode",
         default="fast",
@@ -132,19 +140,20 @@ def main() -> None:
         f"# eval_throughput: {args.model}, {args.suite} task {args.task}, {args.episodes} episodes x "
         f"{args.max_steps} steps + {cfg.settle_steps} settle, replan {args.replan}, 2 workers, {args.render_mode} render"
     )
-    walls: dict[str, list[float]] = {n: [] for n in VARIANTS}
+    variants = tuple(v for v in VARIANTS if v in args.variants)
+    walls: dict[str, list[float]] = {n: [] for n in variants}
     steps: dict[str, int] = {}
     for r in range(args.rounds):
-        order = VARIANTS if r % 2 == 0 else tuple(reversed(VARIANTS))
+        order = variants if r % 2 == 0 else tuple(reversed(variants))
         for name in order:
             wall, n = run_once(policy, cfg, name)
             walls[name].append(wall)
             steps[name] = n
             print(f"  round {r} {name}: {wall:.1f} s, {n} env steps", flush=True)
-    base = statistics.median(walls[VARIANTS[0]])
-    print("\n| loop | env steps | loop wall s (median) | env steps/s | speed-up vs torchrl |")
+    base = statistics.median(walls[variants[0]])
+    print(f"\n| loop | env steps | loop wall s (median) | env steps/s | speed-up vs {variants[0]} |")
     print("|---|---|---|---|---|")
-    for name in VARIANTS:
+    for name in variants:
         wall = statistics.median(walls[name])
         print(f"| {name} | {steps[name]} | {wall:.1f} | {steps[name] / wall:.2f} | {base / wall:.2f}x |")
 
