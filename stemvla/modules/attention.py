@@ -1,9 +1,10 @@
 """Scaled dot-product attention that trains faster on CPU, for our blocks and the transformers models.
 
 torch's CPU ``scaled_dot_product_attention`` runs a flash-attention kernel whose backward is slow at
-the sizes StemVLA trains on the CPU (sequences of 4-72 tokens, head dim 16-32): for the ``small``
-ViT's ``[64, 4, 65, 32]`` attention, forward plus backward took 21 ms against 8 ms for the plain
-``softmax(q k^T) v`` written as two matmuls (torch 2.13, 2 cores; ``bench/attention.py``). Plain
+the sizes StemVLA trains on the CPU (sequences of 4-72 tokens, head dim 16-32): forward plus
+backward of the ``small`` preset's attention calls are 1.6-3.9x slower than the plain
+``softmax(q k^T) v`` written as two matmuls, 1.9x over a training step's calls (torch 2.13, 2 cores;
+``python bench/attention.py``, table in docs/training.md). Plain
 matmuls materialise the ``[L, S]`` score matrix, which is cheap here and what SDPA's math backend
 does too. So :func:`attention` takes the matmul path only where it wins, **on the CPU while autograd
 records** (training), and calls SDPA everywhere else (inference, GPUs, where the fused kernels are
@@ -12,7 +13,7 @@ whose keys are all masked gets zeros, as SDPA gives); ``tests/modules/test_atten
 outputs and gradients against SDPA.
 
 :data:`HF_ATTENTION` is the same dispatch registered with ``transformers``' ``AttentionInterface``
-(and SDPA's mask format), so the ViT and GPT-2 inside StemVLA use it through
+(and SDPA's mask format), so the ViT, GPT-2 and CLIP text model inside StemVLA use it through
 ``attn_implementation=HF_ATTENTION``.
 
 Example:
@@ -147,35 +148,24 @@ def _hf_attention_forward(
 
     grouped = getattr(module, "num_key_value_groups", 1) > 1
     special = kwargs.get("position_bias") is not None or kwargs.get("softcap") is not None
-    if grouped or special or not use_matmul_attention(query, key, value):
-        return sdpa_attention_forward(
-            module,
-            query,
-            key,
-            value,
-            attention_mask,
-            dropout=dropout,
-            scaling=scaling,
-            is_causal=is_causal,
-            **kwargs,
-        )
-    # the causal rule of transformers' SDPA path: a decoder without a mask, more than one query
-    is_causal = is_causal if is_causal is not None else getattr(module, "is_causal", True)
-    is_causal = query.shape[2] > 1 and attention_mask is None and is_causal
-    if is_causal and key.shape[2] != query.shape[2]:  # a KV cache: transformers crops for SDPA
-        return sdpa_attention_forward(
-            module,
-            query,
-            key,
-            value,
-            attention_mask,
-            dropout=dropout,
-            scaling=scaling,
-            is_causal=is_causal,
-            **kwargs,
-        )
-    out = _matmul_attention(query, key, value, attention_mask, dropout, is_causal, scaling)
-    return out.transpose(1, 2).contiguous(), None
+    if not (grouped or special) and use_matmul_attention(query, key, value):
+        # the causal rule of transformers' SDPA path: a decoder without a mask, more than one query
+        causal = is_causal if is_causal is not None else getattr(module, "is_causal", True)
+        causal = query.shape[2] > 1 and attention_mask is None and causal
+        if not (causal and key.shape[2] != query.shape[2]):  # a KV cache: transformers crops for SDPA
+            out = _matmul_attention(query, key, value, attention_mask, dropout, causal, scaling)
+            return out.transpose(1, 2).contiguous(), None
+    return sdpa_attention_forward(
+        module,
+        query,
+        key,
+        value,
+        attention_mask,
+        dropout=dropout,
+        scaling=scaling,
+        is_causal=is_causal,
+        **kwargs,
+    )
 
 
 def _register() -> None:
