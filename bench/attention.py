@@ -18,35 +18,32 @@ from __future__ import annotations
 
 import argparse
 import statistics
+import sys
 import time
 from collections import Counter
+from pathlib import Path
 
 import torch
 import torch.nn.functional as F
 
 import stemvla.modules.attention as attention_module
-from stemvla import keys
 from stemvla.configs.train import train_config
 from stemvla.modules.attention import sdpa_only
 from stemvla.modules.policy import make_stemvla
 from stemvla.objectives import StemVLALoss
 from stemvla.recipes.offline_bc import TrainStep, make_optimizer
-from stemvla.synthetic import synthetic_batch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from train_throughput import make_batch  # noqa: E402  (a sibling bench script)
 
 
-def _training_step(preset: str, batch: int):
+def training_step(preset: str, batch: int):
     torch.manual_seed(0)
     policy = make_stemvla(preset)
     cfg = train_config("default")
     step_fn = TrainStep(StemVLALoss(policy))
     optimizer = make_optimizer(policy, cfg)
-    td = synthetic_batch(policy.config, batch_size=batch)
-    with torch.no_grad():  # cached VGGT features, as the recipe trains
-        hist = td.get(keys.HISTORY_IMAGE)
-        encoder = policy.geometry_encoder
-        td.set(keys.HISTORY_GEOMETRY, encoder(hist.flatten(0, 1)).unflatten(0, hist.shape[:2]))
-        td.set(keys.TARGET_FUTURE_GEOMETRY, encoder(td.get(keys.TARGET_FUTURE_IMAGE)))
-        del td[keys.HISTORY_IMAGE]
+    td = make_batch(policy, batch, cached=True)  # cached VGGT features, as the recipe trains
 
     def step() -> None:
         loss, _ = step_fn(td)
@@ -58,7 +55,7 @@ def _training_step(preset: str, batch: int):
     return step
 
 
-def _attention_calls(step) -> Counter:
+def attention_calls(step) -> Counter:
     """Shapes ``(q, k, mask kind)`` of the attention calls the matmul path gets in one step."""
     calls: Counter = Counter()
     inner = attention_module._matmul_attention
@@ -128,8 +125,8 @@ def main() -> None:
     parser.add_argument("--rounds", type=int, default=9, help="alternations of the two variants")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
-    step = _training_step(args.preset, args.batch)
-    calls = _attention_calls(step)
+    step = training_step(args.preset, args.batch)
+    calls = attention_calls(step)
     print(f"\n{args.preset}, batch {args.batch}, {args.threads} threads, torch {torch.__version__}\n")
     print("Attention calls of one training step, forward + backward each (median of rounds):\n")
     per_call_table(calls, args.rounds)

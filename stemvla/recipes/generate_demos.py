@@ -263,7 +263,7 @@ def _provenance(cfg: GenerateConfig, task_id: int) -> dict[str, Any]:
 # Worker side
 # --------------------------------------------------------------------------------------------------------
 
-_ENV_CACHE: dict[tuple[str, int, int, bool], Any] = {}
+_ENV_CACHE: dict[tuple[str, int, int, bool, str], Any] = {}
 
 
 def _worker_env(suite: str, task_id: int, image_size: int, hard_reset: bool, render_mode: str) -> Any:
