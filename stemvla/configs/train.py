@@ -2,7 +2,9 @@
 
 A :class:`TrainConfig` groups :class:`DataConfig`, :class:`OptimConfig`, :class:`EvalConfig` and
 :class:`LogConfig`. Presets: ``quick`` (a smoke run in minutes), ``default`` (the embedded
-``python -m stemvla.recipes.offline_bc`` run: scripted LIBERO-Object demos, ``small`` on the CPU)
+``python -m stemvla.recipes.offline_bc`` run: scripted LIBERO-Object demos, ``small`` on the CPU),
+``spatial-suite`` / ``object-suite`` / ``goal-suite`` / ``long-suite`` (one policy for all 10 tasks
+of a suite, evaluated on all 500 init states), ``suite-quick`` (a two-task smoke run of that path)
 and ``paper`` (Table 1 of the paper: batch 20, 40 epochs, 6e-4 / 1.5e-4, GPU).
 
 Overrides follow the torchrl-recipe / nanoGPT style: ``optim.lr=3e-4 data.num_demos=20
@@ -25,6 +27,7 @@ from __future__ import annotations
 import ast
 import copy
 import dataclasses
+import functools
 import types
 import typing
 from dataclasses import dataclass, field
@@ -102,6 +105,10 @@ class EvalConfig:
     video_fps: int = 20
     amp: bool = False  # bf16 autocast for inference (slower than fp32 for small models on these CPUs)
     still_history: bool = False  # diagnostic: the policy sees every history frame as the current one
+    # own: each task's instruction; swapped: task k's goal and instruction in the scene (init states)
+    # of the next evaluated task; blank: an empty instruction (the control for "swapped")
+    instruction: str = "own"
+    perturbation: str = ""  # LIBERO-PRO: swap (positions) | lan (paraphrase) | object | task; "" = none
 
 
 @dataclass
@@ -219,7 +226,45 @@ def _paper() -> TrainConfig:
     return cfg
 
 
-PRESETS = {"quick": _quick, "default": _default, "paper": _paper}
+# One language-conditioned policy per suite (the paper's Table 2 protocol at CPU scale): scripted
+# demos of every task, evaluated on every task's 50 init states (500 episodes).
+SUITES = {"spatial": "libero_spatial", "object": "libero_object", "goal": "libero_goal", "long": "libero_10"}
+
+
+def _suite_preset(name: str) -> TrainConfig:
+    """``<name>-suite``: the default run's recipe on all 10 tasks of one suite, one policy for all.
+
+    Ten tasks share the training budget of one policy, so it trains longer than the one-task
+    default; the instruction (each task's LIBERO language) is the only input that tells the ten
+    LIBERO-Goal tasks apart.
+    """
+    cfg = _default()
+    cfg.preset = f"{name}-suite"
+    cfg.data.suite = cfg.eval.suite = SUITES[name]
+    cfg.data.tasks = cfg.eval.tasks = tuple(range(10))
+    cfg.optim.max_steps = 10000 if name == "long" else 8000
+    cfg.checkpoint_every = cfg.val_every = 1000
+    cfg.eval.num_videos = 1
+    return cfg
+
+
+def _suite_quick() -> TrainConfig:
+    """``suite-quick``: a two-task LIBERO-Goal smoke run of the suite path (tiny, minutes)."""
+    cfg = _quick()
+    cfg.preset = "suite-quick"
+    cfg.data.suite = cfg.eval.suite = "libero_goal"
+    cfg.data.tasks = cfg.eval.tasks = (1, 7)
+    cfg.eval.num_episodes = 1
+    return cfg
+
+
+PRESETS = {
+    "quick": _quick,
+    "default": _default,
+    "paper": _paper,
+    **{f"{name}-suite": functools.partial(_suite_preset, name) for name in SUITES},
+    "suite-quick": _suite_quick,
+}
 
 # The FSGWP loss weight each actor gets unless ``optim.geometry_coeff`` is set. The DiT keeps the
 # paper's 0.1. The flow head's velocity loss pulls on the backbone 2-3x harder than the DiT's

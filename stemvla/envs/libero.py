@@ -35,7 +35,9 @@ os.environ.setdefault("MUJOCO_GL", "egl")  # before robosuite / PyOpenGL choose 
 
 import functools  # noqa: E402
 import importlib.util  # noqa: E402
+import re  # noqa: E402
 from collections.abc import Callable, Sequence  # noqa: E402
+from pathlib import Path  # noqa: E402
 from typing import Any, Literal  # noqa: E402
 
 import numpy as np  # noqa: E402
@@ -67,9 +69,12 @@ __all__ = [
     "has_libero",
     "make_libero_env",
     "num_tasks",
+    "task_bddl_instruction",
+    "task_bddl_path",
     "task_init_states",
     "task_instruction",
     "task_names",
+    "task_scene",
 ]
 
 AGENTVIEW_CAMERA = "agentview"
@@ -124,6 +129,41 @@ def task_names(suite: str) -> list[str]:
 def task_instruction(suite: str, task_id: int) -> str:
     """The language instruction of one task, as the env writes it under ``"language_instruction"``."""
     return str(_suite(suite).get_task(_check_task(suite, task_id)).language)
+
+
+def task_bddl_path(suite: str, task_id: int) -> Path:
+    """The BDDL file that defines one task (scene, objects, goal, language)."""
+    from libero.libero import get_libero_path
+
+    task = _suite(suite).get_task(_check_task(suite, task_id))
+    return Path(get_libero_path("bddl_files")) / task.problem_folder / task.bddl_file
+
+
+def _bddl_section(text: str, name: str) -> str:
+    match = re.search(rf"\(:{name}\b(.*?)\)", text, re.S)
+    return " ".join(match.group(1).split()) if match else ""
+
+
+def task_bddl_instruction(suite: str, task_id: int) -> str:
+    """The ``(:language ...)`` line of a task's BDDL, lower-cased, without a final period.
+
+    LIBERO's ``Task.language`` (what :func:`task_instruction` returns, and what the released
+    datasets and evaluations prompt with) is derived from the file name; LIBERO-PRO's paraphrased
+    (``<suite>_lan``) and changed (``<suite>_task``) instructions exist only in the BDDL text. It is
+    lower-cased because the demos' instructions are (CLIP's tokenizer lower-cases too).
+
+    Example:
+        >>> task_bddl_instruction("libero_goal_task", 1)  # doctest: +SKIP
+        'put the plate on the stove'
+    """
+    text = task_bddl_path(suite, task_id).read_text()
+    return _bddl_section(text, "language").lower().rstrip(".").strip()
+
+
+def task_scene(suite: str, task_id: int) -> tuple[str, str]:
+    """A task's BDDL ``(:fixtures ...)`` and ``(:objects ...)`` text: equal for tasks of one scene."""
+    text = task_bddl_path(suite, task_id).read_text()
+    return _bddl_section(text, "fixtures"), _bddl_section(text, "objects")
 
 
 def task_init_states(suite: str, task_id: int) -> np.ndarray:
@@ -349,6 +389,8 @@ def make_libero_env(
     hard_reset: bool | None = None,
     wrist_every: int | None = None,
     render_settle_steps: bool = False,
+    instruction: str | None = None,
+    init_states_task: int | None = None,
     env_kwargs: dict[str, Any] | None = None,
     transforms: Sequence[Transform] = (),
 ) -> TransformedEnv:
@@ -372,6 +414,10 @@ def make_libero_env(
     rendered wrist frame (saves ~40 ms per skipped step under Mesa). A reset renders only the last
     settle step's frames, the ones it returns; ``render_settle_steps=True`` renders every settle step
     as torchrl's ``LiberoEnv`` does (same returned frames, ~1 s more per reset; ``stemvla.envs.render_gate``).
+    ``instruction`` replaces the task's own under ``"language_instruction"`` (``""``: a blank one);
+    ``init_states_task=j`` starts the episodes from task ``j``'s init states, which must be of the same
+    scene (same BDDL fixtures and objects): task ``task_id``'s goal and instruction in another
+    task's layouts, the instruction-following test of LIBERO-Goal.
 
     Example:
         >>> env = make_libero_env("libero_object", 3, image_size=64, init_state_ids=range(40, 50))  # doctest: +SKIP
@@ -400,6 +446,14 @@ def make_libero_env(
         raise ValueError(f"num_workers must be >= 1, got {num_workers}")
 
     states = task_init_states(suite, task_id)
+    if init_states_task is not None and int(init_states_task) != task_id:
+        source = _check_task(suite, init_states_task)
+        if task_scene(suite, source) != task_scene(suite, task_id):
+            raise ValueError(
+                f"init_states_task={source}: {suite} task {source} has another scene than task {task_id} "
+                f"(its BDDL fixtures/objects differ), so its init states do not fit task {task_id}"
+            )
+        states = task_init_states(suite, source)
     ids = _resolve_ids(init_state_ids, init_state_mode, len(states))
     common: dict[str, Any] = dict(
         task_suite=suite,
@@ -418,6 +472,7 @@ def make_libero_env(
         render_mode=render_mode,
         wrist_every=wrist_every,
         render_settle_steps=render_settle_steps,
+        instruction=instruction,
     )
     per_worker = _worker_init_states(states, ids, init_state_mode, num_workers)
     stack: list[Transform] = []

@@ -127,6 +127,70 @@ class InferencePolicy(TensorDictModuleBase):
         return td
 
 
+INSTRUCTION_MODES = ("own", "swapped", "blank")
+PERTURBATIONS = ("swap", "lan", "object", "task")  # LIBERO-PRO's <suite>_<perturbation> suites
+
+
+@dataclass
+class TaskProtocol:
+    """How one task is run: which suite's env, which instruction, whose init states.
+
+    ``instruction`` is what the policy is prompted with; ``init_states_task`` the task whose init
+    states (scene layouts) the episodes start from (the task itself unless ``instruction=swapped``).
+    """
+
+    env_suite: str
+    task_id: int
+    instruction: str
+    init_states_task: int
+
+
+def check_protocol(cfg: EvalConfig) -> None:
+    """One-line :class:`ConfigError` for an unknown ``instruction`` / ``perturbation`` setting."""
+    if cfg.instruction not in INSTRUCTION_MODES:
+        raise ConfigError(f"eval instruction={cfg.instruction!r}: expected one of {INSTRUCTION_MODES}")
+    if cfg.perturbation and cfg.perturbation not in PERTURBATIONS:
+        raise ConfigError(
+            f"eval perturbation={cfg.perturbation!r}: expected one of {PERTURBATIONS} or '' (none)"
+        )
+    if cfg.instruction == "swapped" and len(cfg.tasks) < 2:
+        raise ConfigError(
+            f"eval instruction=swapped needs at least two tasks (it gives each task the scene of the "
+            f"next one), got tasks={tuple(cfg.tasks)}"
+        )
+
+
+def task_protocol(cfg: EvalConfig, task_id: int) -> TaskProtocol:
+    """The :class:`TaskProtocol` of ``task_id`` under ``cfg``'s instruction mode and perturbation.
+
+    ``swapped`` runs task ``k``'s goal and instruction from the init states of the next task in
+    ``cfg.tasks`` (cyclically), so a policy that infers the task from the layout instead of reading
+    the instruction fails it. LIBERO-PRO's ``lan`` and ``task`` suites carry their new instruction in
+    the BDDL only, so those episodes are prompted with it; ``swap`` and ``object`` keep the task's.
+
+    Example:
+        >>> cfg = EvalConfig(suite="libero_goal", tasks=(1, 7), instruction="swapped")
+        >>> p = task_protocol(cfg, 7)  # doctest: +SKIP
+        >>> p.instruction, p.init_states_task  # doctest: +SKIP
+        ('turn on the stove', 1)
+    """
+    from stemvla.envs.libero import task_bddl_instruction, task_instruction
+
+    check_protocol(cfg)
+    env_suite = f"{cfg.suite}_{cfg.perturbation}" if cfg.perturbation else cfg.suite
+    if cfg.instruction == "blank":
+        instruction = ""
+    elif cfg.perturbation in ("lan", "task"):
+        instruction = task_bddl_instruction(env_suite, task_id)
+    else:
+        instruction = task_instruction(env_suite, task_id)
+    source = task_id
+    if cfg.instruction == "swapped":
+        tasks = [int(t) for t in cfg.tasks]
+        source = tasks[(tasks.index(int(task_id)) + 1) % len(tasks)]
+    return TaskProtocol(env_suite, int(task_id), instruction, source)
+
+
 @dataclass
 class EpisodeResult:
     suite: str
@@ -153,17 +217,21 @@ def rollout_task(
     video_dir: Path | None = None,
     progress: bool = True,
 ) -> list[EpisodeResult]:
-    """Run ``cfg.num_episodes`` episodes of one task (init states ``offset .. offset+N-1``, cycle mode)."""
+    """Run ``cfg.num_episodes`` episodes of one task (init states ``offset .. offset+N-1``, cycle mode)
+    under the instruction mode and perturbation of ``cfg`` (:func:`task_protocol`)."""
     from stemvla.envs.chunking import receding_horizon
     from stemvla.envs.libero import make_libero_env
 
+    protocol = task_protocol(cfg, task_id)
     model_cfg = policy.config
     ids = [(cfg.init_state_offset + i) % 50 for i in range(cfg.num_episodes)]
     num_envs = max(d for d in range(1, max(1, min(cfg.num_envs, len(ids))) + 1) if len(ids) % d == 0)
     max_steps = max_steps_for(cfg)
     env = make_libero_env(
-        cfg.suite,
+        protocol.env_suite,
         task_id,
+        instruction=protocol.instruction,
+        init_states_task=protocol.init_states_task,
         image_size=model_cfg.camera_size,
         history=model_cfg.history_len,
         init_state_mode="cycle",
@@ -269,11 +337,24 @@ def _write_video(path: Path, frames: torch.Tensor, fps: int) -> None:
     imageio.mimwrite(path, list(array), fps=fps, macro_block_size=1)
 
 
-def summarize(results: list[EpisodeResult], cfg: EvalConfig, **extra: Any) -> dict[str, Any]:
-    """Per-task and per-suite success with 95% Wilson intervals, plus the protocol settings."""
+def summarize(
+    results: list[EpisodeResult],
+    cfg: EvalConfig,
+    protocols: dict[int, TaskProtocol] | None = None,
+    **extra: Any,
+) -> dict[str, Any]:
+    """Per-task and per-suite success with 95% Wilson intervals, plus the protocol settings.
+
+    ``protocols`` (task id -> :class:`TaskProtocol`) adds each task's instruction and, when it is
+    another task's, whose init states its episodes started from.
+    """
     tasks: dict[str, Any] = {}
     for r in results:
         t = tasks.setdefault(str(r.task_id), {"successes": 0, "episodes": 0, "steps": []})
+        p = (protocols or {}).get(r.task_id)
+        if p is not None:
+            t["instruction"] = p.instruction
+            t["init_states_task"] = p.init_states_task
         t["successes"] += int(r.success)
         t["episodes"] += 1
         t["steps"].append(r.steps)
@@ -297,6 +378,8 @@ def summarize(results: list[EpisodeResult], cfg: EvalConfig, **extra: Any) -> di
             "seed": cfg.seed,
             "num_envs": cfg.num_envs,
             "render_mode": cfg.render_mode,
+            "instruction": cfg.instruction,
+            "perturbation": cfg.perturbation,
             **({"still_history": True} if cfg.still_history else {}),  # absent: the recorded history
         },
         "episodes_detail": [dataclasses.asdict(r) for r in results],
@@ -307,6 +390,13 @@ def summarize(results: list[EpisodeResult], cfg: EvalConfig, **extra: Any) -> di
 def _settings_text(settings: dict[str, Any]) -> str:
     rest = ", ".join(f"{k}={v}" for k, v in settings.items() if k != "class")
     return f"{settings.get('class', '?')}" + (f" ({rest})" if rest else "")
+
+
+_INSTRUCTION_NOTE = {
+    "swapped": "Swapped instructions: each task's goal and instruction, from the init states of the "
+    "next task; success is the instructed task's.",
+    "blank": "Blank instruction (a control): success is each task's own goal.",
+}
 
 
 def markdown_table(summary: dict[str, Any]) -> str:
@@ -321,20 +411,25 @@ def markdown_table(summary: dict[str, Any]) -> str:
             if p.get("still_history")
             else []
         ),
+        *([_INSTRUCTION_NOTE[p["instruction"]]] if p.get("instruction", "own") != "own" else []),
+        *([f"LIBERO-PRO perturbation: {p['perturbation']}."] if p.get("perturbation") else []),
         "",
-        "| suite | task | success | 95% CI | episodes | mean steps |",
-        "|---|---|---|---|---|---|",
+        "| suite | task | instruction | success | 95% CI | episodes | mean steps |",
+        "|---|---|---|---|---|---|---|",
     ]
     for task, t in summary["tasks"].items():
         lo, hi = t["ci95"]
+        said = f'"{t["instruction"]}"' if "instruction" in t else ""
+        if t.get("init_states_task", int(task)) != int(task):
+            said += f" (init states of task {t['init_states_task']})"
         lines.append(
-            f"| {summary['suite']} | {task} | {100 * t['success_rate']:.1f}% | [{100 * lo:.1f}, {100 * hi:.1f}] "
-            f"| {t['episodes']} | {t['mean_steps']:.0f} |"
+            f"| {summary['suite']} | {task} | {said} | {100 * t['success_rate']:.1f}% "
+            f"| [{100 * lo:.1f}, {100 * hi:.1f}] | {t['episodes']} | {t['mean_steps']:.0f} |"
         )
     lo, hi = summary["ci95"]
     lines.append(
-        f"| **{summary['suite']}** | all | **{100 * summary['success_rate']:.1f}%** | [{100 * lo:.1f}, {100 * hi:.1f}] "
-        f"| {summary['episodes']} | |"
+        f"| **{summary['suite']}** | all | | **{100 * summary['success_rate']:.1f}%** "
+        f"| [{100 * lo:.1f}, {100 * hi:.1f}] | {summary['episodes']} | |"
     )
     return "\n".join(lines) + "\n"
 
@@ -349,17 +444,33 @@ def evaluate_policy(
 ) -> dict[str, Any]:
     """Evaluate every task of ``cfg``; writes ``results.json``/``results.md``/``videos/`` under ``out_dir``."""
     start = time.time()
+    check_protocol(cfg)
     results: list[EpisodeResult] = []
+    protocols = {int(t): task_protocol(cfg, int(t)) for t in cfg.tasks}
     for task_id in cfg.tasks:
         video_dir = out_dir / "videos" if out_dir is not None and cfg.num_videos > 0 else None
         results += rollout_task(policy, cfg, int(task_id), video_dir=video_dir, progress=progress)
-    extra = {"actor": actor_settings(policy), **extra}
-    summary = summarize(results, cfg, wall_time_s=round(time.time() - start, 1), **extra)
+    extra = {"actor": actor_settings(policy), "policy": policy_variant(policy), **extra}
+    summary = summarize(results, cfg, protocols, wall_time_s=round(time.time() - start, 1), **extra)
     if out_dir is not None:
         out_dir.mkdir(parents=True, exist_ok=True)
         atomic_write_text(out_dir / "results.json", json.dumps(summary, indent=1))
         atomic_write_text(out_dir / "results.md", markdown_table(summary))
     return summary
+
+
+def policy_variant(policy: torch.nn.Module) -> dict[str, Any]:
+    """What a results file needs to place a policy in the ablation table: actor kind, 4D history, FSGWP.
+
+    Example:
+        >>> from stemvla import make_stemvla
+        >>> policy_variant(make_stemvla("tiny", use_fsgwp=False))
+        {'actor': 'dit', 'use_history': True, 'use_fsgwp': False}
+    """
+    config = getattr(policy, "config", None)
+    if config is None:
+        return {}
+    return {"actor": config.actor.kind, "use_history": config.use_history, "use_fsgwp": config.use_fsgwp}
 
 
 def actor_settings(policy: torch.nn.Module) -> dict[str, Any] | None:

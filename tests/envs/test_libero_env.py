@@ -20,9 +20,11 @@ from stemvla.envs.libero import (
     _worker_init_states,
     make_libero_env,
     num_tasks,
+    task_bddl_instruction,
     task_init_states,
     task_instruction,
     task_names,
+    task_scene,
 )
 from stemvla.envs.parallel import YieldingParallelEnv
 from stemvla.envs.render_gate import RenderGate
@@ -99,6 +101,30 @@ def test_task_helpers():
         task_instruction(SUITE, 10)
     with pytest.raises(ValueError, match="unknown LIBERO suite"):
         num_tasks("libero_nope")
+
+
+@pytest.mark.libero
+def test_bddl_instruction_and_scene_helpers():
+    # LIBERO's Task.language comes from the file name; LIBERO-PRO's paraphrase lives in the BDDL only
+    assert task_instruction("libero_goal_lan", 1) == "put the bowl on the stove"
+    assert task_bddl_instruction("libero_goal_lan", 1) == "place the bowl on the stove"
+    assert task_scene("libero_goal", 0) == task_scene("libero_goal", 9)  # one scene, ten goals
+    assert task_scene("libero_object", 0) != task_scene("libero_object", 1)
+
+
+@pytest.mark.libero
+def test_instruction_and_init_states_of_another_task():
+    goal = make_libero_env(
+        "libero_goal", 7, image_size=32, instruction="", init_states_task=1, init_state_ids=[3]
+    )
+    try:
+        td = goal.reset()
+        assert td["language_instruction"] == ""
+        np.testing.assert_array_equal(goal.base_env.init_states[0], task_init_states("libero_goal", 1)[3])
+    finally:
+        goal.close()
+    with pytest.raises(ValueError, match=r"init_states_task=1: libero_object task 1 has another scene than task 0"):
+        make_libero_env("libero_object", 0, image_size=32, init_states_task=1)
 
 
 @pytest.mark.libero

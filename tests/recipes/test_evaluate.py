@@ -31,7 +31,7 @@ def test_summary_and_markdown_report_the_protocol() -> None:
     assert summary["success_rate"] == 0.75 and summary["tasks"]["0"]["success_rate"] == 1.0
     assert summary["protocol"]["replan_every"] == 3 and summary["protocol"]["max_steps"] == 280
     table = evaluate.markdown_table(summary)
-    assert "Replan every 3 steps" in table and "| libero_object | 1 | 50.0% |" in table
+    assert "Replan every 3 steps" in table and "| libero_object | 1 |  | 50.0% |" in table
 
 
 def test_still_history_hides_the_past_frames_from_the_policy_and_is_reported() -> None:
@@ -144,3 +144,61 @@ def test_parallel_envs_run_each_worker_through_its_own_init_states(
         "1",
         "2",
     ]
+
+
+def test_instruction_modes_and_perturbations_are_checked_in_one_line() -> None:
+    with pytest.raises(ConfigError, match=r"instruction='swap'.*expected one of \('own', 'swapped', 'blank'\)"):
+        evaluate.check_protocol(EvalConfig(instruction="swap"))
+    with pytest.raises(ConfigError, match=r"perturbation='position'.*'swap', 'lan', 'object', 'task'"):
+        evaluate.check_protocol(EvalConfig(perturbation="position"))
+    with pytest.raises(ConfigError, match=r"swapped needs at least two tasks.*tasks=\(0,\)"):
+        evaluate.check_protocol(EvalConfig(tasks=(0,), instruction="swapped"))
+    evaluate.check_protocol(EvalConfig(tasks=(0, 3), instruction="blank", perturbation="lan"))
+
+
+def test_summary_and_table_name_each_task_instruction_and_scene() -> None:
+    cfg = EvalConfig(suite="libero_goal", tasks=(1, 7), instruction="swapped")
+    protocols = {
+        1: evaluate.TaskProtocol("libero_goal", 1, "put the bowl on the stove", 7),
+        7: evaluate.TaskProtocol("libero_goal", 7, "turn on the stove", 1),
+    }
+    results = [evaluate.EpisodeResult("libero_goal", t, 0, t == 7, 50, 1.0) for t in (1, 7)]
+    summary = evaluate.summarize(results, cfg, protocols)
+    assert summary["protocol"]["instruction"] == "swapped" and summary["protocol"]["perturbation"] == ""
+    assert summary["tasks"]["7"]["instruction"] == "turn on the stove"
+    assert summary["tasks"]["7"]["init_states_task"] == 1
+    table = evaluate.markdown_table(summary)
+    assert "Swapped instructions" in table
+    assert '| libero_goal | 7 | "turn on the stove" (init states of task 1) | 100.0% |' in table
+
+
+@pytest.mark.libero
+def test_task_protocol_swaps_cyclically_blanks_and_reads_libero_pro_instructions() -> None:
+    swapped = EvalConfig(suite="libero_goal", tasks=(1, 7, 8), instruction="swapped")
+    got = [evaluate.task_protocol(swapped, t) for t in (1, 7, 8)]
+    assert [p.init_states_task for p in got] == [7, 8, 1]
+    assert [p.instruction for p in got] == ["put the bowl on the stove", "turn on the stove", "put the bowl on the plate"]
+    blank = evaluate.task_protocol(EvalConfig(suite="libero_goal", instruction="blank"), 1)
+    assert blank.instruction == "" and blank.init_states_task == 1
+    # LIBERO-PRO keeps a changed task's instruction in its BDDL only (the registry's is the old one)
+    changed = evaluate.task_protocol(EvalConfig(suite="libero_goal", perturbation="task"), 1)
+    assert changed.env_suite == "libero_goal_task" and changed.instruction == "put the plate on the stove"
+    moved = evaluate.task_protocol(EvalConfig(suite="libero_goal", perturbation="swap"), 1)
+    assert moved.env_suite == "libero_goal_swap" and moved.instruction == "put the bowl on the stove"
+
+
+@pytest.mark.libero
+def test_swapped_instructions_and_a_libero_pro_suite_run_in_libero(tmp_path: Path, tiny_checkpoint: Path) -> None:
+    args = ["suite=libero_goal", "tasks=(1,7)", "num_episodes=1", "max_steps=3", "replan_every=2", "num_videos=0"]
+    out = tmp_path / "swapped"
+    assert evaluate.main([str(tiny_checkpoint), *args, "instruction=swapped", f"out_dir={out}"]) == 0
+    summary = json.loads((out / "results.json").read_text())
+    assert summary["episodes"] == 2 and summary["protocol"]["instruction"] == "swapped"
+    assert summary["tasks"]["1"]["init_states_task"] == 7 and summary["tasks"]["7"]["init_states_task"] == 1
+    assert summary["policy"] == {"actor": "dit", "use_history": True, "use_fsgwp": True}
+    out = tmp_path / "pro"
+    assert evaluate.main([str(tiny_checkpoint), *args, "perturbation=task", f"out_dir={out}"]) == 0
+    summary = json.loads((out / "results.json").read_text())
+    assert summary["protocol"]["perturbation"] == "task"
+    assert summary["tasks"]["1"]["instruction"] == "put the plate on the stove"
+    assert "LIBERO-PRO perturbation: task." in (out / "results.md").read_text()

@@ -326,3 +326,43 @@ def test_optimizer_is_the_fused_two_group_adamw():
     assert [g["name"] for g in opt.param_groups] == ["backbone", "action_head"]
     assert not fused_adamw_ok([torch.zeros(2, device="meta", requires_grad=True)])
     assert not fused_adamw_ok([])
+
+
+def test_suite_presets_train_one_policy_on_every_task_of_a_suite() -> None:
+    for name, suite in {"spatial": "libero_spatial", "object": "libero_object", "goal": "libero_goal"}.items():
+        cfg = train_config(f"{name}-suite")
+        assert (cfg.data.suite, cfg.eval.suite) == (suite, suite)
+        assert cfg.data.tasks == cfg.eval.tasks == tuple(range(10))
+        assert cfg.eval.num_episodes == 50 and cfg.model == "small" and cfg.preset == f"{name}-suite"
+    long = train_config("long-suite")
+    assert long.data.suite == "libero_10" and long.optim.max_steps > train_config("goal-suite").optim.max_steps
+    assert offline_bc.demo_dir(train_config("goal-suite"), 128).name == "libero_goal-n50-128px-lowpoly-noise0.2"
+
+
+@pytest.mark.libero
+def test_suite_quick_trains_on_two_tasks_with_their_instructions_and_reports_each(tmp_path: Path) -> None:
+    from stemvla.data.libero_hdf5 import LiberoHDF5Dataset
+
+    runs = tmp_path / "runs"
+    argv = [
+        "suite-quick",
+        f"data.cache_dir={tmp_path / 'cache'}",
+        f"out_dir={runs}",
+        "run_name=s",
+        "data.num_demos=1",
+        "optim.max_steps=2",
+        "eval.max_steps=4",
+        "eval.num_videos=0",
+        "log.progress=false",
+    ]
+    assert offline_bc.main(argv) == 0
+    files = sorted((tmp_path / "cache" / "demos").rglob("*_demo.hdf5"))
+    assert [f.name for f in files] == ["put_the_bowl_on_the_stove_demo.hdf5", "turn_on_the_stove_demo.hdf5"]
+    assert sorted(LiberoHDF5Dataset(files).instructions) == ["put the bowl on the stove", "turn on the stove"]
+    summary = json.loads((runs / "s" / "eval" / "results.json").read_text())
+    assert summary["suite"] == "libero_goal" and summary["episodes"] == 2
+    assert {k: t["instruction"] for k, t in summary["tasks"].items()} == {
+        "1": "put the bowl on the stove",
+        "7": "turn on the stove",
+    }
+    assert '| libero_goal | 7 | "turn on the stove" |' in (runs / "s" / "eval" / "results.md").read_text()

@@ -1,0 +1,250 @@
+"""Lay evaluation results out as the paper's tables: suites (Table 2), ablation (Table 3),
+instruction following and LIBERO-PRO robustness.
+
+``python -m stemvla.recipes.report <run dir or results.json> ... [out=docs/results/tables.md]``
+reads every ``results.json`` that ``evaluate`` / ``offline_bc`` wrote under the given paths (not the
+periodic evaluations) and prints four markdown tables. A results file says which suite, policy
+variant (actor, 4D history, FSGWP), training seed and protocol (instruction mode, perturbation) it
+measured; runs of the same cell (seeds) are pooled: their successes and episodes add up, and the
+cell shows the pooled rate, its 95% Wilson interval and how many runs it holds. Cells nobody
+measured stay empty: nothing is filled in from the paper, whose numbers get their own row.
+
+Example:
+    >>> cell = Cell()
+    >>> cell.add({"successes": 45, "episodes": 50})
+    >>> cell.add({"successes": 40, "episodes": 50})
+    >>> cell.text()
+    '85.0% [76.7, 90.7] (2 runs)'
+    >>> # python -m stemvla.recipes.report runs/goal-suite runs/object-suite out=tables.md
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from stemvla.configs.train import parse_overrides
+from stemvla.recipes.common import RecipeError, atomic_write_text, run_cli
+from stemvla.recipes.evaluate import PERTURBATIONS, wilson_interval
+
+SUITE_COLUMNS = {"libero_spatial": "Spatial", "libero_object": "Object", "libero_goal": "Goal", "libero_10": "Long"}
+# arXiv 2602.23721, Tables 2 and 3 (GPU, pretrained encoders, LIBERO-90 pre-training)
+PAPER = {
+    "intact": {"libero_spatial": 96.0, "libero_object": 96.0, "libero_goal": 92.0, "libero_10": 86.0},
+    "no 4D history": {"libero_spatial": 91.5, "libero_object": 92.0, "libero_goal": 90.5, "libero_10": 83.5},
+    "no FSGWP": {"libero_spatial": 76.5, "libero_object": 78.0, "libero_goal": 72.0, "libero_10": 67.0},
+}
+VARIANTS = ("intact", "no 4D history", "no FSGWP", "no 4D history, no FSGWP")
+
+
+@dataclass
+class Cell:
+    """Pooled successes / episodes of the runs of one table cell."""
+
+    successes: int = 0
+    episodes: int = 0
+    runs: int = 0
+
+    def add(self, summary: dict[str, Any]) -> None:
+        self.successes += int(summary["successes"])
+        self.episodes += int(summary["episodes"])
+        self.runs += 1
+
+    @property
+    def rate(self) -> float:
+        return self.successes / max(self.episodes, 1)
+
+    def text(self) -> str:
+        if not self.runs:
+            return ""
+        lo, hi = wilson_interval(self.successes, self.episodes)
+        runs = f" ({self.runs} runs)" if self.runs > 1 else ""
+        return f"{100 * self.rate:.1f}% [{100 * lo:.1f}, {100 * hi:.1f}]{runs}"
+
+
+@dataclass
+class Result:
+    """One results file, with what places it in a table."""
+
+    path: Path
+    summary: dict[str, Any]
+    suite: str = field(init=False)
+    variant: str = field(init=False)
+    actor: str = field(init=False)
+    instruction: str = field(init=False)
+    perturbation: str = field(init=False)
+
+    def __post_init__(self) -> None:
+        s, p = self.summary, self.summary.get("protocol", {})
+        policy = s.get("policy") or {}
+        self.suite = str(s["suite"])
+        self.actor = str(policy.get("actor", (s.get("actor") or {}).get("class", "?")))
+        history, fsgwp = policy.get("use_history", True), policy.get("use_fsgwp", True)
+        self.variant = {
+            (True, True): "intact",
+            (False, True): "no 4D history",
+            (True, False): "no FSGWP",
+            (False, False): "no 4D history, no FSGWP",
+        }[(bool(history), bool(fsgwp))]
+        self.instruction = str(p.get("instruction", "own"))
+        self.perturbation = str(p.get("perturbation", ""))
+
+    @property
+    def standard(self) -> bool:
+        return self.instruction == "own" and not self.perturbation and not self.summary["protocol"].get(
+            "still_history"
+        )
+
+
+def find_results(paths: Iterable[str | Path]) -> list[Result]:
+    """Every ``results.json`` under ``paths`` (files or directories), periodic evaluations excluded."""
+    found: list[Path] = []
+    for raw in paths:
+        path = Path(raw).expanduser()
+        if path.is_file():
+            found.append(path)
+        elif path.is_dir():
+            found += sorted(p for p in path.rglob("*results.json") if "periodic_eval" not in p.parts)
+        else:
+            raise RecipeError(f"report: {path} does not exist (give run directories or results.json files)")
+    results = []
+    for path in found:
+        try:
+            summary = json.loads(path.read_text())
+            results.append(Result(path, summary))
+        except (json.JSONDecodeError, KeyError, TypeError) as exc:
+            raise RecipeError(f"report: {path} is not an evaluation results file ({exc!r})") from exc
+    if not results:
+        raise RecipeError(f"report: no results.json under {[str(p) for p in paths]}")
+    return results
+
+
+def _table(header: list[str], rows: list[list[str]]) -> str:
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    lines += ["| " + " | ".join(row) + " |" for row in rows]
+    return "\n".join(lines) + "\n"
+
+
+def _average(cells: list[Cell]) -> str:
+    """The mean of the suites' rates, only when every suite column is measured (as the paper's Avg)."""
+    if not cells or any(not c.runs for c in cells):
+        return ""
+    return f"{100 * sum(c.rate for c in cells) / len(cells):.1f}%"
+
+
+def suite_table(results: list[Result]) -> str:
+    """Table 2: the intact policy per actor, one column per suite, plus the paper's row."""
+    suites = list(SUITE_COLUMNS)
+    cells: dict[str, dict[str, Cell]] = {}
+    for r in results:
+        if r.standard and r.variant == "intact" and r.suite in SUITE_COLUMNS:
+            cells.setdefault(r.actor, {s: Cell() for s in suites})[r.suite].add(r.summary)
+    rows = [
+        [f"StemVLA ({actor})", *(row[s].text() for s in suites), _average(list(row.values()))]
+        for actor, row in sorted(cells.items())
+    ]
+    paper = PAPER["intact"]
+    rows.append(["paper (GPU, pretrained)", *(f"{paper[s]:.1f}%" for s in suites), "92.5%"])
+    return _table(["policy", *SUITE_COLUMNS.values(), "Avg"], rows)
+
+
+def ablation_table(results: list[Result]) -> str:
+    """Table 3: intact / no 4D history / no FSGWP per suite and actor (paper's number in parentheses)."""
+    suites = list(SUITE_COLUMNS)
+    cells: dict[tuple[str, str], dict[str, Cell]] = {}
+    for r in results:
+        if r.standard and r.suite in SUITE_COLUMNS:
+            cells.setdefault((r.variant, r.actor), {s: Cell() for s in suites})[r.suite].add(r.summary)
+    rows = []
+    for variant in VARIANTS:
+        for (v, actor), row in sorted(cells.items()):
+            if v == variant:
+                paper = PAPER.get(variant, {})
+                rows.append(
+                    [
+                        f"{variant} ({actor})",
+                        *(
+                            row[s].text() + (f" (paper {paper[s]:.1f})" if s in paper and row[s].runs else "")
+                            for s in suites
+                        ),
+                    ]
+                )
+    return _table(["variant", *SUITE_COLUMNS.values()], rows)
+
+
+def instruction_table(results: list[Result]) -> str:
+    """Instruction following: own / swapped / blank instructions per suite, variant and actor."""
+    modes = ("own", "swapped", "blank")
+    cells: dict[tuple[str, str, str], dict[str, Cell]] = {}
+    for r in results:
+        if not r.perturbation:
+            cells.setdefault((r.suite, r.variant, r.actor), {m: Cell() for m in modes})[r.instruction].add(
+                r.summary
+            )
+    rows = [
+        [suite, f"{variant} ({actor})", *(row[m].text() for m in modes)]
+        for (suite, variant, actor), row in sorted(cells.items())
+        if any(row[m].runs for m in ("swapped", "blank"))
+    ]
+    return _table(["suite", "policy", "own instruction", "swapped instruction", "blank instruction"], rows)
+
+
+def robustness_table(results: list[Result]) -> str:
+    """LIBERO-PRO: the standard protocol next to each perturbation, per suite, variant and actor."""
+    columns = ("", *PERTURBATIONS)
+    cells: dict[tuple[str, str, str], dict[str, Cell]] = {}
+    for r in results:
+        if r.instruction == "own":
+            cells.setdefault((r.suite, r.variant, r.actor), {c: Cell() for c in columns})[r.perturbation].add(
+                r.summary
+            )
+    rows = [
+        [suite, f"{variant} ({actor})", *(row[c].text() for c in columns)]
+        for (suite, variant, actor), row in sorted(cells.items())
+        if any(row[c].runs for c in PERTURBATIONS)
+    ]
+    header = ["suite", "policy", "standard", "swap (positions)", "lan (paraphrase)", "object", "task"]
+    return _table(header, rows)
+
+
+def report(results: list[Result]) -> str:
+    """All four tables as one markdown text, with the files they were read from."""
+    parts = [
+        "## Suites (Table 2 protocol: one policy per suite, every task's init states)\n",
+        suite_table(results),
+        "\n## Ablation (Table 3)\n",
+        ablation_table(results),
+        "\n## Instruction following\n",
+        instruction_table(results),
+        "\n## LIBERO-PRO robustness\n",
+        robustness_table(results),
+        "\nRead from: " + ", ".join(f"`{r.path}`" for r in results) + "\n",
+    ]
+    return "".join(parts)
+
+
+USAGE = "usage: python -m stemvla.recipes.report <run dir or results.json> ... [out=tables.md]"
+
+
+def main(argv: list[str]) -> int:
+    if not argv or argv[0] in ("-h", "--help"):
+        print(USAGE)
+        return 0 if argv else 2
+    paths = [a for a in argv if "=" not in a]
+    options = parse_overrides([a for a in argv if "=" in a])
+    unknown = set(options) - {"out"}
+    if unknown:
+        raise RecipeError(f"report: unknown option(s) {sorted(unknown)}; the only option is out=<file.md>")
+    text = report(find_results(paths))
+    print(text)
+    if "out" in options:
+        atomic_write_text(Path(options["out"]), text)
+        print(f"wrote {options['out']}")
+    return 0
+
+
+if __name__ == "__main__":
+    run_cli(main)

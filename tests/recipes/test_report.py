@@ -1,0 +1,74 @@
+"""The report recipe: results files laid out as the paper's suite, ablation, instruction and
+robustness tables (no simulator: the results files are written here)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from stemvla.configs.train import EvalConfig
+from stemvla.recipes import report
+from stemvla.recipes.common import RecipeError
+from stemvla.recipes.evaluate import EpisodeResult, summarize
+
+
+def _write(path: Path, suite: str, successes: int, episodes: int, **kw: object) -> Path:
+    policy = {
+        "actor": kw.pop("actor", "dit"),
+        "use_history": kw.pop("use_history", True),
+        "use_fsgwp": kw.pop("use_fsgwp", True),
+    }
+    cfg = EvalConfig(suite=suite, num_episodes=episodes, **kw)
+    results = [EpisodeResult(suite, 0, i, i < successes, 10, 0.0) for i in range(episodes)]
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(summarize(results, cfg, policy=policy)))
+    return path
+
+
+def test_tables_pool_seeds_and_keep_protocols_apart(tmp_path: Path) -> None:
+    _write(tmp_path / "goal-s0" / "eval" / "results.json", "libero_goal", 40, 50)
+    _write(tmp_path / "goal-s1" / "eval" / "results.json", "libero_goal", 45, 50)
+    _write(tmp_path / "goal-s0" / "eval-swapped" / "results.json", "libero_goal", 30, 50, tasks=(0, 1), instruction="swapped")
+    _write(tmp_path / "goal-s0" / "eval-blank" / "results.json", "libero_goal", 5, 50, instruction="blank")
+    _write(tmp_path / "goal-s0" / "eval-pro" / "results.json", "libero_goal", 1, 50, perturbation="swap")
+    _write(tmp_path / "goal-nohist" / "eval" / "results.json", "libero_goal", 35, 50, use_history=False)
+    # a periodic evaluation is not a result of the run
+    _write(tmp_path / "goal-s0" / "periodic_eval" / "step_1" / "results.json", "libero_goal", 0, 5)
+    results = report.find_results([tmp_path])
+    assert len(results) == 6
+    suites = report.suite_table(results)
+    assert "| StemVLA (dit) |  |  | 85.0% [76.7, 90.7] (2 runs) |  |  |" in suites  # no Avg: suites missing
+    assert "| paper (GPU, pretrained) | 96.0% | 96.0% | 92.0% | 86.0% | 92.5% |" in suites
+    ablation = report.ablation_table(results)
+    assert "| intact (dit) |  |  | 85.0% [76.7, 90.7] (2 runs) (paper 92.0) |  |" in ablation
+    assert "| no 4D history (dit) |  |  | 70.0% [56.2, 80.9] (paper 90.5) |  |" in ablation
+    instruction = report.instruction_table(results)
+    assert "| libero_goal | intact (dit) | 85.0% [76.7, 90.7] (2 runs) | 60.0% [46.2, 72.4] | 10.0% [4.3, 21.4] |" in instruction
+    assert "no 4D history" not in instruction  # measured with its own instruction only
+    robustness = report.robustness_table(results)
+    assert "| libero_goal | intact (dit) | 85.0% [76.7, 90.7] (2 runs) | 2.0% [0.4, 10.5] |  |  |  |" in robustness
+
+
+def test_average_needs_every_suite(tmp_path: Path) -> None:
+    for i, suite in enumerate(report.SUITE_COLUMNS):
+        _write(tmp_path / f"r{i}" / "results.json", suite, 40 + i, 50)
+    table = report.suite_table(report.find_results([tmp_path]))
+    assert "| StemVLA (dit) | 80.0% [67.0, 88.8] | 82.0% [69.2, 90.2] | 84.0% [71.5, 91.7] | 86.0% [73.8, 93.0] | 83.0% |" in table
+
+
+def test_cli_writes_the_tables_and_names_bad_input(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    src = _write(tmp_path / "run" / "eval" / "results.json", "libero_object", 48, 50)
+    out = tmp_path / "tables.md"
+    assert report.main([str(tmp_path / "run"), f"out={out}"]) == 0
+    assert "96.0% [86.5, 98.9]" in out.read_text() and str(src) in out.read_text()
+    with pytest.raises(RecipeError, match=r"report: .*nope does not exist"):
+        report.main([str(tmp_path / "nope")])
+    with pytest.raises(RecipeError, match=r"unknown option\(s\) \['outt'\]"):
+        report.main([str(tmp_path / "run"), "outt=x"])
+    bad = tmp_path / "bad" / "results.json"
+    bad.parent.mkdir()
+    bad.write_text("{not json")
+    with pytest.raises(RecipeError, match=r"bad/results.json is not an evaluation results file"):
+        report.main([str(bad)])
