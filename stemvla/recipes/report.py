@@ -30,13 +30,19 @@ from stemvla.configs.train import parse_overrides
 from stemvla.recipes.common import RecipeError, atomic_write_text, run_cli
 from stemvla.recipes.evaluate import PERTURBATIONS, wilson_interval
 
-SUITE_COLUMNS = {"libero_spatial": "Spatial", "libero_object": "Object", "libero_goal": "Goal", "libero_10": "Long"}
+SUITE_COLUMNS = {
+    "libero_spatial": "Spatial",
+    "libero_object": "Object",
+    "libero_goal": "Goal",
+    "libero_10": "Long",
+}
 # arXiv 2602.23721, Tables 2 and 3 (GPU, pretrained encoders, LIBERO-90 pre-training)
 PAPER = {
     "intact": {"libero_spatial": 96.0, "libero_object": 96.0, "libero_goal": 92.0, "libero_10": 86.0},
     "no 4D history": {"libero_spatial": 91.5, "libero_object": 92.0, "libero_goal": 90.5, "libero_10": 83.5},
     "no FSGWP": {"libero_spatial": 76.5, "libero_object": 78.0, "libero_goal": 72.0, "libero_10": 67.0},
 }
+SUITE_TASKS = 10
 VARIANTS = ("intact", "no 4D history", "no FSGWP", "no 4D history, no FSGWP")
 
 
@@ -47,11 +53,13 @@ class Cell:
     successes: int = 0
     episodes: int = 0
     runs: int = 0
+    tasks: set[str] = field(default_factory=set)
 
     def add(self, summary: dict[str, Any]) -> None:
         self.successes += int(summary["successes"])
         self.episodes += int(summary["episodes"])
         self.runs += 1
+        self.tasks |= set(summary.get("tasks", {}))
 
     @property
     def rate(self) -> float:
@@ -62,7 +70,9 @@ class Cell:
             return ""
         lo, hi = wilson_interval(self.successes, self.episodes)
         runs = f" ({self.runs} runs)" if self.runs > 1 else ""
-        return f"{100 * self.rate:.1f}% [{100 * lo:.1f}, {100 * hi:.1f}]{runs}"
+        # a suite cell over fewer tasks than the suite has says so (the four suites have 10 each)
+        some = f" ({len(self.tasks)} of {SUITE_TASKS} tasks)" if 0 < len(self.tasks) < SUITE_TASKS else ""
+        return f"{100 * self.rate:.1f}% [{100 * lo:.1f}, {100 * hi:.1f}]{runs}{some}"
 
 
 @dataclass
@@ -79,35 +89,60 @@ class Result:
 
     def __post_init__(self) -> None:
         s, p = self.summary, self.summary.get("protocol", {})
-        policy = s.get("policy") or {}
+        policy = s.get("policy") or _policy_from_run(self.path)
         self.suite = str(s["suite"])
-        self.actor = str(policy.get("actor", (s.get("actor") or {}).get("class", "?")))
-        history, fsgwp = policy.get("use_history", True), policy.get("use_fsgwp", True)
+        self.actor = str(policy.get("actor", "?"))
+        history, fsgwp = policy.get("use_history"), policy.get("use_fsgwp")
         self.variant = {
             (True, True): "intact",
             (False, True): "no 4D history",
             (True, False): "no FSGWP",
             (False, False): "no 4D history, no FSGWP",
-        }[(bool(history), bool(fsgwp))]
+        }.get((history, fsgwp), "unknown variant")
         self.instruction = str(p.get("instruction", "own"))
         self.perturbation = str(p.get("perturbation", ""))
 
     @property
     def standard(self) -> bool:
-        return self.instruction == "own" and not self.perturbation and not self.summary["protocol"].get(
-            "still_history"
+        return (
+            self.instruction == "own"
+            and not self.perturbation
+            and not self.summary["protocol"].get("still_history")
         )
 
 
+def _policy_from_run(results_file: Path) -> dict[str, Any]:
+    """The policy variant of a results file that does not record it (written before ``evaluate``
+    did): from the ``config.json`` of the run directory above it, else unknown."""
+    for parent in results_file.parents:
+        config = parent / "config.json"
+        if config.is_file():
+            model = json.loads(config.read_text()).get("model", {})
+            actor = model.get("actor", {})
+            kind = actor.get("kind") if isinstance(actor, dict) else None
+            return {
+                "actor": kind or "?",
+                "use_history": model.get("use_history"),
+                "use_fsgwp": model.get("use_fsgwp"),
+            }
+    return {}
+
+
 def find_results(paths: Iterable[str | Path]) -> list[Result]:
-    """Every ``results.json`` under ``paths`` (files or directories), periodic evaluations excluded."""
+    """Every ``results.json`` (or ``*.eval.json``) under ``paths`` (files or directories), periodic
+    evaluations excluded."""
     found: list[Path] = []
     for raw in paths:
         path = Path(raw).expanduser()
         if path.is_file():
             found.append(path)
         elif path.is_dir():
-            found += sorted(p for p in path.rglob("*results.json") if "periodic_eval" not in p.parts)
+            found += sorted(
+                p
+                for pattern in ("results.json", "*.eval.json")  # evaluate's name; docs/results' copies
+                for p in path.rglob(pattern)
+                if "periodic_eval" not in p.parts
+            )
         else:
             raise RecipeError(f"report: {path} does not exist (give run directories or results.json files)")
     results = []
@@ -129,8 +164,9 @@ def _table(header: list[str], rows: list[list[str]]) -> str:
 
 
 def _average(cells: list[Cell]) -> str:
-    """The mean of the suites' rates, only when every suite column is measured (as the paper's Avg)."""
-    if not cells or any(not c.runs for c in cells):
+    """The mean of the suites' rates, only when every suite is measured on all its tasks (as the
+    paper's Avg)."""
+    if not cells or any(not c.runs or len(c.tasks) < SUITE_TASKS for c in cells):
         return ""
     return f"{100 * sum(c.rate for c in cells) / len(cells):.1f}%"
 
@@ -213,13 +249,13 @@ def robustness_table(results: list[Result]) -> str:
 def report(results: list[Result]) -> str:
     """All four tables as one markdown text, with the files they were read from."""
     parts = [
-        "## Suites (Table 2 protocol: one policy per suite, every task's init states)\n",
+        "## Suites (Table 2 protocol: one policy per suite, every task's init states)\n\n",
         suite_table(results),
-        "\n## Ablation (Table 3)\n",
+        "\n## Ablation (Table 3)\n\n",
         ablation_table(results),
-        "\n## Instruction following\n",
+        "\n## Instruction following\n\n",
         instruction_table(results),
-        "\n## LIBERO-PRO robustness\n",
+        "\n## LIBERO-PRO robustness\n\n",
         robustness_table(results),
         "\nRead from: " + ", ".join(f"`{r.path}`" for r in results) + "\n",
     ]

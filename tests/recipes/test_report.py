@@ -15,13 +15,18 @@ from stemvla.recipes.evaluate import EpisodeResult, summarize
 
 
 def _write(path: Path, suite: str, successes: int, episodes: int, **kw: object) -> Path:
+    tasks = kw.pop("task_ids", range(10))
     policy = {
         "actor": kw.pop("actor", "dit"),
         "use_history": kw.pop("use_history", True),
         "use_fsgwp": kw.pop("use_fsgwp", True),
     }
     cfg = EvalConfig(suite=suite, num_episodes=episodes, **kw)
-    results = [EpisodeResult(suite, 0, i, i < successes, 10, 0.0) for i in range(episodes)]
+    results = [
+        EpisodeResult(suite, t, i, i < successes, 10, 0.0)
+        for i in range(episodes)
+        for t in [tasks[i % len(tasks)]]
+    ]
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(summarize(results, cfg, policy=policy)))
     return path
@@ -30,7 +35,14 @@ def _write(path: Path, suite: str, successes: int, episodes: int, **kw: object) 
 def test_tables_pool_seeds_and_keep_protocols_apart(tmp_path: Path) -> None:
     _write(tmp_path / "goal-s0" / "eval" / "results.json", "libero_goal", 40, 50)
     _write(tmp_path / "goal-s1" / "eval" / "results.json", "libero_goal", 45, 50)
-    _write(tmp_path / "goal-s0" / "eval-swapped" / "results.json", "libero_goal", 30, 50, tasks=(0, 1), instruction="swapped")
+    _write(
+        tmp_path / "goal-s0" / "eval-swapped" / "results.json",
+        "libero_goal",
+        30,
+        50,
+        tasks=(0, 1),
+        instruction="swapped",
+    )
     _write(tmp_path / "goal-s0" / "eval-blank" / "results.json", "libero_goal", 5, 50, instruction="blank")
     _write(tmp_path / "goal-s0" / "eval-pro" / "results.json", "libero_goal", 1, 50, perturbation="swap")
     _write(tmp_path / "goal-nohist" / "eval" / "results.json", "libero_goal", 35, 50, use_history=False)
@@ -45,17 +57,26 @@ def test_tables_pool_seeds_and_keep_protocols_apart(tmp_path: Path) -> None:
     assert "| intact (dit) |  |  | 85.0% [76.7, 90.7] (2 runs) (paper 92.0) |  |" in ablation
     assert "| no 4D history (dit) |  |  | 70.0% [56.2, 80.9] (paper 90.5) |  |" in ablation
     instruction = report.instruction_table(results)
-    assert "| libero_goal | intact (dit) | 85.0% [76.7, 90.7] (2 runs) | 60.0% [46.2, 72.4] | 10.0% [4.3, 21.4] |" in instruction
+    assert (
+        "| libero_goal | intact (dit) | 85.0% [76.7, 90.7] (2 runs) | 60.0% [46.2, 72.4] | 10.0% [4.3, 21.4] |"
+        in instruction
+    )
     assert "no 4D history" not in instruction  # measured with its own instruction only
     robustness = report.robustness_table(results)
-    assert "| libero_goal | intact (dit) | 85.0% [76.7, 90.7] (2 runs) | 2.0% [0.4, 10.5] |  |  |  |" in robustness
+    assert (
+        "| libero_goal | intact (dit) | 85.0% [76.7, 90.7] (2 runs) | 2.0% [0.4, 10.5] |  |  |  |"
+        in robustness
+    )
 
 
 def test_average_needs_every_suite(tmp_path: Path) -> None:
     for i, suite in enumerate(report.SUITE_COLUMNS):
         _write(tmp_path / f"r{i}" / "results.json", suite, 40 + i, 50)
     table = report.suite_table(report.find_results([tmp_path]))
-    assert "| StemVLA (dit) | 80.0% [67.0, 88.8] | 82.0% [69.2, 90.2] | 84.0% [71.5, 91.7] | 86.0% [73.8, 93.0] | 83.0% |" in table
+    assert (
+        "| StemVLA (dit) | 80.0% [67.0, 88.8] | 82.0% [69.2, 90.2] | 84.0% [71.5, 91.7] | 86.0% [73.8, 93.0] | 83.0% |"
+        in table
+    )
 
 
 def test_cli_writes_the_tables_and_names_bad_input(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
@@ -72,3 +93,21 @@ def test_cli_writes_the_tables_and_names_bad_input(tmp_path: Path, capsys: pytes
     bad.write_text("{not json")
     with pytest.raises(RecipeError, match=r"bad/results.json is not an evaluation results file"):
         report.main([str(bad)])
+
+
+def test_results_without_a_policy_record_take_it_from_the_run_or_stay_unknown(tmp_path: Path) -> None:
+    path = _write(tmp_path / "run" / "eval" / "results.json", "libero_object", 45, 50)
+    summary = json.loads(path.read_text())
+    del summary["policy"]  # as evaluate wrote it before it recorded the variant
+    path.write_text(json.dumps(summary))
+    assert report.find_results([path])[0].variant == "unknown variant"
+    model = {"actor": {"kind": "flow"}, "use_history": False, "use_fsgwp": True}
+    (tmp_path / "run" / "config.json").write_text(json.dumps({"model": model}))
+    result = report.find_results([path])[0]
+    assert (result.variant, result.actor) == ("no 4D history", "flow")
+
+
+def test_a_suite_cell_over_some_tasks_says_how_many(tmp_path: Path) -> None:
+    _write(tmp_path / "r" / "results.json", "libero_goal", 30, 35, task_ids=[1, 2, 4, 6, 7, 8, 9])
+    table = report.suite_table(report.find_results([tmp_path]))
+    assert "| StemVLA (dit) |  |  | 85.7% [70.6, 93.7] (7 of 10 tasks) |  |  |" in table
