@@ -13,7 +13,7 @@ still_history=true`` does in closed loop), and the table adds that error and the
 still history - chunk|`` (the shift, arm dimensions). A policy without the history encoder shifts
 by exactly 0.
 
-This is the offline check behind the "integration steps" figures in ``docs/training.md``; it does
+This is the offline check behind the "integration steps" figures in ``docs/results/flow-actor.md``; it does
 not predict LIBERO success (a policy can be closer to the labels and succeed less), so use it to
 choose what to evaluate, not instead of ``python -m stemvla.recipes.evaluate``.
 

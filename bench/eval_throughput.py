@@ -12,9 +12,9 @@ tried and not adopted (``docs/envs.md``):
 - ``+ parent threads``: the parent keeps its torch threads for the policy;
 - ``+ render gate`` (the recipe's loop today): the wrist camera only at decision steps, only the
   last settle step rendered (``stemvla.envs.render_gate``);
-- ``+ env history features`` (tried, not adopted: 0.92x, ``docs/envs.md``): the env computes the
-  history's VGGT features, one new frame per env step, instead of the policy encoding all T frames
-  per decision.
+- ``+ env history features`` (tried, not adopted: slower,
+  ``docs/results/rendering-and-eval-speed.md``): the env computes the history's VGGT features, one
+  new frame per env step, instead of the policy encoding all T frames per decision.
 
 Each variant runs ``--rounds`` times, interleaved with the others (these machines are noisy).
 
@@ -120,7 +120,8 @@ def main() -> None:
         "--render-mode",
         default="fast",
         choices=list(libero_mod.RENDER_MODES),
-        help="fast: the mode of the table in docs/benchmarks.md; lowpoly: the default run's",
+        help="fast: the mode of the 2026-12-16 table in docs/results/rendering-and-eval-speed.md; "
+        "lowpoly: the default run's",
     )
     args = p.parse_args()
     torch.set_num_threads(args.threads)

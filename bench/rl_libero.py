@@ -8,7 +8,7 @@ the iterations, iterations, episodes collected, wall time.
 
 Profiles (``--profile``), each a set of recipe overrides (more can follow as ``key=value``):
 
-- ``cpu``: the budget measured in docs/rl.md on the 2-core CI machine (16 iterations, 2 process
+- ``cpu``: the budget measured in docs/results/rl.md on the 2-core CI machine (16 iterations, 2 process
   workers, 20 held-out init states; about an hour);
 - ``gpu``: a longer run for a machine with a GPU and ~16 cores (learner and policy inference on
   ``cuda``, 14 simulator workers, 200 iterations, evaluation every 25). Untested: no GPU was

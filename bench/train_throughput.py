@@ -20,7 +20,7 @@ Example:
     python bench/train_throughput.py                        # tiny + small, all modes
     python bench/train_throughput.py --presets small --steps 5 --batch 32 --threads 2
     python bench/train_throughput.py --presets small --dtypes fp32 --features cached --graph eager compiled
-    python bench/train_throughput.py --presets small --threads 2 --side-by-side 30   # vs the session-4 step
+    python bench/train_throughput.py --presets small --threads 2 --side-by-side 30   # vs the unfused step
     python bench/train_throughput.py --presets small --features cached --dtypes fp32 fp32-bf16mm --threads 2
     python bench/train_throughput.py --presets small --features cached --dtypes fp32 --threads 2 --ranks 1 2
     python bench/train_throughput.py --presets small --features cached --dtypes fp32 --threads 2 --batch 32 64
@@ -252,10 +252,10 @@ def _bench_case(
 
 
 def side_by_side(preset: str, batch: int, reps: int) -> dict[str, list[float]]:
-    """Step times of the current step and of the session-4 step, alternated in one process.
+    """Step times of the current step and of the unfused step, alternated in one process.
 
-    The session-4 step differs only in kernels: GPT-2's Python-level ``gelu_new`` and a for-loop
-    AdamW (same groups and hyper-parameters). Both clip gradients; fp32, cached features. Alternating
+    The unfused step (the step before the fused kernels) differs only in kernels: GPT-2's
+    Python-level ``gelu_new`` and a for-loop AdamW (same groups and hyper-parameters). Both clip gradients; fp32, cached features. Alternating
     the two steps makes them share the machine's load, so their ratio is meaningful on noisy cores.
     """
     from transformers.activations import ACT2FN
@@ -275,7 +275,7 @@ def side_by_side(preset: str, batch: int, reps: int) -> dict[str, list[float]]:
     )
     mlps = [block.mlp for block in policy.encoder.module[-1].net.gpt2.h]
     variants = {
-        "session-4 step": (ACT2FN["gelu_new"], old_opt),
+        "unfused step": (ACT2FN["gelu_new"], old_opt),
         "current step": (ACT2FN["gelu_pytorch_tanh"], new_opt),
     }
 
@@ -328,7 +328,7 @@ def main() -> None:
         type=int,
         default=0,
         metavar="REPS",
-        help="instead: alternate the current and the session-4 step REPS times on the first preset",
+        help="instead: alternate the current and the unfused step REPS times on the first preset",
     )
     args = p.parse_args()
     if args.threads:

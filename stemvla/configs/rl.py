@@ -187,13 +187,12 @@ def _fill(section: Any, data: dict[str, Any]) -> None:
 def _toy() -> RLConfig:
     """The learnability setting (bench/rl_learnability.py, docs/rl.md): ToyVLAEnv tracking mode with a
     sparse success reward, a tiny StemVLA behaviour-cloned for 300 steps on demonstrations biased by
-    +0.3 (beyond the 0.25 tolerance; greedy success starts at 7-48% over seeds 0-2), then DPPO-style
-    PPO.
+    +0.3 (beyond the 0.25 tolerance, so greedy success starts low), then DPPO-style PPO.
 
     The imperfection is the demonstrator's bias, not under-training: after the earlier 60 BC steps
-    (bias +0.2) the greedy actions spread by 0.31 over the initial noise ``x_K``, more than the
-    tolerance, RL mostly removed a shared offset, and the flow actor, which had almost none, stayed
-    flat (docs/rl.md)."""
+    (bias +0.2) the greedy actions spread over the initial noise ``x_K`` by more than the tolerance,
+    RL mostly removed a shared offset, and the flow actor, which had almost none, stayed flat
+    (docs/results/rl.md)."""
     cfg = RLConfig(preset="toy")
     cfg.model.toy_bc_steps = 300
     cfg.model.toy_bc_lr = 2e-3

@@ -133,7 +133,7 @@ class TrainConfig:
     seed: int = 0
     device: str = "auto"  # auto | cpu | cuda | cuda:1
     amp: bool = (
-        False  # bf16 autocast; on these CPUs fp32 trains `small` 1.35x faster (bench/train_throughput.py)
+        False  # bf16 autocast; on these CPUs fp32 trains `small` faster (docs/results/training-throughput.md)
     )
     threads: int = 0  # torch threads per process; 0: auto (1 when the cores are oversubscribed)
     compile: bool = False  # torch.compile the blocks' tensor nets (StemVLAPolicy.compile_nets)
@@ -199,18 +199,18 @@ def _default() -> TrainConfig:
     """The embedded CPU run: 50 scripted DART demos of LIBERO-Object task 0, ``small``, lowpoly rendering."""
     cfg = TrainConfig(preset="default")
     cfg.data.num_demos = 50
-    cfg.data.render_mode = "lowpoly"  # demos and evaluation: ~5-6x cheaper frames than LIBERO's (docs/envs.md)
-    cfg.data.action_noise = 0.2  # DART: 0/10 -> 6/10 on the first init states (docs/training.md)
+    cfg.data.render_mode = "lowpoly"  # demos and evaluation: far cheaper frames than LIBERO's (docs/envs.md)
+    cfg.data.action_noise = 0.2  # DART: clean demos did not work (docs/results/default-run.md)
     cfg.data.image_shift = 6
     cfg.optim.batch_size = 32
     cfg.optim.epochs = 0.0
-    cfg.optim.max_steps = 3000  # 88% [76, 94] on the 50 init states; 2500 gave 76% (docs/training.md)
+    cfg.optim.max_steps = 3000  # 2500 did less well (docs/results/default-run.md)
     cfg.checkpoint_every = 500
     cfg.val_every = 500
     cfg.select_by = "last"
     cfg.eval.num_envs = 2
     cfg.eval.render_mode = "lowpoly"
-    cfg.eval.replan_every = 2  # 2/10, 6/10, 8/10 success at 8, 4, 2 on the same checkpoint
+    cfg.eval.replan_every = 2  # the best of 8, 4, 2 on the same checkpoint (docs/results/default-run.md)
     return cfg
 
 
@@ -268,11 +268,9 @@ PRESETS = {
 
 # The FSGWP loss weight each actor gets unless ``optim.geometry_coeff`` is set. The DiT keeps the
 # paper's 0.1. The flow head's velocity loss pulls on the backbone 2-3x harder than the DiT's
-# epsilon loss, so at 0.1 FSGWP keeps a third of its DiT share. On the default run the intact flow
-# policy gave 86%, 94% and 26% at 0.3 and 4-100% at 0.1 (seed 1 4% and 4% on two demo draws,
-# seed 0 42% and 100%); on the same demos the weights are level (56 vs 52 of 100), so 0.3 is kept,
-# not shown better (docs/training.md, "Seed 1 at 0.3 on the new demos"). The DiT at 0.3 is not
-# measured.
+# epsilon loss, so at 0.1 FSGWP keeps a third of its DiT share. On the default run neither weight
+# makes the intact flow policy reliable and on the same demos they are level, so 0.3 is kept, not
+# shown better (docs/results/flow-actor.md). The DiT at 0.3 is not measured.
 GEOMETRY_COEFF = {"dit": 0.1, "flow": 0.3}
 
 

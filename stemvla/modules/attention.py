@@ -2,9 +2,9 @@
 
 torch's CPU ``scaled_dot_product_attention`` runs a flash-attention kernel whose backward is slow at
 the sizes StemVLA trains on the CPU (sequences of 4-72 tokens, head dim 16-32): forward plus
-backward of the ``small`` preset's attention calls are 1.6-3.9x slower than the plain
-``softmax(q k^T) v`` written as two matmuls, 1.9x over a training step's calls (torch 2.13, 2 cores;
-``python bench/attention.py``, table in docs/training.md). Plain
+backward of the ``small`` preset's attention calls are slower than the plain ``softmax(q k^T) v``
+written as two matmuls (torch 2.13, 2 cores; measured with ``python bench/attention.py``:
+docs/results/training-throughput.md). Plain
 matmuls materialise the ``[L, S]`` score matrix, which is cheap here and what SDPA's math backend
 does too. So :func:`attention` takes the matmul path only where it wins, **on the CPU while autograd
 records** (training), and calls SDPA everywhere else (inference, GPUs, where the fused kernels are

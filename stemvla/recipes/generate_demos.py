@@ -93,9 +93,9 @@ class GenerateConfig:
     stored ``actions`` stay the expert's clean commands, the states and images follow the noisy
     execution, so the demos show recoveries (replaying ``actions`` then does not reproduce the states)."""
     render_mode: str = "default"
-    """Camera rendering: "default" (LIBERO's), "fast" (no MSAA or reflections, ~3.5x cheaper per frame) or
-    "lowpoly" (fast plus decimated visual meshes, ~3.2x cheaper than fast); train and evaluate
-    with the same mode, see docs/envs.md."""
+    """Camera rendering: "default" (LIBERO's), "fast" (no MSAA or reflections, cheaper per frame) or
+    "lowpoly" (fast plus decimated visual meshes, cheaper still); train and evaluate with the same
+    mode, see docs/envs.md (measured: docs/results/rendering-and-eval-speed.md)."""
     compression: str | None = None
     """HDF5 compression of the images: None (like the released files), "gzip" or "lzf"."""
     overwrite: bool = False

@@ -306,7 +306,7 @@ def test_sparse_reward_bandit_learns_with_each_actor(kind):
     """Sampler + DenoisingPPOLoss alone, without env or backbone: BC each actor to a target shifted
     by +0.3 (greedy success 0), then PPO on a sparse success reward (the first two executed actions
     within 0.25 of the target) must bring greedy success up. Both actors learn here, so the flow
-    actor's flat ToyVLAEnv result (docs/rl.md) is not a broken flow log-prob or sampler."""
+    actor's flat ToyVLAEnv result (docs/results/rl.md) is not a broken flow log-prob or sampler."""
     from stemvla.objectives import DiffusionActionLoss, FlowMatchingActionLoss
 
     torch.manual_seed(0)

@@ -106,7 +106,7 @@ def test_loss_module_follows_optim() -> None:
     loss = offline_bc.make_loss_module(offline_bc.build_policy(flow), flow)
     assert (loss.action_loss.time_sampling, loss.action_loss.repeated_diffusion_steps) == ("beta", 4)
     assert loss.action_coeff == flow.optim.action_coeff
-    # FSGWP weight: the actor's own unless set (the flow actor needs 3x the DiT's, docs/training.md)
+    # FSGWP weight: the actor's own unless set (the flow actor needs 3x the DiT's, docs/presets.md)
     assert flow.optim.geometry_coeff is None and loss.geometry_coeff.item() == pytest.approx(0.3)
     set_flow = train_config("quick", actor="flow", **{"optim.geometry_coeff": "0.1"})
     assert offline_bc.make_loss_module(offline_bc.build_policy(set_flow), set_flow).geometry_coeff.item() == (

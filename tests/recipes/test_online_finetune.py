@@ -112,7 +112,7 @@ class TestConfigAndCli:
         from stemvla.configs.train import train_config
 
         bc = train_config("default")
-        bc.eval.render_mode = "fast"  # a run of the seventeenth session or earlier
+        bc.eval.render_mode = "fast"  # a run made before the default became lowpoly
         ckpt = common.save_checkpoint(tmp_path / "ckpt", make_stemvla("tiny"), train_config=bc)
         hits = {}
         for mode in ("lowpoly", "fast"):
@@ -318,7 +318,7 @@ class TestDecisions:
 @pytest.mark.parametrize("actor", ["dit", "flow"])
 def test_learnability_greedy_success_improves(actor, tmp_path):
     """ToyVLAEnv tracking mode, sparse success; tiny StemVLA behaviour-cloned on demos biased beyond
-    the tolerance. Seeds 0-2 gained +0.28 to +0.80 (docs/rl.md); the test asks for +0.25."""
+    the tolerance. Seeds 0-2 gained +0.28 to +0.80 (docs/results/rl.md); the test asks for +0.25."""
     over = {"model.actor": actor, "run.out_dir": str(tmp_path), "run.log": "", "eval.every": 0}
     cfg = rl_config("toy", **over)  # the setting of bench/rl_learnability.py, 200 held-out episodes
     summary = train(cfg)
