@@ -29,8 +29,8 @@ import torch.nn.functional as F
 import stemvla.modules.attention as attention_module
 from stemvla.configs.train import train_config
 from stemvla.modules.attention import sdpa_only
-from stemvla.modules.policy import make_stemvla
 from stemvla.objectives import StemVLALoss
+from stemvla.policy import make_stemvla
 from stemvla.recipes.offline_bc import TrainStep, make_optimizer
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))

@@ -8,7 +8,7 @@ Usage:
 
 from __future__ import annotations
 
-from stemvla.modules.policy import make_stemvla
+from stemvla.policy import make_stemvla
 
 BLOCKS = [
     "history_encoder",

@@ -24,7 +24,7 @@ import time
 import torch
 
 from stemvla import keys
-from stemvla.modules.policy import make_stemvla
+from stemvla.policy import make_stemvla
 from stemvla.synthetic import synthetic_batch
 
 

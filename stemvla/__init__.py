@@ -8,8 +8,7 @@ Example:
 """
 
 from stemvla import keys
-from stemvla.configs.model import StemVLAConfig, model_config
-from stemvla.modules.policy import StemVLAPolicy, make_stemvla
+from stemvla.policy import StemVLAConfig, StemVLAPolicy, make_stemvla, model_config
 
 __version__ = "0.1.0"
 

@@ -1,7 +1,7 @@
 """Synthetic batches with every key a StemVLA policy and its losses read (tests, benchmarks, docs).
 
 Example:
-    >>> from stemvla.configs.model import model_config
+    >>> from stemvla.policy.config import model_config
     >>> td = synthetic_batch(model_config("tiny"), batch_size=3)
     >>> td["vla_action", "chunk"].shape
     torch.Size([3, 4, 7])
@@ -9,11 +9,15 @@ Example:
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import torch
 from tensordict import NonTensorStack, TensorDict
 
 from stemvla import keys
-from stemvla.configs.model import StemVLAConfig
+
+if TYPE_CHECKING:
+    from stemvla.policy.config import StemVLAConfig
 
 INSTRUCTIONS = (
     "pick up the alphabet soup and place it in the basket",

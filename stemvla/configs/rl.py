@@ -4,7 +4,7 @@ and ``libero``.
 Sections: ``model`` (what to fine-tune), ``env`` (toy or LIBERO, workers, collector backend),
 ``algo`` (DPPO loss and advantages), ``train`` (iterations, optimizers, critic warm-up), ``eval``
 (held-out greedy success) and ``run`` (run dir, seed, logging). :func:`rl_config` applies dotted
-overrides exactly like :func:`stemvla.configs.model.model_config`.
+overrides exactly like :func:`stemvla.policy.config.model_config`.
 
 Example:
     >>> cfg = rl_config("quick", **{"model.actor": "flow", "train.iterations": 3})
@@ -19,7 +19,7 @@ import dataclasses
 from dataclasses import dataclass, field
 from typing import Any
 
-from stemvla.configs.model import apply_override
+from stemvla.policy.config import apply_override
 
 __all__ = [
     "AlgoConfig",

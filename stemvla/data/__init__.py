@@ -10,13 +10,13 @@ from stemvla.data.feature_cache import (
 from stemvla.data.frames import Episode, FrameTable
 from stemvla.data.lerobot import LEROBOT_KEY_MAP, frame_table_from_lerobot, lerobot_from_columns, load_lerobot
 from stemvla.data.libero_hdf5 import LiberoHDF5Dataset, instruction_from_filename, read_libero_hdf5
-from stemvla.data.normalizer import Normalizer
 from stemvla.data.replay_buffer import TrainValBuffers, make_replay_buffer, make_train_val_buffers
 from stemvla.data.sampler import FrameSampler
 from stemvla.data.split import EpisodeSplit, split_episodes
 from stemvla.data.stats import DatasetStats, FieldStats, compute_stats, load_or_compute_stats
 from stemvla.data.store import FrameStorage, FrameStore, build_frame_store
 from stemvla.data.windows import TemporalWindowTransform, window_indices
+from stemvla.normalize import Normalizer
 
 __all__ = [
     "LEROBOT_KEY_MAP",

@@ -20,54 +20,15 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import torch
 from torchrl.data.vla import RobotDatasetMetadata
 
 from stemvla import keys
 from stemvla.data.errors import data_error
 from stemvla.data.store import FrameStore, _write_json
+from stemvla.normalize import FieldStats
 
-STAT_NAMES = ("mean", "std", "min", "max", "q01", "q99")
 FIELDS = {"action": keys.ACTION, "state": keys.STATE}
-
-
-@dataclass
-class FieldStats:
-    """Per-dimension statistics of one ``[N, D]`` column (float32 tensors ``[D]``; ``binary`` bool)."""
-
-    mean: torch.Tensor
-    std: torch.Tensor
-    min: torch.Tensor
-    max: torch.Tensor
-    q01: torch.Tensor
-    q99: torch.Tensor
-    binary: torch.Tensor
-
-    @classmethod
-    def compute(cls, values: torch.Tensor) -> FieldStats:
-        x = values.to(torch.float64).reshape(values.shape[0], -1)
-        if len(x) == 0:
-            raise ValueError("FieldStats.compute: no frames")
-        q = torch.from_numpy(np.quantile(x.numpy(), [0.01, 0.99], axis=0))  # no size limit, unlike torch
-        binary = ((x - 1).abs() < 1e-6) | ((x + 1).abs() < 1e-6)
-        return cls(
-            mean=x.mean(0).float(),
-            std=x.std(0, unbiased=False).float(),
-            min=x.min(0).values.float(),
-            max=x.max(0).values.float(),
-            q01=q[0].float(),
-            q99=q[1].float(),
-            binary=binary.all(0),
-        )
-
-    def to_dict(self) -> dict[str, list]:
-        return {name: getattr(self, name).tolist() for name in (*STAT_NAMES, "binary")}
-
-    @classmethod
-    def from_dict(cls, payload: dict[str, list]) -> FieldStats:
-        values = {name: torch.tensor(payload[name], dtype=torch.float32) for name in STAT_NAMES}
-        return cls(**values, binary=torch.tensor(payload["binary"], dtype=torch.bool))
 
 
 @dataclass

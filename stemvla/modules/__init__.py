@@ -1,11 +1,14 @@
-"""StemVLA blocks: each a tensor-level ``nn.Module`` plus a TensorDict wrapper with declared keys."""
+"""StemVLA blocks: each a tensor-level ``nn.Module`` plus a TensorDict wrapper with declared keys.
+
+A leaf package: it imports :mod:`stemvla.keys`, :mod:`stemvla._checks`, torch, tensordict and transformers,
+nothing else of StemVLA. The assembled policy is :mod:`stemvla.policy`.
+"""
 
 from stemvla.modules.actors import DiTActor, FlowMatchingActor
 from stemvla.modules.backbone import StemBackbone, StemBackboneConfig, StemBackboneNet
 from stemvla.modules.heads import ForesightDecoderConfig, FutureGeometryHead, FutureImageHead
 from stemvla.modules.history_encoder import HistoryEncoder, HistoryEncoderNet
 from stemvla.modules.image_encoder import ImageEncoder, ImageEncoderConfig, ImageEncoderNet
-from stemvla.modules.policy import StemVLAPolicy, build_stemvla, make_stemvla
 from stemvla.modules.resampler import PerceiverResampler, PerceiverResamplerConfig, PerceiverResamplerModule
 from stemvla.modules.state_encoder import StateEncoder, StateEncoderConfig, StateEncoderNet
 from stemvla.modules.text_encoder import ByteTokenizer, TextEncoder, TextEncoderConfig, TextEncoderNet
@@ -38,7 +41,6 @@ __all__ = [
     "StemBackbone",
     "StemBackboneConfig",
     "StemBackboneNet",
-    "StemVLAPolicy",
     "TextEncoder",
     "TextEncoderConfig",
     "TextEncoderNet",
@@ -49,6 +51,4 @@ __all__ = [
     "VideoFormer",
     "VideoFormerConfig",
     "VideoFormerModule",
-    "build_stemvla",
-    "make_stemvla",
 ]

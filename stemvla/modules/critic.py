@@ -107,7 +107,7 @@ class ValueHead(TensorDictModuleBase):
 
     @classmethod
     def for_policy(cls, policy: nn.Module, **kwargs: object) -> ValueHead:
-        """A value head sized for a :class:`~stemvla.modules.policy.StemVLAPolicy`'s action latents.
+        """A value head sized for a :class:`~stemvla.policy.StemVLAPolicy`'s action latents.
 
         Example:
             >>> from stemvla import make_stemvla

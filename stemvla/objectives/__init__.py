@@ -1,6 +1,6 @@
 """StemVLA losses in torchrl ``LossModule`` style (``loss_*`` outputs, ``set_keys``)."""
 
-from stemvla.objectives.action import DiffusionActionLoss, FlowMatchingActionLoss
+from stemvla.objectives.action import DiffusionActionLoss, FlowMatchingActionLoss, default_action_loss
 from stemvla.objectives.foresight import FutureGeometryLoss, FutureImageLoss
 from stemvla.objectives.rl import ChainActor, DenoisingPPOLoss, add_values, group_advantage
 from stemvla.objectives.stemvla_loss import StemVLALoss, total_loss
@@ -14,6 +14,7 @@ __all__ = [
     "FutureImageLoss",
     "StemVLALoss",
     "add_values",
+    "default_action_loss",
     "group_advantage",
     "total_loss",
 ]

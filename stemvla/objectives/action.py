@@ -28,16 +28,18 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import torch
 from tensordict import TensorDict, TensorDictBase, TensorDictParams
+from tensordict.nn import TensorDictModuleBase
 from torchrl.objectives.common import LossModule
 
 from stemvla import keys as K
 from stemvla._checks import StemVLAInputError, check_tensor
 from stemvla.modules.actors import DiTActor, FlowMatchingActor, _ChunkActor
 
-__all__ = ["DiffusionActionLoss", "FlowMatchingActionLoss", "hold_last_valid"]
+__all__ = ["DiffusionActionLoss", "FlowMatchingActionLoss", "default_action_loss", "hold_last_valid"]
 
 NestedKey = str | tuple[str, ...]
 
@@ -312,3 +314,24 @@ class FlowMatchingActionLoss(_ChunkActionLoss):
         x_t = actor.interpolate(x0.expand(r, *x0.shape), noise, t)
         v = actor.velocity(x_t, t, cond.expand(r, *cond.shape))
         return (v - (noise - x0)) ** 2
+
+
+def default_action_loss(actor: TensorDictModuleBase, **kwargs: Any) -> LossModule:
+    """The behaviour-cloning loss of an actor: diffusion for a DiT, flow matching for a flow actor,
+    ``actor.make_loss(**kwargs)`` for any other actor that has one.
+
+    ``kwargs`` go to the loss (``repeated_diffusion_steps=8``, the flow loss's ``time_sampling``).
+
+    Example:
+        >>> from stemvla.modules.actors import FlowMatchingActor
+        >>> actor = FlowMatchingActor(cond_dim=8, chunk_len=2, hidden_dim=16, depth=1)
+        >>> default_action_loss(actor, time_sampling="beta").time_sampling
+        'beta'
+    """
+    if isinstance(actor, DiTActor):
+        return DiffusionActionLoss(actor, **kwargs)
+    if isinstance(actor, FlowMatchingActor):
+        return FlowMatchingActionLoss(actor, **kwargs)
+    if hasattr(actor, "make_loss"):
+        return actor.make_loss(**kwargs)
+    raise TypeError(f"no default loss for actor {type(actor).__name__}; pass action_loss= to StemVLALoss")

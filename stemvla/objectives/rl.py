@@ -382,7 +382,7 @@ class DenoisingPPOLoss(LossModule):
     """DPPO-style clipped PPO over the fine-tuned denoising steps, plus a value loss.
 
     Args:
-        policy: a :class:`~stemvla.modules.policy.StemVLAPolicy`; its ``actor`` is the trained actor
+        policy: a :class:`~stemvla.policy.StemVLAPolicy`; its ``actor`` is the trained actor
             (the one a :class:`ChainActor` wraps).
         critic: a :class:`~stemvla.modules.critic.ValueHead` or ``None`` (GRPO: no ``loss_critic``).
 

@@ -7,7 +7,7 @@ such head (ablations). Weights are buffers and can be changed at run time with :
 
 Example:
     >>> import torch
-    >>> from stemvla.modules.policy import make_stemvla
+    >>> from stemvla.policy import make_stemvla
     >>> from stemvla.objectives.stemvla_loss import StemVLALoss
     >>> from stemvla.synthetic import synthetic_batch
     >>> policy = make_stemvla("tiny")
@@ -26,17 +26,19 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.objectives.common import LossModule
 
 from stemvla import keys
+from stemvla.objectives.action import default_action_loss
 from stemvla.objectives.foresight import FutureGeometryLoss, FutureImageLoss
 
 NestedKey = str | tuple[str, ...]
 
 
 class StemVLALoss(LossModule):
-    """Combined StemVLA objective over a :class:`~stemvla.modules.policy.StemVLAPolicy`.
+    """Combined StemVLA objective over a :class:`~stemvla.policy.StemVLAPolicy`.
 
     Args:
         policy: the policy; its training path writes latents and head predictions.
-        action_loss: the actor's loss; default: the policy actor's own (``policy.actor.make_loss()``).
+        action_loss: the actor's loss; default: :func:`~stemvla.objectives.action.default_action_loss` of
+            ``policy.actor``.
         action_coeff, geometry_coeff, image_coeff: loss weights (paper: 1.0 / 0.1 / 0.1).
     """
 
@@ -60,7 +62,7 @@ class StemVLALoss(LossModule):
     ) -> None:
         super().__init__()
         self.policy = policy
-        self.action_loss = action_loss if action_loss is not None else policy.make_action_loss()
+        self.action_loss = action_loss if action_loss is not None else default_action_loss(policy.actor)
         self.geometry_loss = FutureGeometryLoss() if policy.geometry_head is not None else None
         self.image_loss = FutureImageLoss() if policy.image_head is not None else None
         self.register_coeff_buffer("action_coeff", float(action_coeff))

@@ -508,15 +508,14 @@ def check_compatible(checkpoint: Path, saved_model: dict[str, Any], current_mode
 def load_policy(
     path: str | Path, *, device: torch.device | str = "cpu", expect_model: dict[str, Any] | None = None
 ) -> nn.Module:
-    """Rebuild a :class:`~stemvla.modules.policy.StemVLAPolicy` from ``config.json`` and load it strictly.
+    """Rebuild a :class:`~stemvla.policy.StemVLAPolicy` from ``config.json`` and load it strictly.
 
     ``path`` is a checkpoint or run directory. With ``expect_model`` (a model config dict), a
     checkpoint of another architecture raises a one-line :class:`RecipeError`.
     """
     from safetensors.torch import load_model
 
-    from stemvla.configs.model import StemVLAConfig
-    from stemvla.modules.policy import build_stemvla
+    from stemvla.policy import StemVLAConfig, build_stemvla
 
     ckpt = resolve_checkpoint(path)
     config = read_checkpoint_config(ckpt)
@@ -548,8 +547,8 @@ def _ensure_normalizers(policy: nn.Module, ckpt: Path) -> None:
 
 
 def make_normalizers(stats: Any, *, action_mode: str = "min_max", state_mode: str = "mean_std") -> tuple:
-    """Action and state :class:`~stemvla.data.normalizer.Normalizer` from dataset statistics."""
-    from stemvla.data.normalizer import Normalizer
+    """Action and state :class:`~stemvla.normalize.Normalizer` from dataset statistics."""
+    from stemvla.normalize import Normalizer
 
     return Normalizer(stats.action, mode=action_mode), Normalizer(stats.state, mode=state_mode)
 

@@ -53,7 +53,7 @@ from stemvla.data.feature_cache import FeatureCache, precompute_frame_features
 from stemvla.data.replay_buffer import make_replay_buffer, make_train_val_buffers
 from stemvla.data.stats import load_or_compute_stats
 from stemvla.modules.actors import FlowMatchingActor
-from stemvla.objectives import StemVLALoss, total_loss
+from stemvla.objectives import StemVLALoss, default_action_loss, total_loss
 from stemvla.recipes.common import (
     BEST,
     LATEST,
@@ -353,7 +353,7 @@ def make_loss_module(policy: nn.Module, cfg: TrainConfig) -> StemVLALoss:
             )
         kwargs["time_sampling"] = cfg.optim.flow_time
     try:
-        action_loss = policy.make_action_loss(**kwargs)
+        action_loss = default_action_loss(policy.actor, **kwargs)
     except ValueError as exc:
         raise ConfigError(f"optim (noise_draws / flow_time): {exc}") from exc
     return StemVLALoss(

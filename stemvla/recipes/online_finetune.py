@@ -41,11 +41,11 @@ from torchrl.envs import Compose, SerialEnv, StepCounter, SuccessReward, ToyVLAE
 from torchrl.objectives.value import GAE
 
 from stemvla import keys, make_stemvla
-from stemvla.configs.model import StemVLAConfig
 from stemvla.configs.rl import RLConfig, rl_config
 from stemvla.modules.actors import DiTActor, FlowMatchingActor
 from stemvla.modules.critic import ValueHead
 from stemvla.objectives.rl import ChainActor, DenoisingPPOLoss, add_values, group_advantage
+from stemvla.policy import StemVLAConfig
 from stemvla.recipes import common
 from stemvla.recipes.evaluate import wilson_interval
 
@@ -174,7 +174,7 @@ _TOY_INSTRUCTION = "push the T-shaped block onto the target"
 
 
 def model_chunk_size(cfg: RLConfig) -> int:
-    from stemvla.configs.model import model_config
+    from stemvla.policy import model_config
 
     return model_config(cfg.model.preset, **cfg.model.overrides).chunk_size
 
@@ -230,8 +230,7 @@ def _warn_render_mode_mismatch(cfg: RLConfig) -> None:
 
 def policy_model_config(cfg: RLConfig) -> StemVLAConfig:
     """The model config the run will fine-tune (read from ``init_from``'s ``config.json`` if given)."""
-    from stemvla.configs.model import model_config
-    from stemvla.modules.policy import resolve_config
+    from stemvla.policy import model_config, resolve_config
 
     if cfg.model.init_from:
         return StemVLAConfig.from_dict(common.read_checkpoint_config(cfg.model.init_from)["model"])
@@ -434,7 +433,7 @@ def first_episode_success(rollout: TensorDictBase) -> torch.Tensor:
 def evaluate(cfg: RLConfig, policy: nn.Module, *, split: str = "eval", episodes: int | None = None) -> dict:
     """Greedy success on ``split`` (held-out by default): ``{"success", "n", "ci95"}``.
 
-    ``policy`` is the greedy :class:`~stemvla.modules.policy.StemVLAPolicy` (it writes whole chunks).
+    ``policy`` is the greedy :class:`~stemvla.policy.StemVLAPolicy` (it writes whole chunks).
     The toy env runs all episodes as one batch with a fixed seed (the same targets and initial noises
     every call, so before/after numbers are paired). LIBERO runs offline evaluation's protocol
     (:func:`stemvla.recipes.evaluate.rollout_task`: ``cycle`` over the split's init states from its

@@ -8,10 +8,10 @@ import pytest
 import torch
 
 from stemvla import keys
-from stemvla.data.normalizer import Normalizer
 from stemvla.data.split import split_episodes
 from stemvla.data.stats import DatasetStats, FieldStats, compute_stats, load_or_compute_stats
 from stemvla.data.store import build_frame_store
+from stemvla.normalize import Normalizer
 
 
 @pytest.fixture

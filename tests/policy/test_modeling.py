@@ -6,8 +6,8 @@ import torch
 from stemvla import keys
 from stemvla._checks import StemVLAInputError
 from stemvla.modules.actors import FlowMatchingActor
-from stemvla.modules.policy import make_stemvla
 from stemvla.objectives.stemvla_loss import StemVLALoss, total_loss
+from stemvla.policy import make_stemvla
 from stemvla.synthetic import synthetic_batch
 
 
@@ -118,8 +118,7 @@ def test_frozen_blocks_get_no_gradient_and_stay_eval():
 
 
 def test_state_and_action_normalization_round_trip():
-    from stemvla.data.normalizer import Normalizer
-    from stemvla.data.stats import FieldStats
+    from stemvla.normalize import FieldStats, Normalizer
 
     policy = make_stemvla("tiny").eval()
     td = synthetic_batch(policy.config, 4)

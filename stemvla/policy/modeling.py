@@ -1,4 +1,4 @@
-"""The assembled StemVLA policy and :func:`make_stemvla`.
+"""The assembled StemVLA policy, :class:`StemVLAPolicy`, and :func:`build_stemvla` (config -> policy).
 
 :class:`StemVLAPolicy` is a thin class over two :class:`~tensordict.nn.TensorDictSequential` chains:
 
@@ -12,7 +12,7 @@ un-normalized chunk; :meth:`StemVLAPolicy.forward_train` is the training path us
 
 Example:
     >>> import torch
-    >>> from stemvla.modules.policy import make_stemvla
+    >>> from stemvla.policy import make_stemvla
     >>> from stemvla.synthetic import synthetic_batch
     >>> policy = make_stemvla("tiny", actor="flow")
     >>> td = synthetic_batch(policy.config, batch_size=2)
@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import torch
 from tensordict import TensorDictBase
@@ -33,8 +33,6 @@ from torch import nn
 
 from stemvla import keys
 from stemvla._checks import check_tensor
-from stemvla.data.normalizer import Normalizer
-from stemvla.data.stats import FieldStats
 from stemvla.modules.actors import DiTActor, FlowMatchingActor
 from stemvla.modules.backbone import StemBackbone
 from stemvla.modules.heads import FutureGeometryHead, FutureImageHead
@@ -43,11 +41,10 @@ from stemvla.modules.image_encoder import ImageEncoder
 from stemvla.modules.state_encoder import StateEncoder
 from stemvla.modules.text_encoder import TextEncoder
 from stemvla.modules.vggt import VGGTAggregator, VGGTFeatureEncoder
+from stemvla.normalize import Normalizer, identity_normalizer
+from stemvla.policy.config import StemVLAConfig, resolve_config
 
 NestedKey = str | tuple[str, ...]
-
-if TYPE_CHECKING:
-    from stemvla.configs.model import StemVLAConfig
 
 
 class StemVLAPolicy(TensorDictModuleBase):
@@ -59,7 +56,7 @@ class StemVLAPolicy(TensorDictModuleBase):
         geometry_head, image_head: optional training heads.
         geometry_encoder: frozen per-frame feature encoder that labels FSGWP targets when the batch has
             no cached ``("target","future_geometry")``.
-        action_normalizer, state_normalizer: :class:`~stemvla.data.normalizer.Normalizer` (identity if None).
+        action_normalizer, state_normalizer: :class:`~stemvla.normalize.Normalizer` (identity if None).
         config: the :class:`StemVLAConfig` it was built from (saved with checkpoints).
     """
 
@@ -137,26 +134,6 @@ class StemVLAPolicy(TensorDictModuleBase):
         return work
 
     # ------------------------------------------------------------------ helpers
-    def make_action_loss(self, **kwargs: Any) -> nn.Module:
-        """The behaviour-cloning loss matching the actor (diffusion for DiT, flow matching for flow);
-        ``kwargs`` go to the loss (``repeated_diffusion_steps=8``, the flow loss's ``time_sampling``).
-
-        Example:
-            >>> make_stemvla("tiny", actor="flow").make_action_loss(time_sampling="beta").time_sampling
-            'beta'
-        """
-        from stemvla.objectives.action import DiffusionActionLoss, FlowMatchingActionLoss
-
-        if isinstance(self.actor, DiTActor):
-            return DiffusionActionLoss(self.actor, **kwargs)
-        if isinstance(self.actor, FlowMatchingActor):
-            return FlowMatchingActionLoss(self.actor, **kwargs)
-        if hasattr(self.actor, "make_loss"):
-            return self.actor.make_loss(**kwargs)
-        raise TypeError(
-            f"no default loss for actor {type(self.actor).__name__}; pass action_loss= to StemVLALoss"
-        )
-
     def with_actor(self, actor: TensorDictModuleBase) -> StemVLAPolicy:
         """A copy of this policy that shares every block but uses ``actor``."""
         new = copy.copy(self)
@@ -217,21 +194,6 @@ class StemVLAPolicy(TensorDictModuleBase):
         return out
 
 
-def identity_normalizer(dim: int) -> Normalizer:
-    """A :class:`Normalizer` that changes nothing (until dataset statistics are loaded)."""
-    zeros, ones = torch.zeros(dim), torch.ones(dim)
-    stats = FieldStats(
-        mean=zeros,
-        std=ones,
-        min=-ones,
-        max=ones,
-        q01=-ones,
-        q99=ones,
-        binary=torch.zeros(dim, dtype=torch.bool),
-    )
-    return Normalizer(stats, mode="mean_std")
-
-
 def _block_name(mod: nn.Module) -> str:
     return {
         HistoryEncoder: "history_encoder",
@@ -240,25 +202,6 @@ def _block_name(mod: nn.Module) -> str:
         ImageEncoder: "image_encoder",
         StemBackbone: "backbone",
     }.get(type(mod), type(mod).__name__)
-
-
-def resolve_config(cfg: StemVLAConfig) -> StemVLAConfig:
-    """Make the derived sizes consistent (every token width = ``hidden_size``, queries = latents ...)."""
-    cfg = copy.deepcopy(cfg)
-    d = cfg.hidden_size
-    cfg.image.out_dim = d
-    cfg.text.out_dim = d
-    cfg.state.out_dim = d
-    cfg.state.state_dim = cfg.state_dim
-    cfg.video_former.dim = d
-    cfg.video_former.max_frames = max(cfg.video_former.max_frames, cfg.history_len)
-    cfg.backbone.hidden_size = d
-    cfg.backbone.history_tokens_per_frame = cfg.video_former.latents_per_frame
-    cfg.fsgwp.hidden_size = d
-    cfg.pixel_head.decoder.hidden_size = d
-    if cfg.actor.kind not in ("dit", "flow"):
-        raise ValueError(f"actor must be 'dit' or 'flow', got {cfg.actor.kind!r}")
-    return cfg
 
 
 def build_geometry_encoder(
@@ -335,35 +278,3 @@ def build_stemvla(cfg: StemVLAConfig, *, device: torch.device | str | None = Non
         state_normalizer=state_norm,
         config=cfg,
     )
-
-
-def make_stemvla(
-    preset: str | StemVLAConfig = "tiny",
-    *,
-    actor: str | TensorDictModuleBase = "dit",
-    device: torch.device | str | None = None,
-    **overrides: Any,
-) -> StemVLAPolicy:
-    """Build a StemVLA policy from a preset (``tiny``, ``small``, ``paper``) with overrides.
-
-    ``actor`` is ``"dit"``, ``"flow"``, or any module with the actor's keys (then used as is).
-    Ablations: ``use_history=False``, ``use_fsgwp=False``, ``use_pixel_head=False``.
-    Dotted overrides reach any field: ``make_stemvla("small", **{"backbone.num_layers": 2})``.
-
-    Example:
-        >>> policy = make_stemvla("tiny", use_history=False)
-        >>> policy.geometry_head is not None, any("history" in str(k) for k in policy.in_keys)
-        (True, False)
-    """
-    from stemvla.configs.model import model_config
-
-    custom_actor = None
-    if isinstance(actor, str):
-        overrides["actor"] = actor
-    else:
-        custom_actor = actor
-    cfg = model_config(preset, **overrides)
-    policy = build_stemvla(cfg, device=device)
-    if custom_actor is not None:
-        policy = policy.with_actor(custom_actor)
-    return policy
