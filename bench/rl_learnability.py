@@ -56,7 +56,8 @@ def greedy_error_stats(policy: torch.nn.Module, cfg: RLConfig, *, states: int = 
     error, spread over ``x_K`` draws, one-step hit rate. The chunk repeats the target, so the first
     action stands for it."""
     from stemvla import keys
-    from stemvla.objectives.rl import ChainActor, encode_latents
+    from stemvla.modules.actors import ChainActor
+    from stemvla.objectives.rl import encode_latents
     from stemvla.recipes.online_finetune import toy_demos
 
     td = toy_demos(cfg, states, torch.Generator().manual_seed(777))
@@ -81,7 +82,7 @@ def greedy_error_stats(policy: torch.nn.Module, cfg: RLConfig, *, states: int = 
 def diagnose(cfg: RLConfig, summary: dict) -> dict:
     """:func:`greedy_error_stats` of the starting policy (rebuilt with the run's seed, checked to give
     the run's "before" success) and of the fine-tuned one (its final checkpoint)."""
-    from stemvla.objectives.rl import ChainActor
+    from stemvla.modules.actors import ChainActor
     from stemvla.recipes import common
     from stemvla.recipes.online_finetune import build_policy, configure_actor, evaluate
 

@@ -4,7 +4,7 @@ A leaf package: it imports :mod:`stemvla.keys`, :mod:`stemvla._checks`, torch, t
 nothing else of StemVLA. The assembled policy is :mod:`stemvla.policy`.
 """
 
-from stemvla.modules.actors import DiTActor, FlowMatchingActor
+from stemvla.modules.actors import ChainActor, DiTActor, FlowMatchingActor
 from stemvla.modules.backbone import StemBackbone, StemBackboneConfig, StemBackboneNet
 from stemvla.modules.heads import ForesightDecoderConfig, FutureGeometryHead, FutureImageHead
 from stemvla.modules.history_encoder import HistoryEncoder, HistoryEncoderNet
@@ -22,6 +22,7 @@ from stemvla.modules.video_former import VideoFormer, VideoFormerConfig, VideoFo
 
 __all__ = [
     "ByteTokenizer",
+    "ChainActor",
     "DiTActor",
     "FlowMatchingActor",
     "ForesightDecoderConfig",

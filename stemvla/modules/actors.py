@@ -65,10 +65,11 @@ from stemvla.modules.noise_schedule import (
     flow_time_grid,
 )
 
-__all__ = ["ActorKeys", "DiTActor", "FlowMatchingActor", "gaussian_log_prob"]
+__all__ = ["ActorKeys", "ChainActor", "DiTActor", "FlowMatchingActor", "gaussian_log_prob"]
 
 NestedKey = str | tuple[str, ...]
 Steps = slice | Sequence[int] | None
+Grid = dict[str, torch.Tensor]
 
 _LOG_SQRT_2PI = 0.5 * math.log(2 * math.pi)
 
@@ -247,14 +248,37 @@ class _ChunkActor(TensorDictModuleBase):
         return chain
 
     # ------------------------------------------------------ subclass hooks
-    def _grid(self, rl: bool, device: torch.device, dtype: torch.dtype) -> dict[str, torch.Tensor]:
+    def sampling_grid(self, rl: bool, device: torch.device, dtype: torch.dtype) -> Grid:
+        """The per-step coefficients :meth:`transition` reads (``rl``: the RL transitions' stds).
+
+        Example:
+            >>> actor = FlowMatchingActor(cond_dim=8, chunk_len=2, hidden_dim=16, depth=1)
+            >>> actor.sampling_grid(True, torch.device("cpu"), torch.float32)["t"].shape
+            torch.Size([10])
+        """
         raise NotImplementedError
 
     def _transition(
-        self, x: torch.Tensor, k: torch.Tensor, cond: torch.Tensor, grid: dict[str, torch.Tensor]
+        self, x: torch.Tensor, k: torch.Tensor, cond: torch.Tensor, grid: Grid
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """``(loc, scale)`` of ``x_{k+1} | x_k``; ``x [M, n, A]``, ``k [M]`` long, ``cond [M, q, D]``."""
         raise NotImplementedError
+
+    def transition(
+        self, x: torch.Tensor, k: torch.Tensor, cond: torch.Tensor, grid: Grid, *, x0_clip: float | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(loc, scale)`` of ``x_{k+1} | x_k``; ``x [M, n, A]``, ``k [M]`` long, ``cond [M, q, D]``,
+        ``grid`` from :meth:`sampling_grid`. ``x0_clip`` applies to the flow actor only (see
+        :meth:`FlowMatchingActor.transition`); the DiT clamps its ``x0`` estimate with ``clip_sample``.
+
+        Example:
+            >>> actor = DiTActor(cond_dim=8, chunk_len=2, hidden_dim=16, depth=1)
+            >>> grid = actor.sampling_grid(True, torch.device("cpu"), torch.float32)
+            >>> loc, scale = actor.transition(torch.randn(3, 2, 7), torch.zeros(3, dtype=torch.long),
+            ...                               torch.randn(3, 1, 8), grid)
+            >>> loc.shape, float(scale.min())
+            (torch.Size([3, 2, 7]), 0.10000000149011612)
+        """
+        return self._transition(x, k, cond, grid)
 
     def _deterministic(self) -> bool:
         """True when plain (non-RL) sampling injects no noise after ``x_K``."""
@@ -286,8 +310,7 @@ class _ChunkActor(TensorDictModuleBase):
         dtype: torch.dtype,
     ) -> torch.Tensor:
         """``x_{k+1}``: ``loc``, or with ``explore`` ``loc + scale * z`` (``z`` clamped to
-        ``noise_clip``); the last step is clamped to ``clip_sample``. Shared by :meth:`sample` and the
-        RL chain of :class:`~stemvla.objectives.rl.ChainActor`."""
+        ``noise_clip``); the last step is clamped to ``clip_sample``."""
         x = loc
         if explore:
             z = self._randn(tuple(loc.shape), generator, loc.device, dtype)
@@ -335,6 +358,38 @@ class _ChunkActor(TensorDictModuleBase):
             (torch.Size([3, 2, 7]), True)
         """
         rl = self.return_chain if return_chain is None else bool(return_chain)
+        explore = not (not rl and self._deterministic())
+        return self.denoise(cond, rl=rl, explore=explore, generator=generator, seed=seed, noise=noise)
+
+    @torch.no_grad()
+    def denoise(
+        self,
+        cond: torch.Tensor,
+        *,
+        rl: bool,
+        explore: bool | Callable[[int], bool] = True,
+        generator: torch.Generator | None = None,
+        seed: int | None = None,
+        noise: torch.Tensor | None = None,
+        step_actor: Callable[[int], _ChunkActor] | None = None,
+        x0_clip: float | None = None,
+    ) -> dict[str, torch.Tensor]:
+        """The sampling loop behind :meth:`sample`, open to RL samplers such as :class:`ChainActor`.
+
+        Runs ``x_K -> ... -> x_0``: step ``k`` takes its ``(loc, scale)`` from
+        ``step_actor(k).transition`` (default: this actor; each actor with its own
+        :meth:`sampling_grid`), draws with this actor's noise clamps, and injects noise where
+        ``explore`` (a bool or a per-step ``explore(k)``) is true. ``rl`` selects the RL transitions and
+        adds the chain entries to the output (as :meth:`sample` with ``return_chain``).
+
+        Example:
+            >>> actor = DiTActor(cond_dim=8, chunk_len=2, hidden_dim=16, depth=1)
+            >>> cond = torch.randn(3, 1, 8)
+            >>> out = actor.denoise(cond, rl=True, seed=0)
+            >>> ref = actor.sample(cond, return_chain=True, seed=0)
+            >>> bool((out["chain"] == ref["chain"]).all()), out["chain_log_prob"].shape
+            (True, torch.Size([3, 10, 2]))
+        """
         c, lead, dtype = self._flat_cond(cond)
         if seed is not None:
             generator = torch.Generator().manual_seed(int(seed))
@@ -346,13 +401,16 @@ class _ChunkActor(TensorDictModuleBase):
                 noise, self.keys.noise, trailing_shape=(n, a), floating=True, module=self._name
             )
             x = noise.to(device=device, dtype=dtype).expand(*lead, n, a).reshape(m, n, a)
-        grid = self._grid(rl, device, dtype)
-        deterministic = not rl and self._deterministic()
+        grids: dict[int, Grid] = {}
         chain, log_probs = [x], []
         for k in range(self.num_inference_steps):
+            src = self if step_actor is None else step_actor(k)
+            if id(src) not in grids:
+                grids[id(src)] = src.sampling_grid(rl, device, dtype)
             kk = torch.full((m,), k, dtype=torch.long, device=device)
-            loc, scale = self._transition(x, kk, c, grid)
-            x = self._draw(loc, scale, k, explore=not deterministic, generator=generator, dtype=dtype)
+            loc, scale = src.transition(x, kk, c, grids[id(src)], x0_clip=x0_clip)
+            step_explore = explore(k) if callable(explore) else bool(explore)
+            x = self._draw(loc, scale, k, explore=step_explore, generator=generator, dtype=dtype)
             if rl:
                 log_probs.append(gaussian_log_prob(x, loc, scale).sum(-1))
             chain.append(x)
@@ -412,15 +470,23 @@ class _ChunkActor(TensorDictModuleBase):
             >>> d.loc.shape, float(d.scale.min())
             (torch.Size([3, 2, 2, 7]), 0.10000000149011612)
         """
-        dist, _ = self._chain_dist_and_target(cond, chain, steps)
+        dist, _ = self.chain_dist_and_target(cond, chain, steps=steps)
         return dist
 
-    def _chain_dist_and_target(
-        self, cond: torch.Tensor, chain: torch.Tensor, steps: Steps, transition: Callable | None = None
+    def chain_dist_and_target(
+        self, cond: torch.Tensor, chain: torch.Tensor, *, steps: Steps = None, x0_clip: float | None = None
     ) -> tuple[torch.distributions.Normal, torch.Tensor]:
-        """``transition(x, k, cond, grid) -> (loc, scale)`` replaces :meth:`_transition` (the RL
-        objectives pass their clamped one)."""
-        transition = self._transition if transition is None else transition
+        """:meth:`chain_dist` and the stored targets ``x_{k+1}`` (``[..., K', n, A]``); ``x0_clip`` as
+        in :meth:`transition` (an RL loss passes its sampler's).
+
+        Example:
+            >>> actor = FlowMatchingActor(cond_dim=8, chunk_len=2, hidden_dim=16, depth=1)
+            >>> cond = torch.randn(3, 1, 8)
+            >>> chain = actor.sample(cond, return_chain=True, seed=0)["chain"]
+            >>> dist, target = actor.chain_dist_and_target(cond, chain, steps=[9], x0_clip=1.0)
+            >>> dist.loc.shape, bool((target == chain[:, -1:]).all())
+            (torch.Size([3, 1, 2, 7]), True)
+        """
         cond = self._check_cond(cond)
         chain = self._check_chain(cond, chain)
         lead = cond.shape[:-2]
@@ -433,8 +499,8 @@ class _ChunkActor(TensorDictModuleBase):
         x_out = chain.index_select(-3, idx + 1)
         c = cond.unsqueeze(-3).expand(*lead, kp, q, d).reshape(-1, q, d)
         kk = idx.expand(*lead, kp).reshape(-1)
-        grid = self._grid(True, chain.device, dtype)
-        loc, scale = transition(x_in.reshape(-1, n, a), kk, c, grid)
+        grid = self.sampling_grid(True, chain.device, dtype)
+        loc, scale = self.transition(x_in.reshape(-1, n, a), kk, c, grid, x0_clip=x0_clip)
         loc = loc.reshape(*lead, kp, n, a)
         scale = scale.reshape(*lead, kp, n, a)
         return torch.distributions.Normal(loc, scale, validate_args=False), x_out
@@ -453,7 +519,7 @@ class _ChunkActor(TensorDictModuleBase):
             >>> lp.shape, bool(torch.allclose(lp, out["chain_log_prob"], atol=1e-4))
             (torch.Size([3, 10, 2]), True)
         """
-        dist, x_out = self._chain_dist_and_target(cond, chain, steps)
+        dist, x_out = self.chain_dist_and_target(cond, chain, steps=steps)
         return gaussian_log_prob(x_out, dist.loc, dist.scale).sum(-1)
 
     def log_prob(self, tensordict: TensorDictBase, *, steps: Steps = None) -> torch.Tensor:
@@ -588,7 +654,7 @@ class DiTActor(_ChunkActor):
     def _deterministic(self) -> bool:
         return self.eta == 0.0
 
-    def _grid(self, rl: bool, device: torch.device, dtype: torch.dtype) -> dict[str, torch.Tensor]:
+    def sampling_grid(self, rl: bool, device: torch.device, dtype: torch.dtype) -> Grid:
         ts = ddim_timesteps(self.num_train_steps, self.num_inference_steps, self.timestep_spacing)
         eta = self.eta if not rl or self.rl_eta is None else float(self.rl_eta)
         ab_t, ab_prev, sigma = ddim_coefficients(self._abar64, ts, eta)
@@ -731,7 +797,7 @@ class FlowMatchingActor(_ChunkActor):
     def _deterministic(self) -> bool:
         return True
 
-    def _grid(self, rl: bool, device: torch.device, dtype: torch.dtype) -> dict[str, torch.Tensor]:
+    def sampling_grid(self, rl: bool, device: torch.device, dtype: torch.dtype) -> Grid:
         grid = flow_time_grid(self.num_inference_steps)
         t, t_next = grid[:-1], grid[1:]
         dt = t - t_next
@@ -761,3 +827,175 @@ class FlowMatchingActor(_ChunkActor):
         else:
             loc = x - dt * v
         return loc, grid["scale"][k][:, None, None].expand_as(loc)
+
+    def transition(
+        self, x: torch.Tensor, k: torch.Tensor, cond: torch.Tensor, grid: Grid, *, x0_clip: float | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """As :meth:`_ChunkActor.transition`; with ``x0_clip`` the predicted action ``x_t - t v`` is
+        clamped to ``[-x0_clip, x0_clip]`` before the Euler step (the flow counterpart of the DiT's
+        per-step ``x0`` clamp, ReinFlow's ``denoised_clip_value``). Without it, negative advantages push
+        the Gaussian means outwards without bound and the flow policy saturates. Flow-SDE transitions
+        are left as they are.
+
+        Example:
+            >>> actor = FlowMatchingActor(cond_dim=8, chunk_len=2, hidden_dim=16, depth=1)
+            >>> grid = actor.sampling_grid(True, torch.device("cpu"), torch.float32)
+            >>> x, k = torch.full((1, 2, 7), 5.0), torch.zeros(1, dtype=torch.long)  # step 0: t = 1
+            >>> loc, _ = actor.transition(x, k, torch.randn(1, 1, 8), grid, x0_clip=1.0)
+            >>> x0 = x - (x - loc) / grid["dt"][0]  # the action this step moves towards
+            >>> bool(x0.abs().max() <= 1.0 + 1e-5)
+            True
+        """
+        if x0_clip is None or bool(grid["sde"]):
+            return self._transition(x, k, cond, grid)
+        t = grid["t"][k]
+        v = self.velocity(x, t, cond)
+        t3, dt = t[:, None, None], grid["dt"][k][:, None, None]
+        x0 = (x - t3 * v).clamp(-x0_clip, x0_clip)
+        loc = x - dt * (x - x0) / t3
+        return loc, grid["scale"][k][:, None, None].expand_as(loc)
+
+
+# --------------------------------------------------------------------------------------------------
+# RL sampler: frozen early steps + fine-tuned last steps (DPPO)
+# --------------------------------------------------------------------------------------------------
+class ChainActor(TensorDictModuleBase):
+    """RL sampler over a chunk actor: the first ``K - ft_steps`` denoising steps run a frozen copy.
+
+    Always writes the chain entries (``ACTION_CHAIN``, ``ACTION_CHAIN_LOG_PROB``, ``ACTION_NOISE``) with
+    the RL transitions (std floored at the actor's ``min_std``), like ``actor.get_new_version(
+    return_chain=True)``; ``deterministic=True`` is the greedy policy, the actor's standard inference
+    sampler: ``x_K ~ N(0, I)``, then the transition means (DDIM ``eta=0`` for the DiT, the Euler ODE for
+    the flow actor); it writes only the chunk. Pass ``seed`` for a reproducible draw of ``x_K``.
+
+    The frozen copy is a ``deepcopy`` taken at construction (``requires_grad=False``); ``actor`` itself
+    is shared, not copied, so the optimizer and the policy see the same parameters.
+
+    Args:
+        actor: a :class:`DiTActor` or :class:`FlowMatchingActor`.
+        ft_steps: fine-tuned (last) denoising steps ``K'``; ``None`` or ``K`` = all (no frozen copy).
+
+    Keyword Args:
+        deterministic: default sampling mode (see :meth:`greedy`).
+        x0_clip: flow actor only, see :meth:`FlowMatchingActor.transition` (pass the same value to
+            the loss).
+        explore_frozen: inject the exploration noise in the frozen steps too (DPPO, the default).
+            ``False``: the frozen steps follow their transition means (for the flow actor and a DDIM
+            ``rl_eta=0`` the greedy sampler's own path) and only the fine-tuned steps explore, so the
+            rollouts the loss learns from start where the greedy policy's last steps start. Their
+            recorded log-probs are then those of the mean (unused by the loss).
+
+    Example:
+        >>> import torch
+        >>> actor = DiTActor(cond_dim=8, chunk_len=2, hidden_dim=16, depth=1)
+        >>> rl = ChainActor(actor, ft_steps=3)
+        >>> out = rl.sample(torch.randn(4, 1, 8), seed=0)
+        >>> out["chain"].shape, any(p.requires_grad for p in rl.frozen.parameters())
+        (torch.Size([4, 11, 2, 7]), False)
+    """
+
+    def __init__(
+        self,
+        actor: _ChunkActor,
+        ft_steps: int | None = None,
+        *,
+        deterministic: bool = False,
+        x0_clip: float | None = None,
+        explore_frozen: bool = True,
+    ) -> None:
+        super().__init__()
+        self.deterministic = bool(deterministic)
+        self.x0_clip = x0_clip
+        self.explore_frozen = bool(explore_frozen)
+        if not isinstance(actor, _ChunkActor):
+            raise TypeError(f"ChainActor needs a DiTActor or FlowMatchingActor, got {type(actor).__name__}")
+        total = actor.num_inference_steps
+        ft = total if ft_steps is None else int(ft_steps)
+        if not 1 <= ft <= total:
+            raise ValueError(
+                f"ft_steps must be in [1, {total}] (the actor's denoising steps), got {ft_steps}"
+            )
+        self.actor = actor
+        self.ft_steps = ft
+        self.frozen: _ChunkActor | None = None
+        if ft < total:
+            frozen = copy.deepcopy(actor)
+            frozen.requires_grad_(False)
+            frozen.eval()
+            self.frozen = frozen
+        k = actor.keys
+        self.in_keys = [k.condition]
+        self.out_keys = [k.chunk, k.chain, k.chain_log_prob, k.noise]
+
+    def greedy(self) -> ChainActor:
+        """A shallow copy (same actor and frozen copy) that samples deterministically by default.
+
+        Example:
+            >>> rl = ChainActor(FlowMatchingActor(cond_dim=8, chunk_len=2, hidden_dim=16, depth=1))
+            >>> g = rl.greedy()
+            >>> g.actor is rl.actor, g.out_keys
+            (True, [('vla_action', 'chunk')])
+        """
+        new = copy.copy(self)
+        new._modules = dict(self._modules)
+        new.deterministic = True
+        new.out_keys = [self.actor.keys.chunk]
+        return new
+
+    @property
+    def first_ft_step(self) -> int:
+        """Index ``k`` of the first fine-tuned transition (``K - K'``)."""
+        return self.actor.num_inference_steps - self.ft_steps
+
+    def train(self, mode: bool = True) -> ChainActor:
+        super().train(mode)
+        if self.frozen is not None:
+            self.frozen.eval()
+        return self
+
+    @torch.no_grad()
+    def sample(
+        self,
+        cond: torch.Tensor,
+        *,
+        deterministic: bool = False,
+        generator: torch.Generator | None = None,
+        seed: int | None = None,
+    ) -> dict[str, torch.Tensor]:
+        """Tensor-level sampling; returns ``"chunk"`` and (if not deterministic) the chain entries."""
+        first = self.first_ft_step
+
+        def step_actor(k: int) -> _ChunkActor:
+            return self.frozen if (self.frozen is not None and k < first) else self.actor
+
+        def explore(k: int) -> bool:
+            return not (deterministic or (k < first and not self.explore_frozen))
+
+        return self.actor.denoise(
+            cond,
+            rl=not deterministic,
+            explore=explore,
+            generator=generator,
+            seed=seed,
+            step_actor=step_actor,
+            x0_clip=self.x0_clip,
+        )
+
+    def forward(
+        self,
+        tensordict: TensorDictBase,
+        *,
+        deterministic: bool | None = None,
+        generator: torch.Generator | None = None,
+        seed: int | None = None,
+    ) -> TensorDictBase:
+        deterministic = self.deterministic if deterministic is None else bool(deterministic)
+        k = self.actor.keys
+        cond = check_tensor(tensordict, k.condition, floating=True, module=type(self).__name__)
+        out = self.sample(cond, deterministic=deterministic, generator=generator, seed=seed)
+        tensordict.set(k.chunk, out["chunk"])
+        if not deterministic:
+            tensordict.set(k.chain, out["chain"])
+            tensordict.set(k.chain_log_prob, out["chain_log_prob"])
+            tensordict.set(k.noise, out["noise"])
+        return tensordict

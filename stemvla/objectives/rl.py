@@ -5,7 +5,8 @@ written by the actor in RL mode (``ACTION_CHAIN``, ``ACTION_CHAIN_LOG_PROB``). F
 (Ren et al., 2024):
 
 - **fine-tuned steps** ``K' = ft_steps``: only the last ``K'`` transitions enter the loss; with
-  ``K' < K`` the first ``K - K'`` run a frozen copy of the base actor (:class:`ChainActor`);
+  ``K' < K`` the first ``K - K'`` run a frozen copy of the base actor
+  (:class:`~stemvla.modules.actors.ChainActor`);
 - per (decision, fine-tuned step) the log-prob is the Gaussian density of the transition **averaged
   over the executed prefix of the chunk** (and over the action dims, ``log_prob_reduction="mean"``);
 - every denoising step of a decision shares that decision's advantage (optionally discounted by
@@ -26,7 +27,8 @@ Example:
     >>> import torch
     >>> from stemvla import make_stemvla
     >>> from stemvla.modules.critic import ValueHead
-    >>> from stemvla.objectives.rl import ChainActor, DenoisingPPOLoss
+    >>> from stemvla.modules.actors import ChainActor
+    >>> from stemvla.objectives.rl import DenoisingPPOLoss
     >>> from stemvla.synthetic import synthetic_batch
     >>> policy = make_stemvla("tiny", use_history=False, use_fsgwp=False, use_pixel_head=False)
     >>> rollout = policy.with_actor(ChainActor(policy.actor, ft_steps=5))
@@ -42,30 +44,26 @@ Example:
 
 from __future__ import annotations
 
-import copy
 import math
 from collections.abc import Iterator
 from dataclasses import dataclass
 
 import torch
 from tensordict import TensorDict, TensorDictBase
-from tensordict.nn import TensorDictModuleBase
 from torch import nn
 from torchrl.objectives.common import LossModule
 
 from stemvla import keys as K
 from stemvla._checks import StemVLAInputError, check_tensor
-from stemvla.modules.actors import FlowMatchingActor, _ChunkActor, gaussian_log_prob
+from stemvla.modules.actors import ChainActor, _ChunkActor, gaussian_log_prob  # ChainActor: re-exported
 
 __all__ = [
     "ChainActor",
     "DenoisingPPOLoss",
     "EXEC_MASK",
     "add_values",
-    "chain_dist",
     "encode_latents",
     "group_advantage",
-    "rl_transition",
 ]
 
 NestedKey = str | tuple[str, ...]
@@ -74,198 +72,6 @@ EXEC_MASK = ("vla_action", "executed")  # optional bool [..., n]: True where the
 ADVANTAGE = "advantage"
 VALUE_TARGET = "value_target"
 VALUE = "state_value"
-
-
-# --------------------------------------------------------------------------------------------------
-# RL transitions (the actor's, optionally with ReinFlow/DPPO's clamp of the predicted action)
-# --------------------------------------------------------------------------------------------------
-def rl_transition(
-    actor: _ChunkActor,
-    x: torch.Tensor,
-    k: torch.Tensor,
-    cond: torch.Tensor,
-    grid: dict[str, torch.Tensor],
-    x0_clip: float | None = None,
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """``(loc, scale)`` of transition ``k``: the actor's own, except that with ``x0_clip`` the flow
-    actor's predicted action ``x_t - t v`` is clamped to ``[-x0_clip, x0_clip]`` before the Euler step
-    (the flow counterpart of the DiT's per-step ``x0`` clamp, ReinFlow's ``denoised_clip_value``).
-    Without it, negative advantages push the Gaussian means outwards without bound and the flow
-    policy saturates. Flow-SDE transitions are left as they are.
-    """
-    if x0_clip is None or not isinstance(actor, FlowMatchingActor) or bool(grid["sde"]):
-        return actor._transition(x, k, cond, grid)
-    t = grid["t"][k]
-    v = actor.velocity(x, t, cond)
-    t3, dt = t[:, None, None], grid["dt"][k][:, None, None]
-    x0 = (x - t3 * v).clamp(-x0_clip, x0_clip)
-    loc = x - dt * (x - x0) / t3
-    return loc, grid["scale"][k][:, None, None].expand_as(loc)
-
-
-def chain_dist(
-    actor: _ChunkActor, cond: torch.Tensor, chain: torch.Tensor, steps: slice, x0_clip: float | None = None
-) -> tuple[torch.distributions.Normal, torch.Tensor]:
-    """Per-step RL Gaussians ``[..., K', n, A]`` of a stored chain and the targets ``x_{k+1}``
-    (:meth:`~stemvla.modules.actors.DiTActor.chain_dist` with :func:`rl_transition`)."""
-    if x0_clip is None or not isinstance(actor, FlowMatchingActor):
-        return actor._chain_dist_and_target(cond, chain, steps)
-
-    def clamped(x: torch.Tensor, k: torch.Tensor, c: torch.Tensor, grid: dict) -> tuple:
-        return rl_transition(actor, x, k, c, grid, x0_clip)
-
-    return actor._chain_dist_and_target(cond, chain, steps, transition=clamped)
-
-
-# --------------------------------------------------------------------------------------------------
-# Rollout actor: frozen early steps + fine-tuned last steps
-# --------------------------------------------------------------------------------------------------
-class ChainActor(TensorDictModuleBase):
-    """RL sampler over a chunk actor: the first ``K - ft_steps`` denoising steps run a frozen copy.
-
-    Always writes the chain entries (``ACTION_CHAIN``, ``ACTION_CHAIN_LOG_PROB``, ``ACTION_NOISE``) with
-    the RL transitions (std floored at the actor's ``min_std``), like ``actor.get_new_version(
-    return_chain=True)``; ``deterministic=True`` is the greedy policy, the actor's standard inference
-    sampler: ``x_K ~ N(0, I)``, then the transition means (DDIM ``eta=0`` for the DiT, the Euler ODE for
-    the flow actor); it writes only the chunk. Pass ``seed`` for a reproducible draw of ``x_K``.
-
-    The frozen copy is a ``deepcopy`` taken at construction (``requires_grad=False``); ``actor`` itself
-    is shared, not copied, so the optimizer and the policy see the same parameters.
-
-    Args:
-        actor: a :class:`~stemvla.modules.actors.DiTActor` or ``FlowMatchingActor``.
-        ft_steps: fine-tuned (last) denoising steps ``K'``; ``None`` or ``K`` = all (no frozen copy).
-
-    Keyword Args:
-        deterministic: default sampling mode (see :meth:`greedy`).
-        x0_clip: flow actor only, see :func:`rl_transition` (pass the same value to the loss).
-        explore_frozen: inject the exploration noise in the frozen steps too (DPPO, the default).
-            ``False``: the frozen steps follow their transition means (for the flow actor and a DDIM
-            ``rl_eta=0`` the greedy sampler's own path) and only the fine-tuned steps explore, so the
-            rollouts the loss learns from start where the greedy policy's last steps start. Their
-            recorded log-probs are then those of the mean (unused by the loss).
-
-    Example:
-        >>> import torch
-        >>> from stemvla.modules.actors import DiTActor
-        >>> actor = DiTActor(cond_dim=8, chunk_len=2, hidden_dim=16, depth=1)
-        >>> rl = ChainActor(actor, ft_steps=3)
-        >>> out = rl.sample(torch.randn(4, 1, 8), seed=0)
-        >>> out["chain"].shape, any(p.requires_grad for p in rl.frozen.parameters())
-        (torch.Size([4, 11, 2, 7]), False)
-    """
-
-    def __init__(
-        self,
-        actor: _ChunkActor,
-        ft_steps: int | None = None,
-        *,
-        deterministic: bool = False,
-        x0_clip: float | None = None,
-        explore_frozen: bool = True,
-    ) -> None:
-        super().__init__()
-        self.deterministic = bool(deterministic)
-        self.x0_clip = x0_clip
-        self.explore_frozen = bool(explore_frozen)
-        if not isinstance(actor, _ChunkActor):
-            raise TypeError(f"ChainActor needs a DiTActor or FlowMatchingActor, got {type(actor).__name__}")
-        total = actor.num_inference_steps
-        ft = total if ft_steps is None else int(ft_steps)
-        if not 1 <= ft <= total:
-            raise ValueError(
-                f"ft_steps must be in [1, {total}] (the actor's denoising steps), got {ft_steps}"
-            )
-        self.actor = actor
-        self.ft_steps = ft
-        self.frozen: _ChunkActor | None = None
-        if ft < total:
-            frozen = copy.deepcopy(actor)
-            frozen.requires_grad_(False)
-            frozen.eval()
-            self.frozen = frozen
-        k = actor.keys
-        self.in_keys = [k.condition]
-        self.out_keys = [k.chunk, k.chain, k.chain_log_prob, k.noise]
-
-    def greedy(self) -> ChainActor:
-        """A shallow copy (same actor and frozen copy) that samples deterministically by default.
-
-        Example:
-            >>> from stemvla.modules.actors import FlowMatchingActor
-            >>> rl = ChainActor(FlowMatchingActor(cond_dim=8, chunk_len=2, hidden_dim=16, depth=1))
-            >>> g = rl.greedy()
-            >>> g.actor is rl.actor, g.out_keys
-            (True, [('vla_action', 'chunk')])
-        """
-        new = copy.copy(self)
-        new._modules = dict(self._modules)
-        new.deterministic = True
-        new.out_keys = [self.actor.keys.chunk]
-        return new
-
-    @property
-    def first_ft_step(self) -> int:
-        """Index ``k`` of the first fine-tuned transition (``K - K'``)."""
-        return self.actor.num_inference_steps - self.ft_steps
-
-    def train(self, mode: bool = True) -> ChainActor:
-        super().train(mode)
-        if self.frozen is not None:
-            self.frozen.eval()
-        return self
-
-    @torch.no_grad()
-    def sample(
-        self,
-        cond: torch.Tensor,
-        *,
-        deterministic: bool = False,
-        generator: torch.Generator | None = None,
-        seed: int | None = None,
-    ) -> dict[str, torch.Tensor]:
-        """Tensor-level sampling; returns ``"chunk"`` and (if not deterministic) the chain entries."""
-        actor = self.actor
-        c, lead, dtype = actor._flat_cond(cond)
-        if seed is not None:
-            generator = torch.Generator().manual_seed(int(seed))
-        n, a, m, device = actor.chunk_len, actor.action_dim, c.shape[0], c.device
-        rl = not deterministic
-        x = actor._randn((m, n, a), generator, device, dtype)
-        sources = [actor] if self.frozen is None else [self.frozen, actor]
-        grids = {id(src): src._grid(rl, device, dtype) for src in sources}
-        chain, log_probs = [x], []
-        steps = actor.num_inference_steps
-        for k in range(steps):
-            frozen_step = k < self.first_ft_step
-            src = self.frozen if (self.frozen is not None and frozen_step) else actor
-            kk = torch.full((m,), k, dtype=torch.long, device=device)
-            loc, scale = rl_transition(src, x, kk, c, grids[id(src)], self.x0_clip)
-            explore = not (deterministic or (frozen_step and not self.explore_frozen))
-            x = actor._draw(loc, scale, k, explore=explore, generator=generator, dtype=dtype)
-            if rl:
-                log_probs.append(gaussian_log_prob(x, loc, scale).sum(-1))
-            chain.append(x)
-        return actor._chain_output(chain, log_probs, lead, rl)
-
-    def forward(
-        self,
-        tensordict: TensorDictBase,
-        *,
-        deterministic: bool | None = None,
-        generator: torch.Generator | None = None,
-        seed: int | None = None,
-    ) -> TensorDictBase:
-        deterministic = self.deterministic if deterministic is None else bool(deterministic)
-        k = self.actor.keys
-        cond = check_tensor(tensordict, k.condition, floating=True, module=type(self).__name__)
-        out = self.sample(cond, deterministic=deterministic, generator=generator, seed=seed)
-        tensordict.set(k.chunk, out["chunk"])
-        if not deterministic:
-            tensordict.set(k.chain, out["chain"])
-            tensordict.set(k.chain_log_prob, out["chain_log_prob"])
-            tensordict.set(k.noise, out["noise"])
-        return tensordict
 
 
 # --------------------------------------------------------------------------------------------------
@@ -404,7 +210,7 @@ class DenoisingPPOLoss(LossModule):
         train_backbone: if False (default), the condition is the stored/detached latent and only the
             actor (and critic) get gradients; if True, the latent is recomputed with grad.
         x0_clip: flow actor: clamp of the predicted action in each transition (see
-            :func:`rl_transition`); must equal the :class:`ChainActor`'s.
+            :meth:`~stemvla.modules.actors.FlowMatchingActor.transition`); must equal the :class:`ChainActor`'s.
 
     Example:
         >>> from stemvla import make_stemvla
@@ -588,7 +394,9 @@ class DenoisingPPOLoss(LossModule):
         """Differentiable ``[..., K']`` log-probs of the stored chain under the current actor (and dist)."""
         cond = self._condition(td)
         chain = check_tensor(td, self.tensor_keys.chain, floating=True, module=type(self).__name__)
-        dist, x_out = chain_dist(self.actor, cond, chain, self.fine_tuned_steps, self.x0_clip)
+        dist, x_out = self.actor.chain_dist_and_target(
+            cond, chain, steps=self.fine_tuned_steps, x0_clip=self.x0_clip
+        )
         lp = gaussian_log_prob(x_out, dist.loc, dist.scale).sum(-1)
         return self.reduce_log_prob(lp, td), dist
 

@@ -6,7 +6,7 @@
 
 Loop, per iteration: the torchrl ``Collector`` (``direct``, ``process`` or ``ray`` backend) gathers
 ``workers x envs x max_decisions`` chunk decisions with the stochastic RL sampler
-(:class:`~stemvla.objectives.rl.ChainActor`, one outer env step = one chunk via ``MultiAction``,
+(:class:`~stemvla.modules.actors.ChainActor`, one outer env step = one chunk via ``MultiAction``,
 sparse success reward via ``SuccessReward``); latents and critic values are computed once
 (:func:`~stemvla.objectives.rl.add_values`), then GAE over decisions (or GRPO group advantages),
 ``epochs`` passes of :class:`~stemvla.objectives.rl.DenoisingPPOLoss` (critic only for the first
@@ -42,9 +42,9 @@ from torchrl.objectives.value import GAE
 
 from stemvla import keys, make_stemvla
 from stemvla.configs.rl import RLConfig, rl_config
-from stemvla.modules.actors import DiTActor, FlowMatchingActor
+from stemvla.modules.actors import ChainActor, DiTActor, FlowMatchingActor
 from stemvla.modules.critic import ValueHead
-from stemvla.objectives.rl import ChainActor, DenoisingPPOLoss, add_values, group_advantage
+from stemvla.objectives.rl import DenoisingPPOLoss, add_values, group_advantage
 from stemvla.policy import StemVLAConfig
 from stemvla.recipes import common
 from stemvla.recipes.evaluate import wilson_interval

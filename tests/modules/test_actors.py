@@ -185,7 +185,7 @@ def test_dit_direct_density_eta0():
 
 def test_dit_eta1_sigma():
     actor = make(DiTActor, eta=1.0)
-    grid = actor._grid(True, torch.device("cpu"), torch.float64)
+    grid = actor.sampling_grid(True, torch.device("cpu"), torch.float64)
     _, _, sigma = ddim_coefficients(actor._abar64, ddim_timesteps(100, K), 1.0)
     torch.testing.assert_close(grid["scale"], sigma.clamp_min(0.1))
     assert float(grid["scale"][-1]) == pytest.approx(0.1)  # last step: sigma 0, floored

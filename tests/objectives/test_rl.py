@@ -11,17 +11,9 @@ from torchrl.objectives.llm import MCAdvantage
 from torchrl.objectives.value import GAE
 
 from stemvla import keys, make_stemvla
-from stemvla.modules.actors import DiTActor, FlowMatchingActor
+from stemvla.modules.actors import ChainActor, DiTActor, FlowMatchingActor
 from stemvla.modules.critic import ValueHead
-from stemvla.objectives.rl import (
-    EXEC_MASK,
-    ChainActor,
-    DenoisingPPOLoss,
-    add_values,
-    chain_dist,
-    group_advantage,
-    rl_transition,
-)
+from stemvla.objectives.rl import EXEC_MASK, DenoisingPPOLoss, add_values, group_advantage
 
 ACTORS = ["dit", "flow", "flow_sde"]
 
@@ -85,24 +77,24 @@ class TestChainActor:
         ca = ChainActor(actor, ft_steps=2, explore_frozen=False, x0_clip=1.5)
         out = ca.sample(cond, seed=0)
         k0 = ca.first_ft_step
-        dist, x_next = chain_dist(actor, cond, out["chain"], slice(None, k0), 1.5)
+        dist, x_next = actor.chain_dist_and_target(cond, out["chain"], steps=slice(None, k0), x0_clip=1.5)
         torch.testing.assert_close(x_next, dist.loc)  # frozen steps: exactly their means
-        dist_ft, x_ft = chain_dist(actor, cond, out["chain"], slice(k0, None), 1.5)
+        dist_ft, x_ft = actor.chain_dist_and_target(cond, out["chain"], steps=slice(k0, None), x0_clip=1.5)
         assert (x_ft - dist_ft.loc).abs().mean() > 0.01  # they explore (the last step is clamped)
         # the frozen part is the greedy sampler's path: same x_K, same means up to the first
         # fine-tuned step, so greedy's output is that chain's deterministic continuation
         greedy = ca.sample(cond, seed=0, deterministic=True)["chunk"]
         x = out["chain"][:, k0]
-        grid = actor._grid(True, x.device, x.dtype)
+        grid = actor.sampling_grid(True, x.device, x.dtype)
         for k in range(k0, actor.num_inference_steps):
             kk = torch.full((5,), k, dtype=torch.long)
-            x = rl_transition(actor, x, kk, cond, grid, 1.5)[0]
+            x = actor.transition(x, kk, cond, grid, x0_clip=1.5)[0]
         if actor.clip_sample is not None:
             x = x.clamp(-actor.clip_sample, actor.clip_sample)
         torch.testing.assert_close(x, greedy)
         # the default (DPPO) explores in every step
         explored = ChainActor(actor, ft_steps=2, x0_clip=1.5).sample(cond, seed=0)["chain"]
-        d_all, x_all = chain_dist(actor, cond, explored, slice(None, k0), 1.5)
+        d_all, x_all = actor.chain_dist_and_target(cond, explored, steps=slice(None, k0), x0_clip=1.5)
         assert (x_all - d_all.loc).abs().mean() > 0.01
 
     def test_bad_ft_steps(self):
@@ -149,14 +141,14 @@ class TestDenoisingPPOLoss:
         loss = DenoisingPPOLoss(_Holder(actor), ft_steps=6, x0_clip=0.5)
         assert float(loss(td)["ratio_dev"]) == 0.0
         cond, chain = td[keys.LATENT_ACTION], td[keys.ACTION_CHAIN]
-        dist, _ = chain_dist(actor, cond, chain, slice(None), x0_clip=0.5)
+        dist, _ = actor.chain_dist_and_target(cond, chain, x0_clip=0.5)
         # loc = x - dt (x - x0) / t with |x0| <= 0.5: the implied action of every step is bounded
-        grid = actor._grid(True, chain.device, chain.dtype)
+        grid = actor.sampling_grid(True, chain.device, chain.dtype)
         t, dt = grid["t"][:, None, None], grid["dt"][:, None, None]
         x0 = chain[:, :-1] - t * (chain[:, :-1] - dist.loc) / dt
         assert float(x0.abs().max()) <= 0.5 + 1e-4
         # without the clip the loss equals the actor's own density
-        plain, _ = chain_dist(actor, cond, chain, slice(None))
+        plain, _ = actor.chain_dist_and_target(cond, chain)
         torch.testing.assert_close(plain.loc, actor.chain_dist(cond, chain).loc)
 
     def test_executed_prefix_and_mask(self):

@@ -232,7 +232,7 @@ class TestToyRun:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             policy = build_policy(cfg)
-        from stemvla.objectives.rl import ChainActor
+        from stemvla.modules.actors import ChainActor
 
         greedy = policy.with_actor(ChainActor(policy.actor).greedy())
         assert evaluate(cfg, greedy) == evaluate(cfg, greedy)
@@ -256,7 +256,7 @@ class TestDecisions:
             make_env_factory(rl_config("quick", **{"env.reward": "dense"}), batch=2)()
 
     def test_a_decision_runs_the_executed_prefix_and_the_limit_counts_decisions(self):
-        from stemvla.objectives.rl import ChainActor
+        from stemvla.modules.actors import ChainActor
 
         cfg = rl_config("quick", **{"algo.num_exec_steps": 2, "env.max_decisions": 3})
         with warnings.catch_warnings():
@@ -286,7 +286,7 @@ class TestDecisions:
     def test_libero_episode_limit_counts_decisions_not_frames(self, tiny_checkpoint):
         """LIBERO's frame history keeps its own per-step ``step_count``: the decision limit must not
         read it (it did, and ``max_decisions=35`` ended episodes after 35 simulator steps)."""
-        from stemvla.objectives.rl import ChainActor
+        from stemvla.modules.actors import ChainActor
 
         over = {
             "model.init_from": str(tiny_checkpoint),
