@@ -1,7 +1,10 @@
 """Every tensordict key StemVLA reads or writes, spelled once.
 
-Keys that torchrl's VLA schema already names are re-exported from :mod:`torchrl.data.vla`;
-the ones StemVLA adds are defined here. Import keys from this module, never spell them inline.
+Keys that torchrl's VLA schema already names take its values (``torchrl.data.vla``'s ``*_KEY``
+constants; ``tests/test_layering.py`` checks that they stay equal). They are written out here rather
+than imported because importing ``torchrl.data`` loads ``torchrl.envs`` and, with it, MuJoCo, and this
+module sits below the blocks (:mod:`stemvla.modules`), which need neither. The keys StemVLA adds are
+defined here too. Import keys from this module, never spell them inline.
 
 Example:
     >>> from stemvla import keys
@@ -11,16 +14,14 @@ Example:
 
 from __future__ import annotations
 
-from torchrl.data import vla as _vla
-
-# --- reused from torchrl's VLA schema ------------------------------------------------------------
-ACTION_CHUNK = _vla.ACTION_CHUNK_KEY  # ("vla_action", "chunk"): float [n, A]
-ACTION_IS_PAD = _vla.ACTION_IS_PAD_KEY  # "action_is_pad": bool [n], True past the episode end
-ACTION = _vla.ACTION_KEY  # "action": float [A], what the env executes
-IMAGE = _vla.IMAGE_KEY  # ("observation", "image"): uint8 [3,H,W]
-INSTRUCTION = _vla.INSTRUCTION_KEY  # "language_instruction": str (NonTensor)
-STATE = _vla.STATE_KEY  # ("observation", "state"): float [8]
-VLA_ACTION = _vla.VLA_ACTION_KEY  # "vla_action"
+# --- torchrl's VLA schema (torchrl.data.vla: ACTION_CHUNK_KEY, ..., VLA_ACTION_KEY) --------------
+ACTION_CHUNK = ("vla_action", "chunk")  # float [n, A]
+ACTION_IS_PAD = "action_is_pad"  # bool [n], True past the episode end
+ACTION = "action"  # float [A], what the env executes
+IMAGE = ("observation", "image")  # uint8 [3,H,W]
+INSTRUCTION = "language_instruction"  # str (NonTensor)
+STATE = ("observation", "state")  # float [8]
+VLA_ACTION = "vla_action"
 
 # --- observations (env / dataset) -------------------------------------------------------------
 WRIST_IMAGE = ("observation", "wrist_image")  # uint8 [3,H,W]
@@ -63,5 +64,15 @@ FRAME_INDEX = "frame_index"  # int64: index of a frame within its episode (datas
 DONE = ("next", "done")  # bool [1]: True on the last frame of an episode (torchrl convention)
 STEP_COUNT = "step_count"  # int64 [1]: env steps since reset (torchrl StepCounter's default key)
 IS_INIT = "is_init"  # bool [1]: first step of an episode (torchrl InitTracker's default key)
+
+TORCHRL_SCHEMA = {  # our name -> torchrl.data.vla's constant of the same key
+    "ACTION_CHUNK": "ACTION_CHUNK_KEY",
+    "ACTION_IS_PAD": "ACTION_IS_PAD_KEY",
+    "ACTION": "ACTION_KEY",
+    "IMAGE": "IMAGE_KEY",
+    "INSTRUCTION": "INSTRUCTION_KEY",
+    "STATE": "STATE_KEY",
+    "VLA_ACTION": "VLA_ACTION_KEY",
+}
 
 __all__ = [name for name in dir() if name.isupper()]

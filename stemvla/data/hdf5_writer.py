@@ -12,7 +12,7 @@ Layout (``scripts/create_dataset.py`` of LIBERO)::
         dones         (T,)     uint8     0 ... 0 1
         obs/agentview_rgb   (T, H, W, 3) uint8  raw robosuite image convention (see
         obs/eye_in_hand_rgb (T, H, W, 3) uint8  ``macros_image_convention``; readers flip "opengl")
-        obs/ee_states       (T, 6) float64  eef pos + axis-angle (``stemvla.envs.state``)
+        obs/ee_states       (T, 6) float64  eef pos + axis-angle (``stemvla.robot_state``)
         obs/ee_pos (T, 3), obs/ee_ori (T, 3), obs/gripper_states (T, 2), obs/joint_states (T, 7) float64
 
 Files are written atomically: everything goes to ``<file>.tmp`` and is renamed over ``<file>`` only once

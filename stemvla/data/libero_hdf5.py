@@ -36,7 +36,7 @@ from tensordict import TensorDict
 from stemvla import keys
 from stemvla.data.errors import data_error
 from stemvla.data.frames import Episode, FrameTable, TaskIndex
-from stemvla.envs.state import dataset_state
+from stemvla.robot_state import dataset_state
 
 AGENTVIEW = "obs/agentview_rgb"
 WRIST = "obs/eye_in_hand_rgb"

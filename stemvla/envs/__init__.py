@@ -14,7 +14,6 @@ from stemvla.envs.libero import (
     task_instruction,
     task_names,
 )
-from stemvla.envs.state import dataset_state, env_state_to_dataset_state, quat_to_axis_angle
 from stemvla.envs.transforms import (
     DatasetStateTransform,
     FeatureHistoryEncoder,
@@ -24,6 +23,7 @@ from stemvla.envs.transforms import (
     feature_history,
     frame_history,
 )
+from stemvla.robot_state import dataset_state, env_state_to_dataset_state, quat_to_axis_angle
 
 __all__ = [
     "SUITE_MAX_STEPS",

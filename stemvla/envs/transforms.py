@@ -3,7 +3,7 @@
 Each piece works on its own on any env that writes the canonical VLA keys:
 
 - :class:`DatasetStateTransform`: ``("observation","state")`` 9-D (pos, quat, gripper) -> the 8-D
-  dataset convention (pos, axis-angle, gripper) through :func:`stemvla.envs.state.env_state_to_dataset_state`.
+  dataset convention (pos, axis-angle, gripper) through :func:`stemvla.robot_state.env_state_to_dataset_state`.
 - :func:`frame_history`: ``("history","image")`` ``[T,3,H,W]`` uint8 from torchrl's ``CatFrames``
   (start padding repeats the first frame, as the dataset sampler does) plus ``("history","mask")``
   ``[T]`` bool from a ``StepCounter`` and :class:`HistoryMask` (True = real frame).
@@ -39,7 +39,7 @@ from torchrl.envs.transforms import (
 
 from stemvla import keys
 from stemvla._checks import StemVLAInputError, check_value
-from stemvla.envs.state import ENV_STATE_DIM, STATE_DIM, env_state_to_dataset_state
+from stemvla.robot_state import ENV_STATE_DIM, STATE_DIM, env_state_to_dataset_state
 
 __all__ = [
     "DatasetStateTransform",

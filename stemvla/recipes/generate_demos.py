@@ -310,7 +310,7 @@ def render_states(env: Any, states: np.ndarray) -> dict[str, np.ndarray]:
     """
     import torch
 
-    from stemvla.envs.state import quat_to_axis_angle
+    from stemvla.robot_state import quat_to_axis_angle
 
     set_cameras(env, True)
     cols: dict[str, list[np.ndarray]] = {k: [] for k in [*CAMERAS.values(), "pos", "quat", "grip", "joints"]}

@@ -10,7 +10,7 @@ import torch
 from stemvla import keys
 from stemvla.data.frames import FrameTable
 from stemvla.data.libero_hdf5 import LiberoHDF5Dataset, instruction_from_filename, read_libero_hdf5
-from stemvla.envs.state import STATE_DIM, dataset_state
+from stemvla.robot_state import STATE_DIM, dataset_state
 
 W = 8
 

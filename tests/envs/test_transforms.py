@@ -21,7 +21,6 @@ from torchrl.envs import (
 from stemvla import keys
 from stemvla._checks import StemVLAInputError
 from stemvla.envs.chunking import ChunkPrefix, macro_step, receding_horizon
-from stemvla.envs.state import env_state_to_dataset_state
 from stemvla.envs.transforms import (
     DatasetStateTransform,
     FeatureHistoryEncoder,
@@ -31,6 +30,7 @@ from stemvla.envs.transforms import (
     feature_history,
     frame_history,
 )
+from stemvla.robot_state import env_state_to_dataset_state
 
 IMG = (3, 8, 8)
 
