@@ -294,9 +294,10 @@ _SHORTCUTS = {
 
 
 def model_config(preset: str | StemVLAConfig = "tiny", **overrides: Any) -> StemVLAConfig:
-    """Return a preset with overrides applied (see the module docstring)."""
+    """A preset (or a copy of ``preset``, which is not modified) with overrides applied (see the
+    module docstring)."""
     if isinstance(preset, StemVLAConfig):
-        cfg = dataclasses.replace(preset)
+        cfg = copy.deepcopy(preset)
     else:
         if preset not in PRESETS:
             raise ValueError(f"unknown preset {preset!r}; choose one of {sorted(PRESETS)}")

@@ -22,15 +22,17 @@ __all__ = ["build_stemvla", "make_stemvla"]
 def make_stemvla(
     preset: str | StemVLAConfig = "tiny",
     *,
-    actor: str | TensorDictModuleBase = "dit",
+    actor: str | TensorDictModuleBase | None = None,
     device: torch.device | str | None = None,
     **overrides: Any,
 ) -> StemVLAPolicy:
     """Build a StemVLA policy from a preset (``tiny``, ``small``, ``paper``) with overrides.
 
-    ``actor`` is ``"dit"``, ``"flow"``, or any module with the actor's keys (then used as is).
+    ``actor`` is ``"dit"``, ``"flow"``, any module with the actor's keys (then used as is), or
+    ``None``: the config's own (``actor.kind``; ``"dit"`` in every preset).
     Ablations: ``use_history=False``, ``use_fsgwp=False``, ``use_pixel_head=False``.
     Dotted overrides reach any field: ``make_stemvla("small", **{"backbone.num_layers": 2})``.
+    A config passed as ``preset`` is copied, never modified.
 
     Example:
         >>> policy = make_stemvla("tiny", use_history=False)
@@ -40,7 +42,7 @@ def make_stemvla(
     custom_actor = None
     if isinstance(actor, str):
         overrides["actor"] = actor
-    else:
+    elif actor is not None:
         custom_actor = actor
     cfg = model_config(preset, **overrides)
     policy = build_stemvla(cfg, device=device)
