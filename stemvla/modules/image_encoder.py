@@ -126,6 +126,21 @@ def build_vit(config: ImageEncoderConfig) -> ViTMAEModel:
     return ViTMAEModel(vit_config)
 
 
+def vit_from_config(hf_config: ViTMAEConfig) -> ViTMAEModel:
+    """A random-init MAE ViT of ``hf_config``'s architecture (e.g. a saved policy's, whose weights are
+    loaded next), unmasked and with the same attention as :func:`build_vit`.
+
+    Example:
+        >>> cfg = ImageEncoderConfig(image_size=32, patch_size=16, hidden_size=32, num_layers=1, num_heads=2,
+        ...                          intermediate_size=64)
+        >>> vit_from_config(build_vit(cfg).config).config.hidden_size
+        32
+    """
+    hf_config.mask_ratio = 0.0
+    hf_config._attn_implementation = HF_ATTENTION
+    return ViTMAEModel(hf_config)
+
+
 class ImageEncoderNet(nn.Module):
     """Tensor-level encoder: one image tensor per camera ``[..., 3, H, W]`` -> ``[..., N_img, D]``.
 

@@ -159,6 +159,19 @@ def build_clip_text(config: TextEncoderConfig, tokenizer: Any | None = None) -> 
     return CLIPTextModel(text_config)
 
 
+def clip_text_from_config(hf_config: CLIPTextConfig) -> CLIPTextModel:
+    """A random-init CLIP text model of ``hf_config``'s architecture (e.g. a saved policy's, whose
+    weights are loaded next), with the same attention as :func:`build_clip_text`.
+
+    Example:
+        >>> cfg = TextEncoderConfig(hidden_size=16, num_layers=1, num_heads=2, intermediate_size=32)
+        >>> clip_text_from_config(build_clip_text(cfg).config).config.hidden_size
+        16
+    """
+    hf_config._attn_implementation = HF_ATTENTION
+    return CLIPTextModel(hf_config)
+
+
 def build_tokenizer(config: TextEncoderConfig) -> Any:
     """The tokenizer named by ``config.tokenizer`` (see :class:`TextEncoderConfig`).
 

@@ -8,7 +8,9 @@
 plus the ``actor`` (DiT or flow matching, or any module that reads ``("latent","action")`` and
 writes ``("vla_action","chunk")``). ``policy(td)`` is the inference path (no heads) and writes the
 un-normalized chunk; :meth:`StemVLAPolicy.forward_train` is the training path used by
-:class:`~stemvla.objectives.StemVLALoss`.
+:class:`~stemvla.objectives.StemVLALoss`. A trained policy is an artifact: ``save_pretrained(dir)``,
+``StemVLAPolicy.from_pretrained(dir_or_hub_id)`` and ``push_to_hub`` (``huggingface_hub``'s
+``ModelHubMixin``; the files are listed in :mod:`stemvla.policy.pretrained`).
 
 Example:
     >>> import torch
@@ -24,9 +26,12 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import json
+from pathlib import Path
 from typing import Any
 
 import torch
+from huggingface_hub import ModelHubMixin
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase, TensorDictSequential
 from torch import nn
@@ -43,11 +48,28 @@ from stemvla.modules.text_encoder import TextEncoder
 from stemvla.modules.vggt import VGGTAggregator, VGGTFeatureEncoder
 from stemvla.normalize import Normalizer, identity_normalizer
 from stemvla.policy.config import StemVLAConfig, resolve_config
+from stemvla.policy.pretrained import (
+    CONFIG_FILE,
+    MODEL_CARD,
+    WEIGHTS_FILE,
+    image_encoder_from_dir,
+    resolve_pretrained_dir,
+    save_encoder_parts,
+    text_encoder_from_dir,
+)
 
 NestedKey = str | tuple[str, ...]
 
 
-class StemVLAPolicy(TensorDictModuleBase):
+class StemVLAPolicy(
+    TensorDictModuleBase,
+    ModelHubMixin,
+    library_name="stemvla",
+    model_card_template=MODEL_CARD,
+    license="mit",
+    paper_url="https://arxiv.org/abs/2602.23721",
+    tags=["robotics", "vision-language-action", "libero", "torchrl"],
+):
     """StemVLA: encoders + GPT-2 backbone + foresight heads (training) + action head.
 
     Args:
@@ -58,6 +80,19 @@ class StemVLAPolicy(TensorDictModuleBase):
             no cached ``("target","future_geometry")``.
         action_normalizer, state_normalizer: :class:`~stemvla.normalize.Normalizer` (identity if None).
         config: the :class:`StemVLAConfig` it was built from (saved with checkpoints).
+
+    Example (save and reload; the same seed gives the same actions):
+        >>> import tempfile
+        >>> from stemvla.policy import make_stemvla
+        >>> from stemvla.synthetic import synthetic_batch
+        >>> policy = make_stemvla("tiny").eval()
+        >>> path = tempfile.mkdtemp()
+        >>> policy.save_pretrained(path)
+        >>> loaded = StemVLAPolicy.from_pretrained(path).eval()
+        >>> td = synthetic_batch(policy.config, batch_size=2)
+        >>> bool((policy(td.clone(), seed=0)["vla_action", "chunk"]
+        ...       == loaded(td.clone(), seed=0)["vla_action", "chunk"]).all())
+        True
     """
 
     def __init__(
@@ -133,6 +168,96 @@ class StemVLAPolicy(TensorDictModuleBase):
             self.image_head(work)
         return work
 
+    # ------------------------------------------------------------------ artifact
+    def _save_pretrained(self, save_directory: Path) -> None:
+        """``config.json`` (flat), ``model.safetensors`` and the pretrained encoders' architectures
+        (called by ``save_pretrained`` and ``push_to_hub``)."""
+        from safetensors.torch import save_model
+
+        if self.config is None:
+            raise ValueError("save_pretrained: this policy has no config (build it with make_stemvla)")
+        expected = DiTActor if self.config.actor.kind == "dit" else FlowMatchingActor
+        if type(self.actor) is not expected:
+            raise ValueError(
+                f"save_pretrained: the actor is a {type(self.actor).__name__} but the config says "
+                f"actor.kind={self.config.actor.kind!r}; from_pretrained could not rebuild it"
+            )
+        save_directory = Path(save_directory)
+        save_directory.mkdir(parents=True, exist_ok=True)
+        (save_directory / CONFIG_FILE).write_text(json.dumps(self.config.to_dict(), indent=1) + "\n")
+        modes = {"action_norm": self.action_normalizer.mode, "state_norm": self.state_normalizer.mode}
+        save_model(self, str(save_directory / WEIGHTS_FILE), metadata=modes)
+        save_encoder_parts(save_directory, self._block(TextEncoder), self._block(ImageEncoder))
+
+    @classmethod
+    def from_pretrained(
+        cls,
+        pretrained_model_name_or_path: str | Path,
+        *,
+        force_download: bool = False,
+        token: str | bool | None = None,
+        cache_dir: str | Path | None = None,
+        local_files_only: bool = False,
+        revision: str | None = None,
+        config: StemVLAConfig | None = None,
+        device: torch.device | str = "cpu",
+    ) -> StemVLAPolicy:
+        """Load a policy saved with :meth:`save_pretrained` from a local directory or a hub repo id.
+
+        The blocks of ``config.json`` (or of ``config``) are built with random-init stand-ins for
+        every pretrained part, then ``model.safetensors`` is loaded strictly, so nothing pretrained
+        is fetched. Hub ids go through ``huggingface_hub.snapshot_download`` (``HF_HUB_OFFLINE=1``
+        reads the HF cache only). The mixin's own ``from_pretrained`` would pass config fields to
+        ``__init__``, which takes blocks, hence this override.
+        """
+        return cls._from_pretrained(
+            model_id=str(pretrained_model_name_or_path),
+            revision=revision,
+            cache_dir=cache_dir,
+            force_download=force_download,
+            local_files_only=local_files_only,
+            token=token,
+            config=config,
+            device=device,
+        )
+
+    @classmethod
+    def _from_pretrained(
+        cls,
+        *,
+        model_id: str,
+        revision: str | None = None,
+        cache_dir: str | Path | None = None,
+        force_download: bool = False,
+        local_files_only: bool = False,
+        token: str | bool | None = None,
+        config: StemVLAConfig | None = None,
+        device: torch.device | str = "cpu",
+    ) -> StemVLAPolicy:
+        from safetensors import safe_open
+        from safetensors.torch import load_model
+
+        root = resolve_pretrained_dir(
+            model_id,
+            revision=revision,
+            cache_dir=cache_dir,
+            force_download=force_download,
+            local_files_only=local_files_only,
+            token=token,
+        )
+        if not isinstance(config, StemVLAConfig):
+            config = StemVLAConfig.from_dict(json.loads((root / CONFIG_FILE).read_text()))
+        policy = build_stemvla(config, load_pretrained=False, parts_dir=root)
+        load_model(policy, str(root / WEIGHTS_FILE), strict=True)
+        with safe_open(str(root / WEIGHTS_FILE), framework="pt") as f:
+            modes = f.metadata() or {}
+        policy.action_normalizer.mode = modes.get("action_norm", policy.action_normalizer.mode)
+        policy.state_normalizer.mode = modes.get("state_norm", policy.state_normalizer.mode)
+        return policy.to(device)
+
+    def _block(self, kind: type) -> Any:
+        return next((m for m in self.encoder.module if isinstance(m, kind)), None)
+
     # ------------------------------------------------------------------ helpers
     def with_actor(self, actor: TensorDictModuleBase) -> StemVLAPolicy:
         """A copy of this policy that shares every block but uses ``actor``."""
@@ -205,11 +330,12 @@ def _block_name(mod: nn.Module) -> str:
 
 
 def build_geometry_encoder(
-    cfg: StemVLAConfig, *, device: torch.device | str | None = None
+    cfg: StemVLAConfig, *, device: torch.device | str | None = None, load_pretrained: bool = True
 ) -> VGGTFeatureEncoder:
-    """The frozen VGGT feature encoder of a config (pretrained weights when ``geometry.pretrained``)."""
+    """The frozen VGGT feature encoder of a config: pretrained weights when ``geometry.pretrained``
+    (unless ``load_pretrained=False``: random init of the same architecture)."""
     g = cfg.geometry
-    if g.pretrained is not None and str(device) != "meta":
+    if g.pretrained is not None and load_pretrained and str(device) != "meta":
         aggregator = VGGTAggregator.from_pretrained(g.pretrained, config=g.aggregator)
     else:
         with torch.device(device or "cpu"):
@@ -219,9 +345,26 @@ def build_geometry_encoder(
     )
 
 
-def build_stemvla(cfg: StemVLAConfig, *, device: torch.device | str | None = None) -> StemVLAPolicy:
-    """Build a :class:`StemVLAPolicy` from a config. ``device="meta"`` builds without memory or
-    weights (parameter counts of the ``paper`` preset on any machine)."""
+def build_stemvla(
+    cfg: StemVLAConfig,
+    *,
+    device: torch.device | str | None = None,
+    load_pretrained: bool = True,
+    parts_dir: str | Path | None = None,
+) -> StemVLAPolicy:
+    """Build a :class:`StemVLAPolicy` from a config (which is not modified).
+
+    ``device="meta"`` builds without memory or weights (parameter counts of the ``paper`` preset on
+    any machine). ``load_pretrained=False`` builds the parts the config names as pretrained with
+    random init instead, VGGT from its config and the text and image encoders from the architectures
+    saved in ``parts_dir`` (a :meth:`StemVLAPolicy.save_pretrained` directory): what
+    :meth:`StemVLAPolicy.from_pretrained` loads the saved weights into.
+
+    Example:
+        >>> from stemvla.policy.config import model_config
+        >>> build_stemvla(model_config("tiny"), device="meta").actor.net.out.weight.device
+        device(type='meta')
+    """
     cfg = resolve_config(cfg)
     meta = str(device) == "meta"
 
@@ -230,15 +373,21 @@ def build_stemvla(cfg: StemVLAConfig, *, device: torch.device | str | None = Non
 
     geometry_encoder = None
     if cfg.use_history or cfg.use_fsgwp:
-        geometry_encoder = build_geometry_encoder(cfg, device=device)
+        geometry_encoder = build_geometry_encoder(cfg, device=device, load_pretrained=load_pretrained)
         cfg.video_former.in_dim = geometry_encoder.out_dim
     with torch.device(device or "cpu"):
         blocks: list[TensorDictModuleBase] = []
         if cfg.use_history:
             blocks.append(HistoryEncoder(cfg.video_former, geometry_encoder))
-        blocks.append(TextEncoder(maybe_pretrained(cfg.text)))
+        if load_pretrained or meta:
+            blocks.append(TextEncoder(maybe_pretrained(cfg.text)))
+        else:
+            blocks.append(text_encoder_from_dir(cfg.text, parts_dir or "."))
         blocks.append(StateEncoder(cfg.state))
-        blocks.append(ImageEncoder(maybe_pretrained(cfg.image)))
+        if load_pretrained or meta:
+            blocks.append(ImageEncoder(maybe_pretrained(cfg.image)))
+        else:
+            blocks.append(image_encoder_from_dir(cfg.image, parts_dir or "."))
         blocks.append(
             StemBackbone(cfg.backbone, history_key=keys.TOKENS_HISTORY if cfg.use_history else None)
         )

@@ -1,15 +1,21 @@
 """What every recipe shares: CLI error handling, devices and seeds, run directories, checkpoints,
 loggers, plots and distributed set-up.
 
-Checkpoint format (one directory, written atomically: temp directory + ``os.replace``):
+Checkpoint format 2 (one directory, written atomically: temp directory + ``os.replace``): a
+:meth:`~stemvla.policy.StemVLAPolicy.save_pretrained` directory plus the training files, so
+``StemVLAPolicy.from_pretrained(checkpoint)`` and ``push_to_hub`` work on it as it is.
 
-- ``model.safetensors``: the policy ``state_dict`` (normalizer buffers included; shared tensors once;
-  with ``optim.ema_decay > 0`` the EMA weights, which evaluation and ``init_from`` use),
+- ``config.json``, ``model.safetensors`` (+ ``text_encoder/``, ``image_encoder/`` for pretrained
+  parts, ``README.md``): the policy artifact (:mod:`stemvla.policy.pretrained`); the weights
+  include the normalizer buffers and, with ``optim.ema_decay > 0``, are the EMA weights, which
+  evaluation and ``init_from`` use,
+- ``train_config.json``: ``{"format": 2, "train": TrainConfig.to_dict()}``,
 - ``train_weights.safetensors`` (EMA runs only): the optimizer's own trainable weights, for ``resume``,
-- ``config.json``: ``{"format": 1, "model": StemVLAConfig.to_dict(), "train": TrainConfig.to_dict()}``,
 - ``stats.json``: the dataset statistics (:class:`~stemvla.data.stats.DatasetStats`),
 - ``optimizer.pt``: optimizer + scheduler state (``torch.save``; read with ``weights_only=True``),
 - ``trainer_state.json``: step, epoch, RNG states, metrics.
+
+Format 1 checkpoints (``config.json`` = ``{"format": 1, "model": ..., "train": ...}``) still load.
 
 A run directory holds ``checkpoints/step_<n>/`` plus two pointer files, ``checkpoints/LATEST`` and
 ``checkpoints/BEST``, each naming one checkpoint directory.
@@ -50,9 +56,10 @@ from torch import nn
 from stemvla._checks import StemVLAInputError
 from stemvla._io import atomic_write_text  # noqa: F401  (re-exported for the recipes)
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
 MODEL_FILE = "model.safetensors"
 CONFIG_FILE = "config.json"
+TRAIN_CONFIG_FILE = "train_config.json"
 STATS_FILE = "stats.json"
 OPTIMIZER_FILE = "optimizer.pt"
 TRAINER_FILE = "trainer_state.json"
@@ -312,7 +319,7 @@ def save_checkpoint(
 
     ``extra_tensors`` maps file names to tensors saved next to the model (e.g. the raw training weights
     when ``model.safetensors`` holds their EMA)."""
-    from safetensors.torch import save_file, save_model
+    from safetensors.torch import save_file
 
     path = Path(path)
     policy = unwrap(policy)
@@ -321,13 +328,9 @@ def save_checkpoint(
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir()
     try:
-        save_model(policy, str(tmp / MODEL_FILE))
-        config = {
-            "format": FORMAT_VERSION,
-            "model": policy.config.to_dict(),
-            "train": _to_dict(train_config),
-        }
-        (tmp / CONFIG_FILE).write_text(json.dumps(config, indent=1, default=_json_default))
+        policy.save_pretrained(tmp)
+        train = {"format": FORMAT_VERSION, "train": _to_dict(train_config)}
+        (tmp / TRAIN_CONFIG_FILE).write_text(json.dumps(train, indent=1, default=_json_default))
         if stats is not None:
             stats.save(tmp / STATS_FILE)
         if optimizer is not None:
@@ -341,9 +344,10 @@ def save_checkpoint(
         (tmp / TRAINER_FILE).write_text(json.dumps(trainer_state or {}, indent=1, default=_json_default))
         for name, tensors in (extra_tensors or {}).items():
             save_file({k: v.detach().cpu().contiguous() for k, v in tensors.items()}, str(tmp / name))
-        for f in tmp.iterdir():
-            with open(f, "rb") as handle:
-                os.fsync(handle.fileno())
+        for f in tmp.rglob("*"):
+            if f.is_file():
+                with open(f, "rb") as handle:
+                    os.fsync(handle.fileno())
         if path.exists():
             old = path.parent / f".old-{path.name}-{os.getpid()}"
             os.replace(path, old)
@@ -410,11 +414,18 @@ def resolve_checkpoint(path: str | Path, *, prefer: str = BEST) -> Path:
 
 
 def read_checkpoint_config(path: str | Path) -> dict[str, Any]:
+    """``{"format", "model", "train"}`` of a checkpoint of either format (``train`` is ``None`` for a
+    bare :meth:`~stemvla.policy.StemVLAPolicy.save_pretrained` directory)."""
     path = resolve_checkpoint(path)
     try:
-        return json.loads((path / CONFIG_FILE).read_text())
+        config = json.loads((path / CONFIG_FILE).read_text())
+        if "format" in config and "model" in config:  # format 1: model and train config in one file
+            return config
+        train_file = path / TRAIN_CONFIG_FILE
+        train = json.loads(train_file.read_text()) if train_file.is_file() else {}
     except (OSError, json.JSONDecodeError) as exc:
-        raise RecipeError(f"{path / CONFIG_FILE}: cannot read the checkpoint config: {exc}") from exc
+        raise RecipeError(f"{path}: cannot read the checkpoint config: {exc}") from exc
+    return {"format": train.get("format", FORMAT_VERSION), "model": config, "train": train.get("train")}
 
 
 def config_differences(saved: dict[str, Any], current: dict[str, Any], prefix: str = "") -> list[str]:
@@ -511,11 +522,13 @@ def load_policy(
     """Rebuild a :class:`~stemvla.policy.StemVLAPolicy` from ``config.json`` and load it strictly.
 
     ``path`` is a checkpoint or run directory. With ``expect_model`` (a model config dict), a
-    checkpoint of another architecture raises a one-line :class:`RecipeError`.
+    checkpoint of another architecture raises a one-line :class:`RecipeError`. A format-2 checkpoint
+    loads through :meth:`~stemvla.policy.StemVLAPolicy.from_pretrained` (no pretrained weights are
+    fetched); a format-1 one is built from its config, pretrained parts included, then overwritten.
     """
     from safetensors.torch import load_model
 
-    from stemvla.policy import StemVLAConfig, build_stemvla
+    from stemvla.policy import StemVLAConfig, StemVLAPolicy, build_stemvla
 
     ckpt = resolve_checkpoint(path)
     config = read_checkpoint_config(ckpt)
@@ -525,9 +538,11 @@ def load_policy(
         model_cfg = StemVLAConfig.from_dict(config["model"])
     except (KeyError, TypeError) as exc:
         raise RecipeError(f"{ckpt / CONFIG_FILE}: not a StemVLA model config: {exc}") from exc
-    policy = build_stemvla(model_cfg)
-    _ensure_normalizers(policy, ckpt)
     try:
+        if config.get("format", 1) >= 2:
+            return StemVLAPolicy.from_pretrained(ckpt, config=model_cfg, device=device)
+        policy = build_stemvla(model_cfg)
+        _ensure_normalizers(policy, ckpt)
         load_model(policy, str(ckpt / MODEL_FILE), strict=True)
     except RuntimeError as exc:
         first = str(exc).strip().splitlines()[0]
