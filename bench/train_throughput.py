@@ -168,7 +168,7 @@ def bench_case(
         out = os.path.join(tmp, "rank0.pt")
         args = (ranks, port, threads, out, preset, dtype, cached, batch // ranks, steps, warmup, compiled)
         mp.spawn(_rank_main, args=args, nprocs=ranks, join=True)
-        result = torch.load(out)
+        result = torch.load(out, weights_only=True)  # a dict of numbers written by rank 0
     for key in ("samples_per_s", "best_samples_per_s", "gflop_per_step", "achieved_gflops"):
         result[key] *= ranks  # rank 0's share -> all ranks together
     result["batch"] = batch
