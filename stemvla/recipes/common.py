@@ -307,20 +307,26 @@ def save_checkpoint(
     scheduler: Any = None,
     trainer_state: dict[str, Any] | None = None,
     extra_tensors: dict[str, dict[str, torch.Tensor]] | None = None,
+    extra_files: dict[str, Callable[[Path], None]] | None = None,
 ) -> Path:
     """Write a checkpoint directory atomically (see the module docstring); returns its path.
 
     ``extra_tensors`` maps file names to tensors saved next to the model (e.g. the raw training weights
-    when ``model.safetensors`` holds their EMA)."""
+    when ``model.safetensors`` holds their EMA); ``extra_files`` maps file names to writers called with
+    the file's path inside the temp directory (so they land with the rest, or not at all).
+
+    A failed write (a full disk: ``OSError``) removes the temp directory and raises a one-line
+    :class:`RecipeError`; ``path`` as it was, and the pointers, are untouched."""
     from safetensors.torch import save_file, save_model
 
     path = Path(path)
     policy = unwrap(policy)
     path.parent.mkdir(parents=True, exist_ok=True)
+    tidy_checkpoint_dir(path.parent)
     tmp = path.parent / f".tmp-{path.name}-{os.getpid()}"
     shutil.rmtree(tmp, ignore_errors=True)
-    tmp.mkdir()
     try:
+        tmp.mkdir()
         save_model(policy, str(tmp / MODEL_FILE))
         config = {
             "format": FORMAT_VERSION,
@@ -341,20 +347,66 @@ def save_checkpoint(
         (tmp / TRAINER_FILE).write_text(json.dumps(trainer_state or {}, indent=1, default=_json_default))
         for name, tensors in (extra_tensors or {}).items():
             save_file({k: v.detach().cpu().contiguous() for k, v in tensors.items()}, str(tmp / name))
+        for name, write in (extra_files or {}).items():
+            write(tmp / name)
         for f in tmp.iterdir():
             with open(f, "rb") as handle:
                 os.fsync(handle.fileno())
         if path.exists():
+            # a directory cannot be renamed over a full one: the old copy steps aside first, and a
+            # crash between the two renames is undone by tidy_checkpoint_dir on the next read or write
             old = path.parent / f".old-{path.name}-{os.getpid()}"
             os.replace(path, old)
             os.replace(tmp, path)
             shutil.rmtree(old, ignore_errors=True)
         else:
             os.replace(tmp, path)
-    except BaseException:
+    except BaseException as exc:
         shutil.rmtree(tmp, ignore_errors=True)
+        if isinstance(exc, OSError):
+            raise RecipeError(
+                f"{path}: checkpoint not written ({exc.strerror or exc}); the previous checkpoints "
+                f"and the {LATEST}/{BEST} pointers are unchanged"
+            ) from exc
         raise
     return path
+
+
+def tidy_checkpoint_dir(parent: Path) -> None:
+    """Undo what a killed :func:`save_checkpoint` left in ``parent``: a checkpoint that had stepped
+    aside (``.old-<name>-<pid>``) without its replacement goes back, and temp directories of
+    processes that no longer run are removed.
+
+    Example:
+        >>> import tempfile
+        >>> d = Path(tempfile.mkdtemp()); (d / ".tmp-step_1-999999999").mkdir()
+        >>> tidy_checkpoint_dir(d); list(d.iterdir())
+        []
+    """
+    for entry in Path(parent).glob(".*-*-*"):
+        kind, _, rest = entry.name[1:].partition("-")
+        name, _, pid = rest.rpartition("-")
+        if kind not in ("tmp", "old") or not pid.isdigit() or _alive(int(pid)):
+            continue
+        try:
+            if kind == "old" and not (entry.parent / name).exists():
+                os.replace(entry, entry.parent / name)
+            else:
+                shutil.rmtree(entry, ignore_errors=True)
+        except OSError:  # a read-only run directory: leave it, the pointers do not name these
+            pass
+
+
+def _alive(pid: int) -> bool:
+    if pid == os.getpid():
+        return False  # this process is not writing while it tidies
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
 
 
 def _to_dict(cfg: Any) -> Any:
@@ -400,6 +452,8 @@ def resolve_checkpoint(path: str | Path, *, prefer: str = BEST) -> Path:
     p = Path(path).expanduser()
     if (p / MODEL_FILE).is_file():
         return p
+    if (p / "checkpoints").is_dir():
+        tidy_checkpoint_dir(p / "checkpoints")
     for which in (prefer, LATEST) if prefer != LATEST else (LATEST,):
         pointer = read_pointer(p, which)
         if pointer is not None and (p / "checkpoints" / pointer["checkpoint"] / MODEL_FILE).is_file():

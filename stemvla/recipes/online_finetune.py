@@ -26,7 +26,6 @@ import functools
 import importlib.util
 import json
 import math
-import os
 import sys
 import time
 import warnings
@@ -594,22 +593,21 @@ _RUN_KEYS = ("run.resume", "run.run_name", "run.out_dir", "run.threads", "run.de
 
 def _checkpoint(run_dir: Path, it: int, parts: dict[str, Any], cfg: RLConfig, history: dict) -> Path:
     """offline_bc's checkpoint directory (policy safetensors + config + trainer state) plus
-    ``rl_state.pt`` (critic, frozen copy, both optimizers); ``LATEST`` moves only once both exist."""
-    path = common.save_checkpoint(
-        run_dir / "checkpoints" / f"step_{it:06d}",
-        parts["policy"],
-        train_config=cfg,
-        trainer_state={"step": it, "iteration": it, "history": history, "rng": common.rng_state()},
-    )
+    ``rl_state.pt`` (critic, frozen copy, both optimizers), written in one atomic directory; ``LATEST``
+    moves once it is complete."""
     state = {
         "critic": None if parts["critic"] is None else parts["critic"].state_dict(),
         "frozen": None if parts["chain_actor"].frozen is None else parts["chain_actor"].frozen.state_dict(),
         "opt_actor": parts["opt_actor"].state_dict(),
         "opt_critic": None if parts["opt_critic"] is None else parts["opt_critic"].state_dict(),
     }
-    tmp = path / f".{RL_STATE_FILE}.tmp"
-    torch.save(state, tmp)
-    os.replace(tmp, path / RL_STATE_FILE)
+    path = common.save_checkpoint(
+        run_dir / "checkpoints" / f"step_{it:06d}",
+        parts["policy"],
+        train_config=cfg,
+        trainer_state={"step": it, "iteration": it, "history": history, "rng": common.rng_state()},
+        extra_files={RL_STATE_FILE: functools.partial(torch.save, state)},
+    )
     common.set_pointer(run_dir, common.LATEST, path, step=it)
     common.prune_checkpoints(run_dir, keep=2)
     return path

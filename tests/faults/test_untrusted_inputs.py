@@ -76,10 +76,7 @@ def test_numpy_load_refuses_pickles() -> None:
 def test_no_pickle_eval_or_exec() -> None:
     banned_calls = {"eval", "exec", "compile", "pickle.load", "pickle.loads", "torch.jit.load"}
     bad = [
-        _where(path, call)
-        for path in SOURCES
-        for call in _calls(path)
-        if _name(call.func) in banned_calls
+        _where(path, call) for path in SOURCES for call in _calls(path) if _name(call.func) in banned_calls
     ]
     for path in SOURCES:
         for node in ast.walk(ast.parse(path.read_text())):
