@@ -9,7 +9,9 @@ Checkpoint format (one directory, written atomically: temp directory + ``os.repl
 - ``config.json``: ``{"format": 1, "model": StemVLAConfig.to_dict(), "train": TrainConfig.to_dict()}``,
 - ``stats.json``: the dataset statistics (:class:`~stemvla.data.stats.DatasetStats`),
 - ``optimizer.pt``: optimizer + scheduler state (``torch.save``; read with ``weights_only=True``),
-- ``trainer_state.json``: step, epoch, RNG states, metrics.
+- ``trainer_state.json``: step, epoch, metrics,
+- ``rng_state.pt`` (training runs): every random stream of the loop (:func:`capture_rng`; ``torch.save``,
+  read with ``weights_only=True``), so a resumed run continues bitwise where the checkpoint was taken.
 
 A run directory holds ``checkpoints/step_<n>/`` plus two pointer files, ``checkpoints/LATEST`` and
 ``checkpoints/BEST``, each naming one checkpoint directory.
@@ -57,6 +59,7 @@ STATS_FILE = "stats.json"
 OPTIMIZER_FILE = "optimizer.pt"
 TRAINER_FILE = "trainer_state.json"
 TRAIN_WEIGHTS_FILE = "train_weights.safetensors"
+RNG_FILE = "rng_state.pt"
 LATEST, BEST = "LATEST", "BEST"
 ConfigT = TypeVar("ConfigT")
 
@@ -67,7 +70,9 @@ class RecipeError(StemVLAInputError):
 
 # ------------------------------------------------------------------------------------------------ CLI
 def run_cli(main: Callable[[list[str]], Any], argv: list[str] | None = None) -> None:
-    """Run ``main(argv)``; user errors (bad config, data, checkpoint) end with one ``error:`` line.
+    """Run ``main(argv)``; user errors (bad config, data, checkpoint) end with one ``error:`` line
+    and exit status 2; a run stopped by a signal (:class:`StopRequested`) with its resume line and
+    ``128 + signal number`` (130 for SIGINT / Ctrl-C, 143 for SIGTERM).
 
     Example:
         >>> # if __name__ == "__main__": run_cli(main)
@@ -79,28 +84,61 @@ def run_cli(main: Callable[[list[str]], Any], argv: list[str] | None = None) -> 
         text = " ".join(str(exc).split()) or type(exc).__name__
         print(f"error: {text}", file=sys.stderr)
         raise SystemExit(2) from None
+    except StopRequested as exc:
+        print(str(exc), file=sys.stderr, flush=True)
+        raise SystemExit(exc.exit_code) from None
     except KeyboardInterrupt:
-        print("interrupted", file=sys.stderr)
+        print("interrupted (the last checkpoint is the one checkpoints/LATEST names)", file=sys.stderr)
         raise SystemExit(130) from None
     raise SystemExit(int(code or 0))
 
 
+class StopRequested(Exception):
+    """A run stopped on SIGINT / SIGTERM at a step boundary, after writing a checkpoint of that step.
+
+    The message is the one line a user needs (where the checkpoint is, how to resume);
+    :attr:`exit_code` is ``128 + signal number``, the shell's convention (130 SIGINT, 143 SIGTERM).
+    """
+
+    def __init__(self, message: str, signal_name: str) -> None:
+        super().__init__(message)
+        self.signal_name = signal_name
+        self.exit_code = 128 + int(getattr(signal, signal_name, signal.SIGINT))
+
+
 @contextmanager
-def sigterm_as_interrupt() -> Iterator[None]:
-    """Turn SIGTERM (``kill``) into ``KeyboardInterrupt`` inside the block, so the loop can checkpoint."""
+def stop_on_signal(recipe: str) -> Iterator[Any]:
+    """torchrl's :class:`~torchrl.checkpoint.StopOnSignal` for a recipe's loop: the first SIGINT or
+    SIGTERM sets ``.requested``, which the loop reads between two steps (never inside one, so the
+    optimizer, the scheduler and the step counter cannot disagree); a second one raises
+    ``KeyboardInterrupt`` at once.
 
-    def handler(signum: int, frame: Any) -> None:
-        raise KeyboardInterrupt
+    Example:
+        >>> with stop_on_signal("demo") as stop:
+        ...     stop.requested
+        False
+    """
+    from torchrl.checkpoint import StopOnSignal
 
-    try:
-        previous = signal.signal(signal.SIGTERM, handler)
-    except ValueError:  # not the main thread
-        yield
-        return
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGTERM, previous)
+    def note(name: str) -> None:  # inside the signal handler: os.write, not print (not reentrant)
+        text = f"\n[{recipe}] {name}: stopping after this step (send it again to stop at once)\n"
+        try:
+            os.write(2, text.encode())
+        except OSError:
+            pass
+
+    with StopOnSignal(on_request=note) as stop:
+        yield stop
+
+
+def stop_requested_anywhere(stop: Any, info: DistInfo | None = None) -> bool:
+    """``stop.requested`` on any rank (an all-reduce under torchrun, so every rank stops at the same
+    step: torchrun forwards a signal to each rank, and they need not see it at the same step)."""
+    if info is None or not info.distributed:
+        return stop.requested
+    flag = torch.tensor([float(stop.requested)], device=info.device)
+    dist.all_reduce(flag, op=dist.ReduceOp.MAX)
+    return bool(flag.item())
 
 
 # ------------------------------------------------------------------------------------------------ device, seeds
@@ -205,6 +243,50 @@ def _b64(t: torch.Tensor) -> str:
 
 def _unb64(text: str) -> torch.Tensor:
     return torch.frombuffer(bytearray(base64.b64decode(text)), dtype=torch.uint8).clone()
+
+
+def capture_rng(streams: dict[str, Any] | None = None) -> dict[str, Any]:
+    """Every random stream a training loop draws from, for ``RNG_FILE`` (``torch.save``, read back
+    weights-only): torchrl's :class:`~torchrl.checkpoint.GlobalRNGState` (Python, NumPy, torch CPU
+    and each initialised CUDA/XPU/MPS generator) plus ``streams``, named private generators
+    (``torch.Generator``) or objects with ``state_dict()`` (a sampler's order within its epoch).
+
+    Example:
+        >>> g = torch.Generator().manual_seed(0)
+        >>> state = capture_rng({"sampler": g}); a = torch.rand(2, generator=g)
+        >>> restore_rng(state, {"sampler": g}); torch.equal(a, torch.rand(2, generator=g))
+        True
+    """
+    from torchrl.checkpoint import GlobalRNGState
+
+    out = {}
+    for name, stream in (streams or {}).items():
+        out[name] = stream.get_state() if isinstance(stream, torch.Generator) else stream.state_dict()
+    return {"global": GlobalRNGState().state_dict(), "streams": out}
+
+
+def restore_rng(state: dict[str, Any], streams: dict[str, Any] | None = None) -> list[str]:
+    """Put back what :func:`capture_rng` saved; returns the names in ``streams`` the state lacks (a
+    checkpoint written before they were saved: those streams start from their seeds)."""
+    from torchrl.checkpoint import GlobalRNGState
+
+    saved = dict(state["global"])
+    for key in ("torch_cuda", "torch_xpu", "torch_mps"):
+        device = key.removeprefix("torch_")
+        backend = getattr(torch, device, None)
+        if key in saved and not (backend is not None and backend.is_available()):
+            print(f"resume: the checkpoint has {device} RNG states but this machine has no {device}; not restored")
+            saved.pop(key)
+    GlobalRNGState().load_state_dict(saved)
+    missing = []
+    for name, stream in (streams or {}).items():
+        if name not in state["streams"]:
+            missing.append(name)
+        elif isinstance(stream, torch.Generator):
+            stream.set_state(state["streams"][name])
+        else:
+            stream.load_state_dict(state["streams"][name])
+    return missing
 
 
 def generator_state(gen: torch.Generator) -> str:

@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import functools
 import json
 import math
 import subprocess
@@ -57,18 +58,20 @@ from stemvla.objectives import StemVLALoss, total_loss
 from stemvla.recipes.common import (
     BEST,
     LATEST,
+    RNG_FILE,
     TRAIN_WEIGHTS_FILE,
     DistInfo,
     RecipeError,
+    StopRequested,
     atomic_write_text,
     autocast,
     barrier,
+    capture_rng,
     check_compatible,
     close_distributed,
     code_version,
     configure_threads,
     fused_adamw_ok,
-    generator_state,
     init_distributed,
     load_training_state,
     make_logger,
@@ -77,19 +80,21 @@ from stemvla.recipes.common import (
     plot_curves,
     prune_checkpoints,
     read_checkpoint_config,
+    read_pointer,
     read_scalars,
     report_config_changes,
     resolve_checkpoint,
+    restore_rng,
     resume_run_name,
     resumed_train_config,
-    rng_state,
     run_cli,
     save_checkpoint,
     seed_everything,
     set_generator_state,
     set_pointer,
     set_rng_state,
-    sigterm_as_interrupt,
+    stop_on_signal,
+    stop_requested_anywhere,
 )
 from stemvla.recipes.ema import WeightEMA
 
@@ -420,13 +425,14 @@ def train(cfg: TrainConfig, info: DistInfo) -> dict[str, Any]:
     t_prepared = time.time()  # demos, frame store, statistics and feature cache are ready
     # after the demo generation and feature precompute, so "auto" sees the cores free for training
     configure_threads(cfg.threads, world_size=info.world_size)
+    augment = (
+        RandomShift(cfg.data.image_shift, seed=cfg.seed * 1000 + info.rank) if cfg.data.image_shift > 0 else None
+    )
     train_rb = make_replay_buffer(
         store,
         episodes=split.split.train,
         seed=cfg.seed * 1000 + info.rank,
-        augment=RandomShift(cfg.data.image_shift, seed=cfg.seed * 1000 + info.rank)
-        if cfg.data.image_shift > 0
-        else None,
+        augment=augment,
         **buffers_kwargs,
         **feature_kwargs,
     )
@@ -435,6 +441,12 @@ def train(cfg: TrainConfig, info: DistInfo) -> dict[str, Any]:
         if len(split.split.val)
         else None
     )
+    # every stream the loop draws from besides the global ones, saved with each checkpoint
+    streams: dict[str, Any] = {"sampler": train_rb.sampler.generator}
+    if augment is not None:
+        streams["augment"] = augment.generator
+    if val_rb is not None:
+        streams["val_sampler"] = val_rb.sampler
     num_train_frames = int(store.frame_indices(split.split.train).numel())
     steps_per_epoch = max(1, math.ceil(num_train_frames / (cfg.optim.batch_size * info.world_size)))
     total_steps = cfg.optim.max_steps if cfg.optim.max_steps > 0 else int(cfg.optim.epochs * steps_per_epoch)
@@ -452,7 +464,7 @@ def train(cfg: TrainConfig, info: DistInfo) -> dict[str, Any]:
     ema = WeightEMA(policy, cfg.optim.ema_decay) if cfg.optim.ema_decay > 0 else None
     step, best = 0, None
     if cfg.resume:
-        step, best = _resume(run_dir, cfg, policy, optimizer, scheduler, train_rb, ema)
+        step, best = _resume(run_dir, cfg, policy, optimizer, scheduler, streams, ema)
 
     def averaged() -> Any:
         """Evaluate / checkpoint with the EMA weights when the run keeps them."""
@@ -485,8 +497,6 @@ def train(cfg: TrainConfig, info: DistInfo) -> dict[str, Any]:
             "step": at_step,
             "epoch": at_step / steps_per_epoch,
             "total_steps": total_steps,
-            "rng": rng_state(),
-            "sampler": generator_state(train_rb.sampler.generator),
             "val": val,
             "best": best,
             "world_size": info.world_size,
@@ -509,6 +519,7 @@ def train(cfg: TrainConfig, info: DistInfo) -> dict[str, Any]:
                 scheduler=scheduler,
                 trainer_state=state,
                 extra_tensors=extra,
+                extra_files={RNG_FILE: functools.partial(torch.save, capture_rng(streams))},
             )
         set_pointer(run_dir, LATEST, path, step=at_step)
         return path
@@ -523,63 +534,75 @@ def train(cfg: TrainConfig, info: DistInfo) -> dict[str, Any]:
     )
     t_window, n_window = time.time(), 0
     step_fn.train()
-    try:
-        with sigterm_as_interrupt():
-            while step < total_steps:
-                batch = train_rb.sample().to(device)
-                with autocast(device, cfg.amp):
-                    loss, losses = step_fn(batch)
-                optimizer.zero_grad(set_to_none=True)
-                loss.backward()
-                grad_norm = nn.utils.clip_grad_norm_(policy.parameters(), cfg.optim.grad_clip)
-                optimizer.step()
-                scheduler.step()
-                if ema is not None:
-                    ema.update(policy)
-                step += 1
-                n_window += batch.shape[0] * info.world_size
-                bar.update(1)
-                if logger is not None and (step % cfg.log.log_every == 0 or step == total_steps):
-                    rate = n_window / max(time.time() - t_window, 1e-9)
-                    t_window, n_window = time.time(), 0
-                    logger.log_scalar("train_loss", loss.item(), step=step)
-                    for k, v in losses.items():
-                        if isinstance(k, str) and k.startswith("loss_"):
-                            logger.log_scalar(f"train_{k}", float(v), step=step)
-                    logger.log_scalar("train_grad_norm", float(grad_norm), step=step)
-                    logger.log_scalar("train_lr", scheduler.get_last_lr()[0], step=step)
-                    logger.log_scalar("train_samples_per_s", rate, step=step)
-                    bar.set_postfix(loss=f"{loss.item():.4f}", sps=f"{rate:.1f}")
-                at_val = cfg.val_every > 0 and step % cfg.val_every == 0
-                at_ckpt = cfg.checkpoint_every > 0 and step % cfg.checkpoint_every == 0
-                if (at_val or step == total_steps) and val_rb is not None:
-                    with averaged():
-                        val_metrics = evaluate_batches(step_fn, val_rb, cfg.val_batches, device, cfg.amp)
-                    if logger is not None:
-                        for k, v in val_metrics.items():
-                            logger.log_scalar(f"val_{k}", v, step=step)
-                sim = None
-                if (
-                    info.is_main
-                    and cfg.sim_eval_every > 0
-                    and step % cfg.sim_eval_every == 0
-                    and step < total_steps
-                ):
-                    with averaged():
-                        sim = _periodic_eval(policy, cfg, run_dir, step, logger)
-                if info.is_main and (at_ckpt or at_val or sim is not None or step == total_steps):
-                    path = checkpoint(step, val_metrics)
-                    best = _update_best(run_dir, path, step, best, cfg, val_metrics, sim)
-                    prune_checkpoints(run_dir, keep=2)
-                barrier(info) if (at_ckpt or at_val) else None
-    except KeyboardInterrupt:
+    stopped_by = None
+    with stop_on_signal("offline_bc") as stop:
+        while step < total_steps:
+            if stop_requested_anywhere(stop, info):  # between two steps: weights, optimizer,
+                stopped_by = stop.signal_name or "a signal on another rank"  # schedule and step agree
+                break
+            batch = train_rb.sample().to(device)
+            with autocast(device, cfg.amp):
+                loss, losses = step_fn(batch)
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            grad_norm = nn.utils.clip_grad_norm_(policy.parameters(), cfg.optim.grad_clip)
+            optimizer.step()
+            scheduler.step()
+            if ema is not None:
+                ema.update(policy)
+            step += 1
+            n_window += batch.shape[0] * info.world_size
+            bar.update(1)
+            if logger is not None and (step % cfg.log.log_every == 0 or step == total_steps):
+                rate = n_window / max(time.time() - t_window, 1e-9)
+                t_window, n_window = time.time(), 0
+                logger.log_scalar("train_loss", loss.item(), step=step)
+                for k, v in losses.items():
+                    if isinstance(k, str) and k.startswith("loss_"):
+                        logger.log_scalar(f"train_{k}", float(v), step=step)
+                logger.log_scalar("train_grad_norm", float(grad_norm), step=step)
+                logger.log_scalar("train_lr", scheduler.get_last_lr()[0], step=step)
+                logger.log_scalar("train_samples_per_s", rate, step=step)
+                bar.set_postfix(loss=f"{loss.item():.4f}", sps=f"{rate:.1f}")
+            at_val = cfg.val_every > 0 and step % cfg.val_every == 0
+            at_ckpt = cfg.checkpoint_every > 0 and step % cfg.checkpoint_every == 0
+            if (at_val or step == total_steps) and val_rb is not None:
+                with averaged():
+                    val_metrics = evaluate_batches(step_fn, val_rb, cfg.val_batches, device, cfg.amp)
+                if logger is not None:
+                    for k, v in val_metrics.items():
+                        logger.log_scalar(f"val_{k}", v, step=step)
+            sim = None
+            if (
+                info.is_main
+                and cfg.sim_eval_every > 0
+                and step % cfg.sim_eval_every == 0
+                and step < total_steps
+            ):
+                with averaged():
+                    sim = _periodic_eval(policy, cfg, run_dir, step, logger)
+            if info.is_main and (at_ckpt or at_val or sim is not None or step == total_steps):
+                path = checkpoint(step, val_metrics)
+                best = _update_best(run_dir, path, step, best, cfg, val_metrics, sim)
+                prune_checkpoints(run_dir, keep=2)
+            barrier(info) if (at_ckpt or at_val) else None
+        if stopped_by is None and stop_requested_anywhere(stop, info):  # during the last step
+            stopped_by = stop.signal_name or "a signal on another rank"
+    if stopped_by is not None:
         bar.close()
-        if info.is_main and not info.distributed and step > 0:
-            path = checkpoint(step, val_metrics)
-            print(
-                f"\n[offline_bc] interrupted at step {step}; saved {path} (resume=true run_name={run_dir.name})"
-            )
-        raise
+        saved = None
+        latest = read_pointer(run_dir, LATEST)
+        if latest is not None and latest.get("step") == step:  # this step's checkpoint is written
+            saved = run_dir / "checkpoints" / latest["checkpoint"]
+        elif info.is_main and step > 0:
+            saved = checkpoint(step, val_metrics)
+        barrier(info)
+        where = f"saved {saved}" if saved is not None else "nothing to save (no step done)"
+        raise StopRequested(
+            f"[offline_bc] stopped by {stopped_by} at step {step}/{total_steps}; {where}; resume with: "
+            f"python -m stemvla.recipes.offline_bc resume=true run_name={run_dir.name} out_dir={cfg.out_dir}",
+            stopped_by if stopped_by.startswith("SIG") else "SIGTERM",
+        )
     bar.close()
     result: dict[str, Any] = {
         "run_dir": str(run_dir),
@@ -649,7 +672,7 @@ def _resume(
     policy: nn.Module,
     optimizer: Any,
     scheduler: Any,
-    train_rb: Any,
+    streams: dict[str, Any],
     ema: WeightEMA | None,
 ) -> tuple[int, Any]:
     from safetensors.torch import load_file, load_model
@@ -673,10 +696,15 @@ def _resume(
             for name, param in policy.named_parameters():
                 if name in raw:
                     param.copy_(raw[name])
-    if "rng" in state:
-        set_rng_state(state["rng"])
-    if "sampler" in state:
-        set_generator_state(train_rb.sampler.generator, state["sampler"])
+    if (ckpt / RNG_FILE).is_file():
+        missing = restore_rng(torch.load(ckpt / RNG_FILE, weights_only=True), streams)
+        if missing:
+            print(f"[offline_bc] resume: {ckpt / RNG_FILE} has no {missing} state; they restart from their seeds")
+    else:  # written before RNG_FILE: the CPU generators only
+        if "rng" in state:
+            set_rng_state(state["rng"])
+        if "sampler" in state:
+            set_generator_state(streams["sampler"], state["sampler"])
     print(f"[offline_bc] resumed from {ckpt} at step {state.get('step', 0)}")
     return int(state.get("step", 0)), state.get("best")
 

@@ -605,8 +605,11 @@ def _checkpoint(run_dir: Path, it: int, parts: dict[str, Any], cfg: RLConfig, hi
         run_dir / "checkpoints" / f"step_{it:06d}",
         parts["policy"],
         train_config=cfg,
-        trainer_state={"step": it, "iteration": it, "history": history, "rng": common.rng_state()},
-        extra_files={RL_STATE_FILE: functools.partial(torch.save, state)},
+        trainer_state={"step": it, "iteration": it, "history": history},
+        extra_files={
+            RL_STATE_FILE: functools.partial(torch.save, state),
+            common.RNG_FILE: functools.partial(torch.save, common.capture_rng({"minibatch": parts["gen"]})),
+        },
     )
     common.set_pointer(run_dir, common.LATEST, path, step=it)
     common.prune_checkpoints(run_dir, keep=2)
@@ -628,7 +631,10 @@ def _resume(run_dir: Path, cfg: RLConfig, parts: dict[str, Any], device: torch.d
         parts["chain_actor"].frozen.load_state_dict(state["frozen"])
     parts["opt_actor"].load_state_dict(state["opt_actor"])
     trainer = json.loads((ckpt / common.TRAINER_FILE).read_text())
-    if "rng" in trainer:
+    if (ckpt / common.RNG_FILE).is_file():
+        rng = torch.load(ckpt / common.RNG_FILE, weights_only=True)
+        common.restore_rng(rng, {"minibatch": parts["gen"]})
+    elif "rng" in trainer:  # written before RNG_FILE: the CPU generators only
         common.set_rng_state(trainer["rng"])
     print(f"[online_finetune] resumed from {ckpt} at iteration {trainer['iteration']}", flush=True)
     return int(trainer["iteration"]), dict(trainer.get("history", {}))
@@ -712,8 +718,14 @@ def train(cfg: RLConfig, *, log_fn: Callable[[dict], None] | None = None) -> dic
         opt_critic = torch.optim.AdamW(
             critic_params, lr=t.critic_lr, fused=common.fused_adamw_ok(critic_params)
         )
+    gen = torch.Generator().manual_seed(cfg.run.seed)  # minibatch order; resume restores its state
     parts = dict(
-        policy=policy, critic=critic, chain_actor=chain_actor, opt_actor=opt_actor, opt_critic=opt_critic
+        policy=policy,
+        critic=critic,
+        chain_actor=chain_actor,
+        opt_actor=opt_actor,
+        opt_critic=opt_critic,
+        gen=gen,
     )
     it, history = (0, {})
     if cfg.run.resume:
@@ -732,11 +744,11 @@ def train(cfg: RLConfig, *, log_fn: Callable[[dict], None] | None = None) -> dic
         from torchrl.objectives.llm import MCAdvantage
 
         mc = MCAdvantage(a.grpo_size, prompt_key="group_id", trajectory_return="sum")
-    gen = torch.Generator().manual_seed(cfg.run.seed + it)
     t0 = time.time()
     collector = make_collector(cfg, rollout_policy) if it < t.iterations else None
+    stopped_by = None
     try:
-        with common.sigterm_as_interrupt():
+        with common.stop_on_signal("online_finetune") as stop:
             for batch in collector if collector is not None else ():
                 batch = batch.to(device)
                 stats = _rollout_stats(batch)
@@ -769,15 +781,22 @@ def train(cfg: RLConfig, *, log_fn: Callable[[dict], None] | None = None) -> dic
                     _checkpoint(run_dir, it, parts, cfg, history)
                 if it >= t.iterations:
                     break
-    except KeyboardInterrupt:
-        path = _checkpoint(run_dir, it, parts, cfg, history)
-        print(
-            f"\n[online_finetune] interrupted at iteration {it}; saved {path} (run.resume=true)", flush=True
-        )
-        raise
+                if stop.requested:  # between two iterations: weights, optimizers and counter agree
+                    stopped_by = stop.signal_name
+                    break
+            if stopped_by is None and stop.requested:  # during the last iteration
+                stopped_by = stop.signal_name
     finally:
         if collector is not None:
             collector.shutdown()
+    if stopped_by is not None:
+        path = _checkpoint(run_dir, it, parts, cfg, history)
+        raise common.StopRequested(
+            f"[online_finetune] stopped by {stopped_by} at iteration {it}/{t.iterations}; saved {path}; "
+            f"resume with: python -m stemvla.recipes.online_finetune run.resume=true "
+            f"run.run_name={run_dir.name} run.out_dir={cfg.run.out_dir}",
+            stopped_by,
+        )
     history["after"] = evaluate(cfg, greedy_policy)
     if cfg.eval.train_episodes:
         history["after_train"] = evaluate(cfg, greedy_policy, split="train", episodes=cfg.eval.train_episodes)

@@ -19,6 +19,7 @@ from stemvla.recipes.common import (
     CONFIG_FILE,
     MODEL_FILE,
     OPTIMIZER_FILE,
+    RNG_FILE,
     STATS_FILE,
     TRAIN_WEIGHTS_FILE,
     TRAINER_FILE,
@@ -204,7 +205,9 @@ def test_end_to_end_writes_run_dir_then_resumes(demo_dir: Path, tmp_path: Path, 
     assert (run / "logs" / "scalars" / "val_loss.csv").is_file()
     assert (run / "loss.png").stat().st_size > 1000
     state = json.loads((run / "checkpoints" / latest / TRAINER_FILE).read_text())
-    assert state["step"] == 4 and {"python", "numpy", "torch"} <= set(state["rng"])
+    assert state["step"] == 4
+    rng = torch.load(run / "checkpoints" / latest / RNG_FILE, weights_only=True)
+    assert {"python", "numpy", "torch_cpu"} <= set(rng["global"]) and {"sampler", "augment"} <= set(rng["streams"])
     summary = json.loads((run / "summary.json").read_text())  # provenance: which data, which code
     assert len(summary["data"]["fingerprint"]) >= 16 and summary["data"]["train_frames"] > 0
     assert summary["data"]["train_episodes"] < summary["data"]["episodes"]  # val_fraction=0.25

@@ -1,0 +1,141 @@
+"""kill -9, SIGTERM and Ctrl-C in the middle of training: the checkpoint holds exactly the steps it
+says, and a resumed run ends bitwise where an uninterrupted one does (CPU, same seed, same data).
+
+The interrupted runs are real subprocesses (``python -m stemvla.recipes.offline_bc`` semantics via
+``run_cli``); a small wrapper counts optimizer steps (and, for kill -9, kills itself inside one).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from stemvla.recipes import common, offline_bc
+from stemvla.recipes.common import LATEST, MODEL_FILE, TRAIN_WEIGHTS_FILE, TRAINER_FILE
+
+STEPS = 8
+# augmentation, a validation split and EMA: every stream a resume has to put back
+BASE = [
+    "quick", "data.source=synthetic", "final_eval=false", "model.camera_size=32", "log.progress=false",
+    "data.cache_features=false", "threads=1", "data.image_shift=4", "data.val_fraction=0.2",
+    "val_every=2", "optim.ema_decay=0.9", "optim.lr=1e-2", f"optim.max_steps={STEPS}",
+]  # fmt: skip
+
+# Runs offline_bc's CLI; counts AdamW steps into $COUNT_FILE at exit; with $KILL_AT, SIGKILLs itself
+# inside that optimizer step; with $SLOW, sleeps that long in each step (time to send a signal).
+WRAPPER = """
+import atexit, os, signal, sys, time, torch
+from stemvla.recipes import common, offline_bc
+count, kill_at, slow = [0], int(os.environ.get("KILL_AT", 0)), float(os.environ.get("SLOW", 0))
+step = torch.optim.AdamW.step
+def counted(self, *a, **k):
+    if kill_at and count[0] + 1 == kill_at:
+        os.kill(os.getpid(), signal.SIGKILL)
+    out = step(self, *a, **k)
+    count[0] += 1
+    time.sleep(slow)
+    return out
+torch.optim.AdamW.step = counted
+atexit.register(lambda: open(os.environ["COUNT_FILE"], "w").write(str(count[0])))
+common.run_cli(offline_bc.main, sys.argv[1:])
+"""
+
+
+def _spawn(argv: list[str], tmp_path: Path, **env: str) -> subprocess.Popen:
+    env = {**os.environ, "COUNT_FILE": str(tmp_path / "count"), **env}
+    return subprocess.Popen(
+        [sys.executable, "-c", WRAPPER, *argv],
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+
+
+def _weights(ckpt: Path) -> dict[str, dict[str, torch.Tensor]]:
+    return {name: load_file(str(ckpt / name)) for name in (MODEL_FILE, TRAIN_WEIGHTS_FILE)}
+
+
+def _assert_bitwise(a: Path, b: Path) -> None:
+    wa, wb = _weights(a), _weights(b)
+    for name in wa:
+        assert wa[name].keys() == wb[name].keys()
+        differ = [k for k in wa[name] if not torch.equal(wa[name][k], wb[name][k])]
+        assert not differ, f"{name}: {len(differ)} tensors differ, e.g. {differ[:3]}"
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory) -> Path:
+    """The uninterrupted run, a checkpoint at every step (none pruned)."""
+    out = tmp_path_factory.mktemp("reference")
+    mp = pytest.MonkeyPatch()
+    mp.setattr(offline_bc, "prune_checkpoints", lambda *a, **k: None)
+    try:
+        offline_bc.main([*BASE, f"out_dir={out}", "run_name=ref", "checkpoint_every=1"])
+    finally:
+        mp.undo()
+    return out / "ref" / "checkpoints"
+
+
+def test_kill_9_then_resume_ends_bitwise_equal_to_an_uninterrupted_run(tmp_path, reference) -> None:
+    kill_at, every = 7, 2  # inside the 7th optimizer step; checkpoints at 2, 4, 6
+    argv = [*BASE, f"out_dir={tmp_path}", "run_name=k", f"checkpoint_every={every}"]
+    proc = _spawn(argv, tmp_path, KILL_AT=str(kill_at))
+    _, err = proc.communicate(timeout=240)
+    assert proc.returncode == -signal.SIGKILL, err[-2000:]
+    latest = json.loads((tmp_path / "k" / "checkpoints" / LATEST).read_text())
+    assert kill_at - every <= latest["step"] < kill_at  # at most one checkpoint interval lost
+    offline_bc.main([f"out_dir={tmp_path}", "run_name=k", "resume=true"])
+    resumed = common.resolve_checkpoint(tmp_path / "k", prefer=LATEST)
+    assert json.loads((resumed / TRAINER_FILE).read_text())["step"] == STEPS
+    _assert_bitwise(resumed, reference / f"step_{STEPS:07d}")
+
+
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
+def test_a_signal_stops_at_a_step_boundary_with_a_consistent_checkpoint(tmp_path, reference, sig) -> None:
+    argv = [*BASE, f"out_dir={tmp_path}", "run_name=s", "checkpoint_every=100"]
+    proc = _spawn(argv, tmp_path, SLOW="0.3")
+    latest = tmp_path / "s" / "checkpoints" / LATEST
+    deadline = time.time() + 180
+    while not latest.exists() and proc.poll() is None and time.time() < deadline:  # the val checkpoint
+        time.sleep(0.05)
+    time.sleep(0.15)  # somewhere inside the next step
+    proc.send_signal(sig)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 128 + sig, err[-2000:]
+    last = err.strip().splitlines()[-1]
+    assert f"stopped by {signal.Signals(sig).name}" in last and "resume=true run_name=s" in last, last
+    applied = int((tmp_path / "count").read_text())
+    ckpt = common.resolve_checkpoint(tmp_path / "s", prefer=LATEST)
+    step = json.loads((ckpt / TRAINER_FILE).read_text())["step"]
+    assert step == applied and 0 < step < STEPS
+    _assert_bitwise(ckpt, reference / f"step_{step:07d}")
+    offline_bc.main([f"out_dir={tmp_path}", "run_name=s", "resume=true"])
+    _assert_bitwise(common.resolve_checkpoint(tmp_path / "s", prefer=LATEST), reference / f"step_{STEPS:07d}")
+
+
+def test_stop_requested_exits_with_the_signal_code_and_one_line(capsys) -> None:
+    def stopped(argv):
+        raise common.StopRequested("[x] stopped by SIGTERM at step 3/8; saved y; resume with: z", "SIGTERM")
+
+    with pytest.raises(SystemExit) as exc:
+        common.run_cli(stopped, [])
+    assert exc.value.code == 143
+    assert capsys.readouterr().err.strip().splitlines() == [
+        "[x] stopped by SIGTERM at step 3/8; saved y; resume with: z"
+    ]
+    with common.stop_on_signal("t") as stop:
+        os.kill(os.getpid(), signal.SIGINT)  # handled: a request, not a KeyboardInterrupt
+        assert stop.requested and stop.signal_name == "SIGINT"
+        with pytest.raises(KeyboardInterrupt):
+            os.kill(os.getpid(), signal.SIGINT)  # the second one interrupts at once
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
