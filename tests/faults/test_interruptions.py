@@ -139,3 +139,46 @@ def test_stop_requested_exits_with_the_signal_code_and_one_line(capsys) -> None:
         with pytest.raises(KeyboardInterrupt):
             os.kill(os.getpid(), signal.SIGINT)  # the second one interrupts at once
     assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+
+
+def _rl_cfg(out: Path, name: str, **kw):
+    from stemvla.configs.rl import rl_config
+
+    over = {
+        "env.toy_envs": 8, "env.max_decisions": 3, "train.iterations": 4, "train.epochs": 1,
+        "train.minibatch": 12, "train.critic_warmup": 1, "train.save_every": 1, "eval.episodes": 4,
+        "eval.every": 0, "run.out_dir": str(out), "run.run_name": name, "run.log": "",
+    }  # fmt: skip
+    return rl_config("quick", **{**over, **kw})
+
+
+def test_online_finetune_stops_between_iterations_with_a_consistent_checkpoint(tmp_path, monkeypatch) -> None:
+    """SIGTERM during iteration 2: the iteration finishes, the checkpoint holds 2 updates (equal to an
+    uninterrupted run's weights, critic and optimizer after its second), and the run says how to go on."""
+    from stemvla.recipes import online_finetune
+
+    monkeypatch.setattr(common, "prune_checkpoints", lambda *a, **k: None)
+    online_finetune.train(_rl_cfg(tmp_path, "ref"))
+
+    def signal_in_iteration_2(row):
+        if row["iteration"] == 2:
+            os.kill(os.getpid(), signal.SIGTERM)
+
+    with pytest.raises(common.StopRequested) as exc:
+        online_finetune.train(_rl_cfg(tmp_path, "s"), log_fn=signal_in_iteration_2)
+    assert exc.value.exit_code == 143 and "\n" not in str(exc.value)
+    assert "stopped by SIGTERM at iteration 2/4" in str(exc.value)
+    assert "run.resume=true run.run_name=s" in str(exc.value)
+    ckpt = common.resolve_checkpoint(tmp_path / "s", prefer=LATEST)
+    assert json.loads((ckpt / TRAINER_FILE).read_text())["iteration"] == 2
+    ref = tmp_path / "ref" / "checkpoints" / "step_000002"
+    a, b = load_file(str(ckpt / MODEL_FILE)), load_file(str(ref / MODEL_FILE))
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    rl_a = torch.load(ckpt / online_finetune.RL_STATE_FILE, weights_only=True)
+    rl_b = torch.load(ref / online_finetune.RL_STATE_FILE, weights_only=True)
+    assert all(torch.equal(rl_a["critic"][k], rl_b["critic"][k]) for k in rl_b["critic"])
+    assert rl_a["opt_actor"]["state"].keys() == rl_b["opt_actor"]["state"].keys()
+    for k, s in rl_b["opt_actor"]["state"].items():
+        assert torch.equal(rl_a["opt_actor"]["state"][k]["exp_avg"], s["exp_avg"])
+    out = online_finetune.train(_rl_cfg(tmp_path, "s", **{"run.resume": True}))
+    assert out["iterations"] == 4
