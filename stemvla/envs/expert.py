@@ -225,7 +225,8 @@ class PlaceGoal:
 
 @dataclass(frozen=True)
 class JointGoal:
-    """An articulation sub-goal: ``turnon`` a knob, or ``close`` a drawer (of object / region ``target``).
+    """An articulation sub-goal: ``turnon`` a knob, ``open`` or ``close`` a drawer (of object / region
+    ``target``).
 
     Example:
         >>> JointGoal("close", "white_cabinet_1_bottom_region")
@@ -236,14 +237,28 @@ class JointGoal:
     target: str
 
 
-Goal = PlaceGoal | JointGoal
-_FIRST, _LAST = ("turnon",), ("close",)
+@dataclass(frozen=True)
+class PushGoal:
+    """Slide ``obj`` over the table into region ``target`` (an ``On`` goal whose object is too wide and too
+    flat to grasp: a plate).
+
+    Example:
+        >>> PushGoal("plate_1", "main_table_stove_front_region")
+        PushGoal(obj='plate_1', target='main_table_stove_front_region')
+    """
+
+    obj: str
+    target: str
+
+
+Goal = PlaceGoal | JointGoal | PushGoal
+_FIRST, _LAST = ("turnon", "open"), ("close",)
 
 
 def parse_goals(goal_state: list[list[str]]) -> list[Goal]:
-    """Sub-goals from a parsed BDDL ``goal_state``, in execution order: knobs first, then the
+    """Sub-goals from a parsed BDDL ``goal_state``, in execution order: knobs and opening first, then the
     pick-and-places, then closing (so a drawer is closed after something was put in it). Raise
-    ``NotImplementedError`` for predicates the expert cannot do (e.g. ``Open``).
+    ``NotImplementedError`` for predicates the expert cannot do (e.g. ``Turnoff``).
 
     Example:
         >>> parse_goals([["close", "cab_region"], ["in", "bowl_1", "cab_region"], ["turnon", "stove_1"]])
@@ -281,7 +296,8 @@ def parse_place_goals(goal_state: list[list[str]]) -> list[PlaceGoal]:
 
 
 class Phase(enum.Enum):
-    """Phases of one pick-and-place, or of one push (a knob turned, a drawer closed)."""
+    """Phases of one pick-and-place, of one push (a knob turned, a drawer opened or closed), or of one
+    slide (a plate pushed over the table)."""
 
     APPROACH = "approach"
     DESCEND = "descend"
@@ -293,10 +309,15 @@ class Phase(enum.Enum):
     RETREAT = "retreat"
     PUSH_APPROACH = "push_approach"
     PUSH_DESCEND = "push_descend"
+    PUSH_REACH = "push_reach"
     PUSH_GRASP = "push_grasp"
     PUSH = "push"
     PUSH_RELEASE = "push_release"
     PUSH_RETREAT = "push_retreat"
+    SLIDE_APPROACH = "slide_approach"
+    SLIDE_DESCEND = "slide_descend"
+    SLIDE = "slide"
+    SLIDE_RETREAT = "slide_retreat"
     DONE = "done"
 
 
@@ -328,6 +349,8 @@ class ExpertConfig:
     """Margin of the carried object's bottom above every obstacle while transporting."""
     push_speed: float = 0.05
     """Largest commanded displacement per step while pushing a knob or a drawer."""
+    slide_speed: float = 0.03
+    """Largest commanded displacement per step while sliding an object over the table (a plate)."""
     min_lift: float = 0.05
     """The eef rises at least this much after a grasp (the grasp check needs 3 cm)."""
     max_lift: float = 0.4
@@ -387,6 +410,7 @@ class ScriptedExpert:
         self.phase = Phase.DONE
         self._goal_idx = 0
         self._bad_grasps: list[np.ndarray] = []
+        self._tilted = False  # the hand was turned sideways (a handle) and must be top-down again
 
     @property
     def gave_up(self) -> bool:
@@ -410,6 +434,10 @@ class ScriptedExpert:
         """Current eef (grip site) position and rotation matrix."""
         site = self._eef_site
         return self._data.site_xpos[site].copy(), self._data.site_xmat[site].reshape(3, 3).copy()
+
+    def _tilt(self) -> float:
+        """Angle (rad) between the fingers' direction and straight down."""
+        return float(np.arccos(np.clip(-self._eef()[1][2, 2], -1.0, 1.0)))
 
     def _eef_yaw(self) -> float:
         closing = self._eef()[1][:, 0]
@@ -440,21 +468,54 @@ class ScriptedExpert:
         self._finger_qpos = np.asarray(
             [model.jnt_qposadr[model.joint(j).id] for j in robot.gripper.joints], dtype=int
         )
-        robot_root = model.body(robot.robot_model.root_body).id
-        self._robot_bodies = _subtree_bodies(model, robot_root)
+        self._robot_root = model.body(robot.robot_model.root_body).id
+        self._robot_bodies = _subtree_bodies(model, self._robot_root)
         names = list(base.objects_dict) + list(base.fixtures_dict)
         self._body_sets = {n: _subtree_bodies(model, base.obj_body_id[n]) for n in names}
         self._geoms = {n: _collision_geoms(model, b) for n, b in self._body_sets.items()}
+        self.goals = self._expand_goals(self.goals)
         self._offsets = self._spread_shared_targets()
         for g in self.goals:  # fail now, not halfway through the episode
             if isinstance(g, JointGoal):
                 j = self._joint_of(g.target)
-                if g.predicate == "close" and model.jnt_type[j] != 2:  # mjJNT_SLIDE
+                if g.predicate in ("open", "close") and model.jnt_type[j] != 2:  # mjJNT_SLIDE
                     raise NotImplementedError(
-                        f"scripted expert: closing {g.target!r} (not a drawer) is not done"
+                        f"scripted expert: {g.predicate} {g.target!r} (not a drawer) is not done"
                     )
         self._goal_idx = 0
+        self._tilted = False
         self._start_goal()
+
+    def _expand_goals(self, goals: list[Goal]) -> list[Goal]:
+        """The goals the scene needs beyond the parsed ones: a drawer that something goes ``in`` is opened
+        first (LIBERO-Goal "open the top drawer and put the bowl inside" only states the ``In``; an open
+        drawer is skipped when its turn comes), and an ``on`` goal whose object is a plate (too wide to
+        grasp across, too flat for a rim grasp) on a table region becomes a :class:`PushGoal`."""
+        base, out, opens = self._base, [], []
+        for g in goals:
+            if not isinstance(g, PlaceGoal):
+                out.append(g)
+            elif g.predicate == "in" and getattr(base.object_sites_dict.get(g.target), "joints", None):
+                opens.append(JointGoal("open", g.target))
+                out.append(g)
+            elif g.predicate == "on" and self._is_pushed(g):
+                out.append(PushGoal(g.obj, g.target))
+            else:
+                out.append(g)
+        opens = [g for g in dict.fromkeys(opens) if g not in out]
+        first = [g for g in out if isinstance(g, JointGoal) and g.predicate in _FIRST]
+        return first + opens + out[len(first) :]
+
+    def _is_pushed(self, goal: PlaceGoal) -> bool:
+        """Whether ``goal`` (``on``) slides its object instead of carrying it: a flat object (under 3 cm)
+        wider than the open fingers both ways, going to a region on the surface it stands on."""
+        if goal.target not in self._base.object_sites_dict or not len(self._geoms.get(goal.obj, ())):
+            return False
+        pts = self._points(goal.obj).reshape(-1, 3)
+        width = float(np.ptp(pts[:, :2], axis=0).min())
+        region_z = float(self._base.sim.data.get_site_xpos(goal.target)[2])
+        flat = np.ptp(pts[:, 2]) < 0.03 and width > _MAX_OPEN_WIDTH
+        return bool(flat and abs(region_z - pts[:, 2].min()) < 0.03)
 
     def _spread_shared_targets(self) -> dict[PlaceGoal, np.ndarray]:
         """Side-by-side spots for objects that go to the same region (two moka pots on one stove
@@ -487,9 +548,13 @@ class ScriptedExpert:
         if isinstance(goal, PlaceGoal):
             self._set_phase(Phase.APPROACH)
             self._grasp = self._plan_grasp(goal.obj)
+        elif isinstance(goal, PushGoal):
+            self._set_phase(Phase.SLIDE_APPROACH)
         else:
-            self._push = self._plan_knob(goal) if goal.predicate == "turnon" else self._plan_close(goal)
-            if self._push.done():  # already so (the stove starts on in some LIBERO-10 scenes)
+            plan = {"turnon": self._plan_knob, "open": self._plan_open, "close": self._plan_close}
+            self._push = plan[goal.predicate](goal)
+            # already so (the stove starts on in some LIBERO-10 scenes, a drawer may start open)
+            if (self._push.holds or self._push.done)():
                 self._goal_idx += 1
                 self._start_goal()
                 return
@@ -698,9 +763,12 @@ class ScriptedExpert:
         return False
 
     # ---- control ----
-    def _servo(self, target: np.ndarray, yaw: float, gripper: float, max_speed: float) -> np.ndarray:
-        """Action that moves the eef toward ``target`` / ``yaw`` by at most ``max_speed``."""
-        pos, rot = self._eef()
+    def _servo(
+        self, target: np.ndarray, yaw: float, gripper: float, max_speed: float, rot: np.ndarray | None = None
+    ) -> np.ndarray:
+        """Action that moves the eef toward ``target`` / ``yaw`` (top-down; or toward the orientation
+        ``rot`` when given, e.g. a hand held sideways at a drawer handle) by at most ``max_speed``."""
+        pos, eef_rot = self._eef()
         err = target - pos
         delta = self.config.pos_gain * err
         norm = np.linalg.norm(delta)
@@ -708,7 +776,8 @@ class ScriptedExpert:
             delta = delta * (max_speed / norm)
         elif np.linalg.norm(err) > 0.002 and norm < self.config.min_command:
             delta = delta * (min(self.config.min_command, max_speed) / norm)  # beat friction near the goal
-        rot_err = _mat_to_axis_angle(_rot_z(yaw) @ _R_DOWN @ rot.T) * self.config.rot_gain
+        goal_rot = _rot_z(yaw) @ _R_DOWN if rot is None else rot
+        rot_err = _mat_to_axis_angle(goal_rot @ eef_rot.T) * self.config.rot_gain
         action = np.concatenate([delta / _POS_SCALE, rot_err / _ROT_SCALE, [gripper]])
         return np.clip(action, -1.0, 1.0)
 
@@ -743,7 +812,11 @@ class ScriptedExpert:
         target = np.array([g.pos[0], g.pos[1], safe_z])
         if np.linalg.norm(target[:2] - pos[:2]) > 0.03 and pos[2] < safe_z - 0.02:
             target = np.array([pos[0], pos[1], safe_z])  # rise first, then move over
-        if self._reached(np.array([g.pos[0], g.pos[1], safe_z]), g.yaw, tol=0.015) or self._timed_out():
+        reached = self._reached(np.array([g.pos[0], g.pos[1], safe_z]), g.yaw, tol=0.015)
+        if self._tilted and reached:  # the hand comes from a sideways push (a handle): level it first
+            reached = self._tilt() < self.config.yaw_tol
+        if reached or self._timed_out():
+            self._tilted = False
             self._set_phase(Phase.DESCEND)
         return self._servo(target, g.yaw, GRIPPER_OPEN, cfg.max_speed)
 
@@ -947,6 +1020,78 @@ class ScriptedExpert:
         yaw = _yaw_for_closing_axis(np.array([-push[1], push[0]]), self._eef_yaw())
         return _PushPlan(start, target, closed, yaw, lambda: yaw)
 
+    def _plan_open(self, goal: JointGoal) -> _PushPlan:
+        """Open a drawer (slide joint): grasp its handle bar from the front, the hand level and pointing
+        into the drawer, the fingers closing across the bar, and pull along the slide axis until the joint
+        is past LIBERO's "open" threshold."""
+        model, data = self._model, self._data
+        j = self._joint_of(goal.target)
+        if model.jnt_type[j] != 2:  # mjJNT_SLIDE
+            raise NotImplementedError(f"scripted expert: opening {goal.target!r} (not a drawer) is not done")
+        sign, threshold = self._open_threshold(goal.target)
+        lo, hi = model.jnt_range[j] if model.jnt_limited[j] else (-np.inf, np.inf)
+        goal_q = float(np.clip(threshold + 0.01 * sign, lo + 0.004, hi - 0.004))
+        out = data.xaxis[j].copy() * sign  # the drawer front moves along this as the drawer opens
+        out[2] = 0.0
+        out /= np.linalg.norm(out)
+        corners = self._body_corners(int(model.jnt_bodyid[j]))
+        front = (corners @ out).max(1)
+        bar = corners[front > front.max() - 0.004].reshape(-1, 3)  # the handle's front-most geoms
+        grip = 0.5 * (bar.max(0) + bar.min(0))
+        side = np.array([-out[1], out[0], 0.0])
+        across = np.array([0.0, 0.0, 1.0]) if np.ptp(bar[:, 2]) < np.ptp(bar @ side) else side
+        rot = self._hand_rot(-out, across)
+        start = grip + out * 0.08  # in front of the handle, at its height
+
+        def target() -> np.ndarray:
+            pos, _ = self._eef()
+            return grip + out * (max(float((pos - grip) @ out), 0.0) + 0.05)
+
+        def past(q_at: float) -> Callable[[], bool]:
+            return lambda: (self._qpos(j) - q_at) * sign > 0
+
+        # back off out of the handle, and toward the robot: turning the hand down again where the handle
+        # was can stretch the arm straight (the elbow at its limit, OSC then stalls)
+        home = self._data.xpos[self._robot_root][:2] - grip[:2]
+        home = np.array([*(home / np.linalg.norm(home)), 0.0])
+        back_off = out * 0.07 + home * 0.1 + np.array([0.0, 0.0, 0.03])
+        yaw = self._eef_yaw()
+        return _PushPlan(
+            start, target, past(goal_q), yaw, lambda: yaw, grasp=True, rot=rot, reach=grip,
+            back_off=back_off, holds=past(threshold),
+        )  # fmt: skip
+
+    def _open_threshold(self, target: str) -> tuple[float, float]:
+        """``(sign, q)``: the joint value past which LIBERO calls ``target`` open, and the direction (+1:
+        opening raises the joint value), from the object's ``default_open_ranges``."""
+        base = self._base
+        site = base.object_sites_dict.get(target)
+        obj = base.get_object(site.parent_name if site is not None else target)
+        art = obj.object_properties["articulation"]
+        opened, closed = art["default_open_ranges"], art["default_close_ranges"]
+        sign = 1.0 if np.mean(opened) > np.mean(closed) else -1.0
+        return sign, float(min(opened) if sign > 0 else max(opened))
+
+    def _hand_rot(self, approach: np.ndarray, closing: np.ndarray) -> np.ndarray:
+        """Grip-site orientation whose z axis (the fingers' direction) is ``approach`` and whose x axis (the
+        closing axis) is ``closing`` up to sign: the sign that turns the hand least from where it is."""
+        _, now = self._eef()
+        best = None
+        for x in (closing, -closing):
+            rot = np.stack([x, np.cross(approach, x), approach], axis=1)
+            turn = float(np.linalg.norm(_mat_to_axis_angle(rot @ now.T)))
+            if best is None or turn < best[0]:
+                best = (turn, rot)
+        return best[1]
+
+    def _push_aligned(self, target: np.ndarray) -> bool:
+        """Whether the eef is at ``target`` with the orientation the push starts with."""
+        p = self._push
+        if p.rot is None:
+            return self._reached(target, p.yaw, tol=0.015)
+        turn = float(np.linalg.norm(_mat_to_axis_angle(p.rot @ self._eef()[1].T)))
+        return self._reached(target, tol=0.015) and turn < 2.0 * self.config.yaw_tol
+
     def _push_gripper(self) -> float:
         return GRIPPER_OPEN if self._push.grasp else GRIPPER_CLOSE
 
@@ -959,9 +1104,9 @@ class ScriptedExpert:
         target = above
         if np.linalg.norm(above[:2] - pos[:2]) > 0.03 and pos[2] < safe_z - 0.02:
             target = np.array([pos[0], pos[1], safe_z])
-        if self._reached(above, p.yaw, tol=0.015) or self._timed_out():
+        if self._push_aligned(above) or self._timed_out():
             self._set_phase(Phase.PUSH_DESCEND)
-        return self._servo(target, p.yaw, self._push_gripper(), cfg.max_speed)
+        return self._servo(target, p.yaw, self._push_gripper(), cfg.max_speed, p.rot)
 
     def _act_push_descend(self, goal: JointGoal) -> np.ndarray:
         cfg, p = self.config, self._push
@@ -969,32 +1114,121 @@ class ScriptedExpert:
         speed = cfg.fine_speed if pos[2] - p.start[2] < 0.03 else cfg.max_speed
         stuck = self._z_stalled(pos[2]) and pos[2] - p.start[2] < 0.02
         if self._reached(p.start, tol=0.006) or stuck or self._timed_out():
-            self._set_phase(Phase.PUSH_GRASP if p.grasp else Phase.PUSH)
-        return self._servo(p.start, p.yaw, self._push_gripper(), speed)
+            nxt = Phase.PUSH_REACH if p.reach is not None else Phase.PUSH_GRASP if p.grasp else Phase.PUSH
+            self._set_phase(nxt)
+        return self._servo(p.start, p.yaw, self._push_gripper(), speed, p.rot)
+
+    def _act_push_reach(self, goal: JointGoal) -> np.ndarray:
+        """Move in from the start to the handle (the fingers open around it)."""
+        p = self._push
+        if self._reached(p.reach, tol=0.006) or self._phase_steps > self.config.phase_timeout // 2:
+            self._set_phase(Phase.PUSH_GRASP)
+        return self._servo(p.reach, p.yaw, GRIPPER_OPEN, self.config.fine_speed, p.rot)
 
     def _act_push_grasp(self, goal: JointGoal) -> np.ndarray:
+        p = self._push
         if self._phase_steps >= self.config.grasp_max_steps // 2:
             self._set_phase(Phase.PUSH)
-        return self._servo(self._push.start, self._push.yaw, GRIPPER_CLOSE, self.config.fine_speed)
+        hold = p.start if p.reach is None else p.reach
+        return self._servo(hold, p.yaw, GRIPPER_CLOSE, self.config.fine_speed, p.rot)
 
     def _act_push(self, goal: JointGoal) -> np.ndarray:
         p = self._push
         if p.done() or self._timed_out():
             self._set_phase(Phase.PUSH_RELEASE if p.grasp else Phase.PUSH_RETREAT)
-            self._retreat = self._eef()[0] + np.array([0.0, 0.0, 0.08])
-        return self._servo(p.target(), p.push_yaw(), GRIPPER_CLOSE, self.config.push_speed)
+            back_off = np.array([0.0, 0.0, 0.08]) if p.back_off is None else p.back_off
+            self._retreat = self._eef()[0] + back_off
+        return self._servo(p.target(), p.push_yaw(), GRIPPER_CLOSE, self.config.push_speed, p.rot)
 
     def _act_push_release(self, goal: JointGoal) -> np.ndarray:
         pos, _ = self._eef()
         if self._phase_steps >= self.config.release_steps:
             self._set_phase(Phase.PUSH_RETREAT)
-        return self._servo(pos, self._eef_yaw(), GRIPPER_OPEN, 0.0)
+        return self._servo(pos, self._eef_yaw(), GRIPPER_OPEN, 0.0, self._push.rot)
 
     def _act_push_retreat(self, goal: JointGoal) -> np.ndarray:
         if self._reached(self._retreat, tol=0.02) or self._timed_out():
+            self._tilted = self._push.rot is not None
             self._goal_idx += 1
             self._start_goal()
-        return self._servo(self._retreat, self._eef_yaw(), self._push_gripper(), self.config.max_speed)
+        p = self._push
+        return self._servo(self._retreat, self._eef_yaw(), self._push_gripper(), self.config.max_speed, p.rot)
+
+    # ---- slides: a plate pushed over the table ----
+    def _slide_dir(self, goal: PushGoal) -> tuple[np.ndarray, np.ndarray]:
+        """The object's centre (xy) and the unit xy direction from it to the region's centre."""
+        obj_xy = self._body_pos(goal.obj)[:2]
+        to_goal = self._base.sim.data.get_site_xpos(goal.target)[:2] - obj_xy
+        return obj_xy, to_goal / max(float(np.linalg.norm(to_goal)), 1e-9)
+
+    def _slide_z(self, goal: PushGoal) -> float:
+        """Eef height with the closed fingertips pressing 2 mm into the object's floor (a plate's middle disc): any higher, they ride up the rim's inner slope and over it."""
+        corners = self._points(goal.obj)
+        mid = np.linalg.norm(corners[..., :2].mean(1) - self._body_pos(goal.obj)[:2], axis=1) < 0.02
+        floor = corners[mid][..., 2].max() if mid.any() else corners[..., 2].max()
+        return float(floor) + _FINGER_BELOW_EEF - 0.002
+
+    def _slid_in(self, goal: PushGoal, margin: float = 0.015) -> bool:
+        """Whether the object's centre is inside the region's box shrunk by ``margin`` (LIBERO's ``On`` a
+        region checks the centre within the box)."""
+        data, site = self._base.sim.data, self._base.object_sites_dict[goal.target]
+        half = np.asarray(site.size, dtype=float)[:2]
+        offset = self._body_pos(goal.obj) - data.get_site_xpos(goal.target)
+        local = data.get_site_xmat(goal.target).T @ offset
+        return bool(np.all(np.abs(local[:2]) < np.maximum(half - margin, 0.5 * half)))
+
+    def _act_slide_approach(self, goal: PushGoal) -> np.ndarray:
+        """Over the object's centre, the closed fingers' closing axis along the push (the palm, 21 cm
+        along that axis, then sweeps only the push's own path)."""
+        cfg = self.config
+        pos, _ = self._eef()
+        if self._phase_steps == 1:
+            self._slide_yaw = _yaw_for_closing_axis(self._slide_dir(goal)[1], self._eef_yaw())
+        obj_xy, _ = self._slide_dir(goal)
+        top = self._obstacle_top(goal.obj, pos[:2], obj_xy, _FINGER_REACH)
+        safe_z = max(self._slide_z(goal) + cfg.hover, top + _FINGER_BELOW_EEF + 0.03)
+        above = np.array([obj_xy[0], obj_xy[1], safe_z])
+        target = above
+        if np.linalg.norm(above[:2] - pos[:2]) > 0.03 and pos[2] < safe_z - 0.02:
+            target = np.array([pos[0], pos[1], safe_z])
+        if self._reached(above, self._slide_yaw, tol=0.015) or self._timed_out():
+            self._set_phase(Phase.SLIDE_DESCEND)
+        return self._servo(target, self._slide_yaw, GRIPPER_CLOSE, cfg.max_speed)
+
+    def _act_slide_descend(self, goal: PushGoal) -> np.ndarray:
+        """Down into the object (inside a plate's rim)."""
+        cfg = self.config
+        pos, _ = self._eef()
+        obj_xy, _ = self._slide_dir(goal)
+        target = np.array([obj_xy[0], obj_xy[1], self._slide_z(goal)])
+        speed = cfg.fine_speed if pos[2] - target[2] < 0.03 else cfg.max_speed
+        if self._reached(target, tol=0.006) or self._z_stalled(pos[2]) or self._timed_out():
+            self._set_phase(Phase.SLIDE)
+        return self._servo(target, self._slide_yaw, GRIPPER_CLOSE, speed)
+
+    def _act_slide(self, goal: PushGoal) -> np.ndarray:
+        """Drive the fingers toward a point ahead of the object's centre: from inside the rim they push its
+        far side, and the object follows the hand like a ring dragged by a hook (it re-centres itself)."""
+        obj_xy, u = self._slide_dir(goal)
+        pos, _ = self._eef()
+        lost = np.linalg.norm(pos[:2] - obj_xy) > 0.07  # the hand slipped out over the rim
+        if self._slid_in(goal) or lost or self._phase_steps > 2 * self.config.phase_timeout:
+            self._set_phase(Phase.SLIDE_RETREAT)
+            self._retreat = pos + np.array([0.0, 0.0, 0.08])
+            self._slide_lost = bool(lost and not self._slid_in(goal))
+        radius = float(np.linalg.norm(self._points(goal.obj)[..., :2] - obj_xy, axis=-1).max())
+        target = np.array([*(obj_xy + u * radius), self._slide_z(goal)])  # the far rim: press on it
+        return self._servo(target, self._slide_yaw, GRIPPER_CLOSE, self.config.slide_speed)
+
+    def _act_slide_retreat(self, goal: PushGoal) -> np.ndarray:
+        if self._reached(self._retreat, tol=0.02) or self._timed_out():
+            self._retries += 1
+            if self._slide_lost and self._retries <= self.config.max_retries:
+                self._set_phase(Phase.SLIDE_APPROACH)  # try again from the object's new place
+            else:
+                self._goal_idx += 1
+                self._start_goal()
+        return self._servo(self._retreat, self._slide_yaw, GRIPPER_CLOSE, self.config.max_speed)
 
 
 @dataclass
@@ -1005,6 +1239,10 @@ class _PushPlan:
     yaw: float  # hand yaw on the way to the start
     push_yaw: Callable[[], float]  # live hand yaw while pushing (a twist changes it)
     grasp: bool = False  # grasp at the start, push (twist) holding, then release
+    rot: np.ndarray | None = None  # hand orientation throughout, instead of top-down at `yaw` (a handle)
+    reach: np.ndarray | None = None  # where the hand moves in from `start` before it grasps (a handle)
+    back_off: np.ndarray | None = None  # retreat displacement after the push (default: 8 cm up)
+    holds: Callable[[], bool] | None = None  # the goal already holds: skip it (default: `done`)
 
 
 def _axis_rotation(axis: np.ndarray, angle: float) -> np.ndarray:
