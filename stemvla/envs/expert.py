@@ -1155,18 +1155,50 @@ class ScriptedExpert:
         return self._servo(self._retreat, self._eef_yaw(), self._push_gripper(), self.config.max_speed, p.rot)
 
     # ---- slides: a plate pushed over the table ----
-    def _slide_dir(self, goal: PushGoal) -> tuple[np.ndarray, np.ndarray]:
-        """The object's centre (xy) and the unit xy direction from it to the region's centre."""
+    def _slide_dir(self, goal: PushGoal) -> tuple[np.ndarray, np.ndarray, float]:
+        """The object's centre (xy), the unit xy direction from it to the region's centre, and the
+        object's radius (xy)."""
         obj_xy = self._body_pos(goal.obj)[:2]
         to_goal = self._base.sim.data.get_site_xpos(goal.target)[:2] - obj_xy
-        return obj_xy, to_goal / max(float(np.linalg.norm(to_goal)), 1e-9)
+        radius = float(np.linalg.norm(self._points(goal.obj)[..., :2] - obj_xy, axis=-1).max())
+        return obj_xy, to_goal / max(float(np.linalg.norm(to_goal)), 1e-9), radius
 
     def _slide_z(self, goal: PushGoal) -> float:
-        """Eef height with the closed fingertips pressing 2 mm into the object's floor (a plate's middle disc): any higher, they ride up the rim's inner slope and over it."""
-        corners = self._points(goal.obj)
-        mid = np.linalg.norm(corners[..., :2].mean(1) - self._body_pos(goal.obj)[:2], axis=1) < 0.02
-        floor = corners[mid][..., 2].max() if mid.any() else corners[..., 2].max()
-        return float(floor) + _FINGER_BELOW_EEF - 0.002
+        """Eef height with the closed fingertips 4 mm above the object's support: they meet a plate's rim
+        edge, and the palm (3.8 cm above the fingertips) passes over the plate."""
+        bottom = float(self._points(goal.obj)[..., 2].min())
+        return bottom + _FINGER_BELOW_EEF + 0.004
+
+    def _slide_contact(self, goal: PushGoal, offset: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Eef xy behind the object, the closed fingers' side (1.1 cm from the eef) 4 mm off the object's
+        edge, and the push direction: from the region through the object's centre, turned by ``offset``
+        rad (default: the current plan's) when the spot straight behind has no room for the hand."""
+        obj_xy, u, radius = self._slide_dir(goal)
+        turn = self._slide_offset if offset is None else offset
+        c, s = np.cos(turn), np.sin(turn)
+        v = np.array([c * u[0] - s * u[1], s * u[0] + c * u[1]])
+        return obj_xy - v * (radius + 0.011 + 0.004), v
+
+    def _slide_plan(self, goal: PushGoal, max_offset: float = 1.05) -> tuple[float, float]:
+        """``(offset, yaw)``: the push direction nearest the region whose spot behind the object has room
+        for the hand, and a hand yaw there (the closing axis, the palm's 21 cm side, across the push or
+        turned up to 60 degrees: parallel to a cabinet's front, say). A round object pushed off-line heads
+        back for the region as the plan is redone on the way."""
+        z = self._slide_z(goal)
+        best = None
+        steps = [k * 0.17 for k in range(1, 7) if k * 0.17 <= max_offset + 1e-6]
+        for off in [0.0] + [sign * k for k in steps for sign in (1.0, -1.0)]:
+            xy, v = self._slide_contact(goal, off)
+            for turn in (0.0, 0.26, -0.26, 0.52, -0.52, 0.79, -0.79, 1.05, -1.05):
+                c, s = np.cos(turn), np.sin(turn)
+                axis = np.array([-v[1] * c - v[0] * s, v[0] * c - v[1] * s])
+                yaw = _yaw_for_closing_axis(axis, self._eef_yaw())
+                hits = self._hand_hits(_Grasp(np.array([xy[0], xy[1], z]), yaw), goal.obj)
+                if hits == 0:
+                    return off, yaw
+                if best is None or hits < best[0]:
+                    best = (hits, off, yaw)
+        return best[1], best[2]
 
     def _slid_in(self, goal: PushGoal, margin: float = 0.015) -> bool:
         """Whether the object's centre is inside the region's box shrunk by ``margin`` (LIBERO's ``On`` a
@@ -1178,16 +1210,15 @@ class ScriptedExpert:
         return bool(np.all(np.abs(local[:2]) < np.maximum(half - margin, 0.5 * half)))
 
     def _act_slide_approach(self, goal: PushGoal) -> np.ndarray:
-        """Over the object's centre, the closed fingers' closing axis along the push (the palm, 21 cm
-        along that axis, then sweeps only the push's own path)."""
+        """Over the spot behind the object, fingers closed."""
         cfg = self.config
         pos, _ = self._eef()
         if self._phase_steps == 1:
-            self._slide_yaw = _yaw_for_closing_axis(self._slide_dir(goal)[1], self._eef_yaw())
-        obj_xy, _ = self._slide_dir(goal)
-        top = self._obstacle_top(goal.obj, pos[:2], obj_xy, _FINGER_REACH)
+            self._slide_offset, self._slide_yaw = self._slide_plan(goal)
+        xy, _ = self._slide_contact(goal)
+        top = self._obstacle_top(goal.obj, pos[:2], xy, _FINGER_REACH)
         safe_z = max(self._slide_z(goal) + cfg.hover, top + _FINGER_BELOW_EEF + 0.03)
-        above = np.array([obj_xy[0], obj_xy[1], safe_z])
+        above = np.array([xy[0], xy[1], safe_z])
         target = above
         if np.linalg.norm(above[:2] - pos[:2]) > 0.03 and pos[2] < safe_z - 0.02:
             target = np.array([pos[0], pos[1], safe_z])
@@ -1196,28 +1227,31 @@ class ScriptedExpert:
         return self._servo(target, self._slide_yaw, GRIPPER_CLOSE, cfg.max_speed)
 
     def _act_slide_descend(self, goal: PushGoal) -> np.ndarray:
-        """Down into the object (inside a plate's rim)."""
         cfg = self.config
         pos, _ = self._eef()
-        obj_xy, _ = self._slide_dir(goal)
-        target = np.array([obj_xy[0], obj_xy[1], self._slide_z(goal)])
+        xy, _ = self._slide_contact(goal)
+        target = np.array([xy[0], xy[1], self._slide_z(goal)])
         speed = cfg.fine_speed if pos[2] - target[2] < 0.03 else cfg.max_speed
         if self._reached(target, tol=0.006) or self._z_stalled(pos[2]) or self._timed_out():
             self._set_phase(Phase.SLIDE)
         return self._servo(target, self._slide_yaw, GRIPPER_CLOSE, speed)
 
     def _act_slide(self, goal: PushGoal) -> np.ndarray:
-        """Drive the fingers toward a point ahead of the object's centre: from inside the rim they push its
-        far side, and the object follows the hand like a ring dragged by a hook (it re-centres itself)."""
-        obj_xy, u = self._slide_dir(goal)
+        """Push toward the region: the eef target stays on the line from the region through the object's
+        centre (so a round object keeps heading for the region), 3 cm past the contact spot."""
+        obj_xy, u, radius = self._slide_dir(goal)
         pos, _ = self._eef()
-        lost = np.linalg.norm(pos[:2] - obj_xy) > 0.07  # the hand slipped out over the rim
+        lost = np.linalg.norm(pos[:2] - obj_xy) > radius + 0.05  # the object got away from the hand
         if self._slid_in(goal) or lost or self._phase_steps > 2 * self.config.phase_timeout:
             self._set_phase(Phase.SLIDE_RETREAT)
             self._retreat = pos + np.array([0.0, 0.0, 0.08])
             self._slide_lost = bool(lost and not self._slid_in(goal))
-        radius = float(np.linalg.norm(self._points(goal.obj)[..., :2] - obj_xy, axis=-1).max())
-        target = np.array([*(obj_xy + u * radius), self._slide_z(goal)])  # the far rim: press on it
+        if self._slide_offset and self._phase_steps % 5 == 0:  # room behind it now? turn toward the region
+            off, yaw = self._slide_plan(goal, abs(self._slide_offset) - 0.17)
+            if abs(off) < abs(self._slide_offset) and abs(yaw - self._slide_yaw) < 0.3:
+                self._slide_offset = off
+        xy, v = self._slide_contact(goal)
+        target = np.array([*(xy + v * 0.03), self._slide_z(goal)])
         return self._servo(target, self._slide_yaw, GRIPPER_CLOSE, self.config.slide_speed)
 
     def _act_slide_retreat(self, goal: PushGoal) -> np.ndarray:
