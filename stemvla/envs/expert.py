@@ -235,23 +235,13 @@ class JointGoal:
 
     predicate: str
     target: str
+    room: float = field(default=0.0, repr=False)
+    """``open`` only: pull the drawer out this far (m) instead of past LIBERO's "open" threshold (a
+    drawer opened for an ``In`` goal: just enough for the object, so the drawer front stays out of the
+    hand's way while it picks the object from in front of the cabinet)."""
 
 
-@dataclass(frozen=True)
-class PushGoal:
-    """Slide ``obj`` over the table into region ``target`` (an ``On`` goal whose object is too wide and too
-    flat to grasp: a plate).
-
-    Example:
-        >>> PushGoal("plate_1", "main_table_stove_front_region")
-        PushGoal(obj='plate_1', target='main_table_stove_front_region')
-    """
-
-    obj: str
-    target: str
-
-
-Goal = PlaceGoal | JointGoal | PushGoal
+Goal = PlaceGoal | JointGoal
 _FIRST, _LAST = ("turnon", "open"), ("close",)
 
 
@@ -296,8 +286,7 @@ def parse_place_goals(goal_state: list[list[str]]) -> list[PlaceGoal]:
 
 
 class Phase(enum.Enum):
-    """Phases of one pick-and-place, of one push (a knob turned, a drawer opened or closed), or of one
-    slide (a plate pushed over the table)."""
+    """Phases of one pick-and-place, or of one push (a knob turned, a drawer opened or closed)."""
 
     APPROACH = "approach"
     DESCEND = "descend"
@@ -314,10 +303,6 @@ class Phase(enum.Enum):
     PUSH = "push"
     PUSH_RELEASE = "push_release"
     PUSH_RETREAT = "push_retreat"
-    SLIDE_APPROACH = "slide_approach"
-    SLIDE_DESCEND = "slide_descend"
-    SLIDE = "slide"
-    SLIDE_RETREAT = "slide_retreat"
     DONE = "done"
 
 
@@ -349,8 +334,6 @@ class ExpertConfig:
     """Margin of the carried object's bottom above every obstacle while transporting."""
     push_speed: float = 0.05
     """Largest commanded displacement per step while pushing a knob or a drawer."""
-    slide_speed: float = 0.03
-    """Largest commanded displacement per step while sliding an object over the table (a plate)."""
     min_lift: float = 0.05
     """The eef rises at least this much after a grasp (the grasp check needs 3 cm)."""
     max_lift: float = 0.4
@@ -411,6 +394,7 @@ class ScriptedExpert:
         self._goal_idx = 0
         self._bad_grasps: list[np.ndarray] = []
         self._tilted = False  # the hand was turned sideways (a handle) and must be top-down again
+        self._drawer_goals: set[PlaceGoal] = set()  # `in` an open drawer: placed where it sticks out
 
     @property
     def gave_up(self) -> bool:
@@ -489,17 +473,24 @@ class ScriptedExpert:
     def _expand_goals(self, goals: list[Goal]) -> list[Goal]:
         """The goals the scene needs beyond the parsed ones: a drawer that something goes ``in`` is opened
         first (LIBERO-Goal "open the top drawer and put the bowl inside" only states the ``In``; an open
-        drawer is skipped when its turn comes), and an ``on`` goal whose object is a plate (too wide to
-        grasp across, too flat for a rim grasp) on a table region becomes a :class:`PushGoal`."""
+        drawer is skipped when its turn comes). An ``on`` goal whose object is a plate (too wide to grasp
+        across, too flat for a rim grasp) going to a table region needs a push: not done, it raises."""
         base, out, opens = self._base, [], []
+        self._drawer_goals: set[PlaceGoal] = set()
         for g in goals:
             if not isinstance(g, PlaceGoal):
                 out.append(g)
             elif g.predicate == "in" and getattr(base.object_sites_dict.get(g.target), "joints", None):
-                opens.append(JointGoal("open", g.target))
+                depth = float(
+                    np.ptp(self._points(g.obj).reshape(-1, 3)[:, :2] @ self._drawer_out(g.target)[:2])
+                )
+                opens.append(JointGoal("open", g.target, room=depth + 0.035))
+                self._drawer_goals.add(g)
                 out.append(g)
             elif g.predicate == "on" and self._is_pushed(g):
-                out.append(PushGoal(g.obj, g.target))
+                raise NotImplementedError(
+                    f"scripted expert: pushing {g.obj!r} over the table to {g.target!r} is not done"
+                )
             else:
                 out.append(g)
         opens = [g for g in dict.fromkeys(opens) if g not in out]
@@ -548,8 +539,6 @@ class ScriptedExpert:
         if isinstance(goal, PlaceGoal):
             self._set_phase(Phase.APPROACH)
             self._grasp = self._plan_grasp(goal.obj)
-        elif isinstance(goal, PushGoal):
-            self._set_phase(Phase.SLIDE_APPROACH)
         else:
             plan = {"turnon": self._plan_knob, "open": self._plan_open, "close": self._plan_close}
             self._push = plan[goal.predicate](goal)
@@ -708,6 +697,8 @@ class ScriptedExpert:
     def _target_xy(self, goal: PlaceGoal) -> np.ndarray:
         """Where the carried object's centre must go."""
         base = self._base
+        if goal in self._drawer_goals:
+            return self._drawer_window_xy(goal)
         if goal.target in base.object_sites_dict:
             return base.sim.data.get_site_xpos(goal.target)[:2] + self._offsets.get(goal, 0.0)
         return self._body_pos(goal.target)[:2]
@@ -1024,16 +1015,16 @@ class ScriptedExpert:
         """Open a drawer (slide joint): grasp its handle bar from the front, the hand level and pointing
         into the drawer, the fingers closing across the bar, and pull along the slide axis until the joint
         is past LIBERO's "open" threshold."""
-        model, data = self._model, self._data
+        model = self._model
         j = self._joint_of(goal.target)
         if model.jnt_type[j] != 2:  # mjJNT_SLIDE
             raise NotImplementedError(f"scripted expert: opening {goal.target!r} (not a drawer) is not done")
         sign, threshold = self._open_threshold(goal.target)
         lo, hi = model.jnt_range[j] if model.jnt_limited[j] else (-np.inf, np.inf)
-        goal_q = float(np.clip(threshold + 0.01 * sign, lo + 0.004, hi - 0.004))
-        out = data.xaxis[j].copy() * sign  # the drawer front moves along this as the drawer opens
-        out[2] = 0.0
-        out /= np.linalg.norm(out)
+        goal_q = threshold + 0.01 * sign if goal.room <= 0 else sign * goal.room  # closed at q = 0
+        goal_q = float(np.clip(goal_q, lo + 0.004, hi - 0.004))
+        threshold = threshold if goal.room <= 0 else goal_q
+        out = self._drawer_out(goal.target)
         corners = self._body_corners(int(model.jnt_bodyid[j]))
         front = (corners @ out).max(1)
         bar = corners[front > front.max() - 0.004].reshape(-1, 3)  # the handle's front-most geoms
@@ -1060,6 +1051,29 @@ class ScriptedExpert:
             start, target, past(goal_q), yaw, lambda: yaw, grasp=True, rot=rot, reach=grip,
             back_off=back_off, holds=past(threshold),
         )  # fmt: skip
+
+    def _drawer_out(self, target: str) -> np.ndarray:
+        """Unit horizontal direction in which the drawer of region ``target`` opens."""
+        j = self._joint_of(target)
+        out = self._data.xaxis[j].copy() * self._open_threshold(target)[0]
+        out[2] = 0.0
+        return out / np.linalg.norm(out)
+
+    def _drawer_window_xy(self, goal: PlaceGoal) -> np.ndarray:
+        """Where an object goes in an open drawer: the region's centre moved along the slide to the middle
+        of the part that sticks out of the cabinet (between the cabinet's front, where the drawer front
+        is when closed, and the inside of the drawer front); the region's centre is under the cabinet."""
+        model = self._model
+        j = self._joint_of(goal.target)
+        sign, _ = self._open_threshold(goal.target)
+        out = self._drawer_out(goal.target)
+        corners = self._body_corners(int(model.jnt_bodyid[j]))
+        tall = np.ptp(corners[..., 2], axis=1) > 0.03  # the front panel and walls, not the handle
+        front = float((corners[tall] @ out).max())
+        cabinet_front = front - self._qpos(j) * sign  # closed at q = 0
+        middle = 0.5 * (cabinet_front + front - 0.015)  # the front panel and its inner wall: 1.5 cm
+        site = self._base.sim.data.get_site_xpos(goal.target)
+        return (site + out * (middle - float(site @ out)))[:2]
 
     def _open_threshold(self, target: str) -> tuple[float, float]:
         """``(sign, q)``: the joint value past which LIBERO calls ``target`` open, and the direction (+1:
@@ -1153,116 +1167,6 @@ class ScriptedExpert:
             self._start_goal()
         p = self._push
         return self._servo(self._retreat, self._eef_yaw(), self._push_gripper(), self.config.max_speed, p.rot)
-
-    # ---- slides: a plate pushed over the table ----
-    def _slide_dir(self, goal: PushGoal) -> tuple[np.ndarray, np.ndarray, float]:
-        """The object's centre (xy), the unit xy direction from it to the region's centre, and the
-        object's radius (xy)."""
-        obj_xy = self._body_pos(goal.obj)[:2]
-        to_goal = self._base.sim.data.get_site_xpos(goal.target)[:2] - obj_xy
-        radius = float(np.linalg.norm(self._points(goal.obj)[..., :2] - obj_xy, axis=-1).max())
-        return obj_xy, to_goal / max(float(np.linalg.norm(to_goal)), 1e-9), radius
-
-    def _slide_z(self, goal: PushGoal) -> float:
-        """Eef height with the closed fingertips 4 mm above the object's support: they meet a plate's rim
-        edge, and the palm (3.8 cm above the fingertips) passes over the plate."""
-        bottom = float(self._points(goal.obj)[..., 2].min())
-        return bottom + _FINGER_BELOW_EEF + 0.004
-
-    def _slide_contact(self, goal: PushGoal, offset: float | None = None) -> tuple[np.ndarray, np.ndarray]:
-        """Eef xy behind the object, the closed fingers' side (1.1 cm from the eef) 4 mm off the object's
-        edge, and the push direction: from the region through the object's centre, turned by ``offset``
-        rad (default: the current plan's) when the spot straight behind has no room for the hand."""
-        obj_xy, u, radius = self._slide_dir(goal)
-        turn = self._slide_offset if offset is None else offset
-        c, s = np.cos(turn), np.sin(turn)
-        v = np.array([c * u[0] - s * u[1], s * u[0] + c * u[1]])
-        return obj_xy - v * (radius + 0.011 + 0.004), v
-
-    def _slide_plan(self, goal: PushGoal, max_offset: float = 1.05) -> tuple[float, float]:
-        """``(offset, yaw)``: the push direction nearest the region whose spot behind the object has room
-        for the hand, and a hand yaw there (the closing axis, the palm's 21 cm side, across the push or
-        turned up to 60 degrees: parallel to a cabinet's front, say). A round object pushed off-line heads
-        back for the region as the plan is redone on the way."""
-        z = self._slide_z(goal)
-        best = None
-        steps = [k * 0.17 for k in range(1, 7) if k * 0.17 <= max_offset + 1e-6]
-        for off in [0.0] + [sign * k for k in steps for sign in (1.0, -1.0)]:
-            xy, v = self._slide_contact(goal, off)
-            for turn in (0.0, 0.26, -0.26, 0.52, -0.52, 0.79, -0.79, 1.05, -1.05):
-                c, s = np.cos(turn), np.sin(turn)
-                axis = np.array([-v[1] * c - v[0] * s, v[0] * c - v[1] * s])
-                yaw = _yaw_for_closing_axis(axis, self._eef_yaw())
-                hits = self._hand_hits(_Grasp(np.array([xy[0], xy[1], z]), yaw), goal.obj)
-                if hits == 0:
-                    return off, yaw
-                if best is None or hits < best[0]:
-                    best = (hits, off, yaw)
-        return best[1], best[2]
-
-    def _slid_in(self, goal: PushGoal, margin: float = 0.015) -> bool:
-        """Whether the object's centre is inside the region's box shrunk by ``margin`` (LIBERO's ``On`` a
-        region checks the centre within the box)."""
-        data, site = self._base.sim.data, self._base.object_sites_dict[goal.target]
-        half = np.asarray(site.size, dtype=float)[:2]
-        offset = self._body_pos(goal.obj) - data.get_site_xpos(goal.target)
-        local = data.get_site_xmat(goal.target).T @ offset
-        return bool(np.all(np.abs(local[:2]) < np.maximum(half - margin, 0.5 * half)))
-
-    def _act_slide_approach(self, goal: PushGoal) -> np.ndarray:
-        """Over the spot behind the object, fingers closed."""
-        cfg = self.config
-        pos, _ = self._eef()
-        if self._phase_steps == 1:
-            self._slide_offset, self._slide_yaw = self._slide_plan(goal)
-        xy, _ = self._slide_contact(goal)
-        top = self._obstacle_top(goal.obj, pos[:2], xy, _FINGER_REACH)
-        safe_z = max(self._slide_z(goal) + cfg.hover, top + _FINGER_BELOW_EEF + 0.03)
-        above = np.array([xy[0], xy[1], safe_z])
-        target = above
-        if np.linalg.norm(above[:2] - pos[:2]) > 0.03 and pos[2] < safe_z - 0.02:
-            target = np.array([pos[0], pos[1], safe_z])
-        if self._reached(above, self._slide_yaw, tol=0.015) or self._timed_out():
-            self._set_phase(Phase.SLIDE_DESCEND)
-        return self._servo(target, self._slide_yaw, GRIPPER_CLOSE, cfg.max_speed)
-
-    def _act_slide_descend(self, goal: PushGoal) -> np.ndarray:
-        cfg = self.config
-        pos, _ = self._eef()
-        xy, _ = self._slide_contact(goal)
-        target = np.array([xy[0], xy[1], self._slide_z(goal)])
-        speed = cfg.fine_speed if pos[2] - target[2] < 0.03 else cfg.max_speed
-        if self._reached(target, tol=0.006) or self._z_stalled(pos[2]) or self._timed_out():
-            self._set_phase(Phase.SLIDE)
-        return self._servo(target, self._slide_yaw, GRIPPER_CLOSE, speed)
-
-    def _act_slide(self, goal: PushGoal) -> np.ndarray:
-        """Push toward the region: the eef target stays on the line from the region through the object's
-        centre (so a round object keeps heading for the region), 3 cm past the contact spot."""
-        obj_xy, u, radius = self._slide_dir(goal)
-        pos, _ = self._eef()
-        lost = np.linalg.norm(pos[:2] - obj_xy) > radius + 0.05  # the object got away from the hand
-        if self._slid_in(goal) or lost or self._phase_steps > 2 * self.config.phase_timeout:
-            self._set_phase(Phase.SLIDE_RETREAT)
-            self._retreat = pos + np.array([0.0, 0.0, 0.08])
-            self._slide_lost = bool(lost and not self._slid_in(goal))
-        if self._slide_offset and self._phase_steps % 5 == 0:  # room behind it now? turn toward the region
-            off, yaw = self._slide_plan(goal, abs(self._slide_offset) - 0.17)
-            if abs(off) < abs(self._slide_offset) and abs(yaw - self._slide_yaw) < 0.3:
-                self._slide_offset = off
-        xy, v = self._slide_contact(goal)
-        target = np.array([*(xy + v * 0.03), self._slide_z(goal)])
-        return self._servo(target, self._slide_yaw, GRIPPER_CLOSE, self.config.slide_speed)
-
-    def _act_slide_retreat(self, goal: PushGoal) -> np.ndarray:
-        if self._reached(self._retreat, tol=0.02) or self._timed_out():
-            self._retries += 1
-            if self._slide_lost and self._retries <= self.config.max_retries:
-                self._set_phase(Phase.SLIDE_APPROACH)  # try again from the object's new place
-            else:
-                self._goal_idx += 1
-                self._start_goal()
-        return self._servo(self._retreat, self._slide_yaw, GRIPPER_CLOSE, self.config.max_speed)
 
 
 @dataclass

@@ -35,8 +35,13 @@ def test_parse_goals_orders_knobs_first_and_closing_last():
         PlaceGoal("in", "bowl_1", "cab_1_region"),
         JointGoal("close", "cab_1_region"),
     ]
-    with pytest.raises(NotImplementedError, match="Open"):
-        parse_goals([["Open", "cab_1_top_region"]])
+    with pytest.raises(NotImplementedError, match="Turnoff"):
+        parse_goals([["Turnoff", "stove_1"]])
+
+
+def test_parse_goals_opens_before_placing():
+    goals = parse_goals([["In", "bowl_1", "cab_1_top_region"], ["Open", "cab_1_middle_region"]])
+    assert goals == [JointGoal("open", "cab_1_middle_region"), PlaceGoal("in", "bowl_1", "cab_1_top_region")]
 
 
 def test_yaw_for_closing_axis_is_symmetric_and_near_current():
@@ -157,3 +162,75 @@ def test_drop_placement_releases_above_the_basket_rim_and_succeeds():
         env.close()
     assert gap is not None and success
     assert 0.005 < gap < 0.035, f"released {gap:.3f} m above the rim, asked 0.02"
+
+
+@pytest.mark.libero
+def test_expert_opens_the_middle_drawer_past_the_open_check():
+    """LIBERO-Goal task 0: the handle is grasped from the front and pulled; the joint ends past LIBERO's
+    "open" threshold (-0.14 on the wooden cabinet) and the task's own check holds."""
+    from stemvla.envs.expert import ScriptedExpert, load_init_states, make_expert_env, settle
+
+    env = make_expert_env("libero_goal", 0)
+    try:
+        settle(env, load_init_states("libero_goal", 0)[0])
+        expert = ScriptedExpert(env)
+        expert.reset()
+        joint = expert._joint_of("wooden_cabinet_1_middle_region")
+        q0 = expert._qpos(joint)
+        success, phases = False, set()
+        for _ in range(SUITE_MAX_STEPS["libero_goal"]):
+            phases.add(expert.phase.value)
+            env.step(expert.act())
+            if env.check_success():
+                success = True
+                break
+        q = expert._qpos(joint)
+    finally:
+        env.close()
+    assert abs(q0) < 0.005, f"the drawer starts open ({q0:.3f})"
+    assert success and q < -0.14, f"drawer at {q:.3f}, phases {sorted(phases)}"
+    assert {"push_reach", "push_grasp", "push"} <= phases
+
+
+@pytest.mark.libero
+def test_in_goal_into_a_closed_drawer_opens_it_first():
+    """LIBERO-Goal task 3 states only ``(In bowl top_region)``: the expert opens the top drawer first,
+    just far enough for the bowl, and places the bowl where the drawer sticks out of the cabinet."""
+    from stemvla.envs.expert import ScriptedExpert, load_init_states, make_expert_env, settle
+
+    env = make_expert_env("libero_goal", 3)
+    try:
+        settle(env, load_init_states("libero_goal", 3)[0])
+        expert = ScriptedExpert(env)
+        expert.reset()
+        region = "wooden_cabinet_1_top_region"
+        assert [type(g).__name__ for g in expert.goals] == ["JointGoal", "PlaceGoal"]
+        assert expert.goals[0].predicate == "open" and expert.goals[0].room > 0.1
+        joint = expert._joint_of(region)
+        for _ in range(120):  # the open takes about 100 steps
+            env.step(expert.act())
+            if expert.phase.value == "approach":
+                break
+        q = expert._qpos(joint)
+        assert q < -0.1, f"the top drawer opened only to {q:.3f}"
+        # the place target is in the part of the drawer outside the cabinet: in front of the region centre
+        out = expert._drawer_out(region)
+        target = expert._target_xy(expert.goals[1])
+        site = env.env.sim.data.get_site_xpos(region)[:2]
+        assert float((target - site) @ out[:2]) > 0.0
+    finally:
+        env.close()
+
+
+@pytest.mark.libero
+def test_unsupported_push_goal_raises_naming_it():
+    """LIBERO-Goal task 5 (push the plate to the front of the stove) needs a push, which is not done."""
+    from stemvla.envs.expert import ScriptedExpert, load_init_states, make_expert_env, settle
+
+    env = make_expert_env("libero_goal", 5)
+    try:
+        settle(env, load_init_states("libero_goal", 5)[0])
+        with pytest.raises(NotImplementedError, match="pushing 'plate_1'"):
+            ScriptedExpert(env).reset()
+    finally:
+        env.close()
