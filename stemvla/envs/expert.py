@@ -475,12 +475,12 @@ class ScriptedExpert:
         first (LIBERO-Goal "open the top drawer and put the bowl inside" only states the ``In``; an open
         drawer is skipped when its turn comes). An ``on`` goal whose object is a plate (too wide to grasp
         across, too flat for a rim grasp) going to a table region needs a push: not done, it raises."""
-        base, out, opens = self._base, [], []
-        self._drawer_goals: set[PlaceGoal] = set()
+        out, opens = [], []
+        self._drawer_goals = set()
         for g in goals:
             if not isinstance(g, PlaceGoal):
                 out.append(g)
-            elif g.predicate == "in" and getattr(base.object_sites_dict.get(g.target), "joints", None):
+            elif g.predicate == "in" and self._is_drawer(g.target):
                 depth = float(
                     np.ptp(self._points(g.obj).reshape(-1, 3)[:, :2] @ self._drawer_out(g.target)[:2])
                 )
@@ -496,6 +496,11 @@ class ScriptedExpert:
         opens = [g for g in dict.fromkeys(opens) if g not in out]
         first = [g for g in out if isinstance(g, JointGoal) and g.predicate in _FIRST]
         return first + opens + out[len(first) :]
+
+    def _is_drawer(self, target: str) -> bool:
+        """Whether ``target`` is a region site that moves with a slide joint (a drawer's inside)."""
+        joints = getattr(self._base.object_sites_dict.get(target), "joints", None)
+        return bool(joints) and int(self._model.jnt_type[self._model.joint(joints[0]).id]) == 2  # mjJNT_SLIDE
 
     def _is_pushed(self, goal: PlaceGoal) -> bool:
         """Whether ``goal`` (``on``) slides its object instead of carrying it: a flat object (under 3 cm)
