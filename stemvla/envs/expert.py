@@ -225,7 +225,8 @@ class PlaceGoal:
 
 @dataclass(frozen=True)
 class JointGoal:
-    """An articulation sub-goal: ``turnon`` a knob, or ``close`` a drawer (of object / region ``target``).
+    """An articulation sub-goal: ``turnon`` a knob, ``open`` or ``close`` a drawer (of object / region
+    ``target``).
 
     Example:
         >>> JointGoal("close", "white_cabinet_1_bottom_region")
@@ -234,16 +235,20 @@ class JointGoal:
 
     predicate: str
     target: str
+    room: float = field(default=0.0, repr=False)
+    """``open`` only: pull the drawer out this far (m) instead of past LIBERO's "open" threshold (a
+    drawer opened for an ``In`` goal: just enough for the object, so the drawer front stays out of the
+    hand's way while it picks the object from in front of the cabinet)."""
 
 
 Goal = PlaceGoal | JointGoal
-_FIRST, _LAST = ("turnon",), ("close",)
+_FIRST, _LAST = ("turnon", "open"), ("close",)
 
 
 def parse_goals(goal_state: list[list[str]]) -> list[Goal]:
-    """Sub-goals from a parsed BDDL ``goal_state``, in execution order: knobs first, then the
+    """Sub-goals from a parsed BDDL ``goal_state``, in execution order: knobs and opening first, then the
     pick-and-places, then closing (so a drawer is closed after something was put in it). Raise
-    ``NotImplementedError`` for predicates the expert cannot do (e.g. ``Open``).
+    ``NotImplementedError`` for predicates the expert cannot do (e.g. ``Turnoff``).
 
     Example:
         >>> parse_goals([["close", "cab_region"], ["in", "bowl_1", "cab_region"], ["turnon", "stove_1"]])
@@ -281,7 +286,7 @@ def parse_place_goals(goal_state: list[list[str]]) -> list[PlaceGoal]:
 
 
 class Phase(enum.Enum):
-    """Phases of one pick-and-place, or of one push (a knob turned, a drawer closed)."""
+    """Phases of one pick-and-place, or of one push (a knob turned, a drawer opened or closed)."""
 
     APPROACH = "approach"
     DESCEND = "descend"
@@ -293,6 +298,7 @@ class Phase(enum.Enum):
     RETREAT = "retreat"
     PUSH_APPROACH = "push_approach"
     PUSH_DESCEND = "push_descend"
+    PUSH_REACH = "push_reach"
     PUSH_GRASP = "push_grasp"
     PUSH = "push"
     PUSH_RELEASE = "push_release"
@@ -387,6 +393,8 @@ class ScriptedExpert:
         self.phase = Phase.DONE
         self._goal_idx = 0
         self._bad_grasps: list[np.ndarray] = []
+        self._tilted = False  # the hand was turned sideways (a handle) and must be top-down again
+        self._drawer_goals: set[PlaceGoal] = set()  # `in` an open drawer: placed where it sticks out
 
     @property
     def gave_up(self) -> bool:
@@ -410,6 +418,10 @@ class ScriptedExpert:
         """Current eef (grip site) position and rotation matrix."""
         site = self._eef_site
         return self._data.site_xpos[site].copy(), self._data.site_xmat[site].reshape(3, 3).copy()
+
+    def _tilt(self) -> float:
+        """Angle (rad) between the fingers' direction and straight down."""
+        return float(np.arccos(np.clip(-self._eef()[1][2, 2], -1.0, 1.0)))
 
     def _eef_yaw(self) -> float:
         closing = self._eef()[1][:, 0]
@@ -440,21 +452,66 @@ class ScriptedExpert:
         self._finger_qpos = np.asarray(
             [model.jnt_qposadr[model.joint(j).id] for j in robot.gripper.joints], dtype=int
         )
-        robot_root = model.body(robot.robot_model.root_body).id
-        self._robot_bodies = _subtree_bodies(model, robot_root)
+        self._robot_root = model.body(robot.robot_model.root_body).id
+        self._robot_bodies = _subtree_bodies(model, self._robot_root)
         names = list(base.objects_dict) + list(base.fixtures_dict)
         self._body_sets = {n: _subtree_bodies(model, base.obj_body_id[n]) for n in names}
         self._geoms = {n: _collision_geoms(model, b) for n, b in self._body_sets.items()}
+        self.goals = self._expand_goals(self.goals)
         self._offsets = self._spread_shared_targets()
         for g in self.goals:  # fail now, not halfway through the episode
             if isinstance(g, JointGoal):
                 j = self._joint_of(g.target)
-                if g.predicate == "close" and model.jnt_type[j] != 2:  # mjJNT_SLIDE
+                if g.predicate in ("open", "close") and model.jnt_type[j] != 2:  # mjJNT_SLIDE
                     raise NotImplementedError(
-                        f"scripted expert: closing {g.target!r} (not a drawer) is not done"
+                        f"scripted expert: {g.predicate} {g.target!r} (not a drawer) is not done"
                     )
         self._goal_idx = 0
+        self._tilted = False
         self._start_goal()
+
+    def _expand_goals(self, goals: list[Goal]) -> list[Goal]:
+        """The goals the scene needs beyond the parsed ones: a drawer that something goes ``in`` is opened
+        first (LIBERO-Goal "open the top drawer and put the bowl inside" only states the ``In``; an open
+        drawer is skipped when its turn comes). An ``on`` goal whose object is a plate (too wide to grasp
+        across, too flat for a rim grasp) going to a table region needs a push: not done, it raises."""
+        out, opens = [], []
+        self._drawer_goals = set()
+        for g in goals:
+            if not isinstance(g, PlaceGoal):
+                out.append(g)
+            elif g.predicate == "in" and self._is_drawer(g.target):
+                depth = float(
+                    np.ptp(self._points(g.obj).reshape(-1, 3)[:, :2] @ self._drawer_out(g.target)[:2])
+                )
+                opens.append(JointGoal("open", g.target, room=depth + 0.035))
+                self._drawer_goals.add(g)
+                out.append(g)
+            elif g.predicate == "on" and self._is_pushed(g):
+                raise NotImplementedError(
+                    f"scripted expert: pushing {g.obj!r} over the table to {g.target!r} is not done"
+                )
+            else:
+                out.append(g)
+        opens = [g for g in dict.fromkeys(opens) if g not in out]
+        first = [g for g in out if isinstance(g, JointGoal) and g.predicate in _FIRST]
+        return first + opens + out[len(first) :]
+
+    def _is_drawer(self, target: str) -> bool:
+        """Whether ``target`` is a region site that moves with a slide joint (a drawer's inside)."""
+        joints = getattr(self._base.object_sites_dict.get(target), "joints", None)
+        return bool(joints) and int(self._model.jnt_type[self._model.joint(joints[0]).id]) == 2  # mjJNT_SLIDE
+
+    def _is_pushed(self, goal: PlaceGoal) -> bool:
+        """Whether ``goal`` (``on``) slides its object instead of carrying it: a flat object (under 3 cm)
+        wider than the open fingers both ways, going to a region on the surface it stands on."""
+        if goal.target not in self._base.object_sites_dict or not len(self._geoms.get(goal.obj, ())):
+            return False
+        pts = self._points(goal.obj).reshape(-1, 3)
+        width = float(np.ptp(pts[:, :2], axis=0).min())
+        region_z = float(self._base.sim.data.get_site_xpos(goal.target)[2])
+        flat = np.ptp(pts[:, 2]) < 0.03 and width > _MAX_OPEN_WIDTH
+        return bool(flat and abs(region_z - pts[:, 2].min()) < 0.03)
 
     def _spread_shared_targets(self) -> dict[PlaceGoal, np.ndarray]:
         """Side-by-side spots for objects that go to the same region (two moka pots on one stove
@@ -488,8 +545,10 @@ class ScriptedExpert:
             self._set_phase(Phase.APPROACH)
             self._grasp = self._plan_grasp(goal.obj)
         else:
-            self._push = self._plan_knob(goal) if goal.predicate == "turnon" else self._plan_close(goal)
-            if self._push.done():  # already so (the stove starts on in some LIBERO-10 scenes)
+            plan = {"turnon": self._plan_knob, "open": self._plan_open, "close": self._plan_close}
+            self._push = plan[goal.predicate](goal)
+            # already so (the stove starts on in some LIBERO-10 scenes, a drawer may start open)
+            if (self._push.holds or self._push.done)():
                 self._goal_idx += 1
                 self._start_goal()
                 return
@@ -643,6 +702,8 @@ class ScriptedExpert:
     def _target_xy(self, goal: PlaceGoal) -> np.ndarray:
         """Where the carried object's centre must go."""
         base = self._base
+        if goal in self._drawer_goals:
+            return self._drawer_window_xy(goal)
         if goal.target in base.object_sites_dict:
             return base.sim.data.get_site_xpos(goal.target)[:2] + self._offsets.get(goal, 0.0)
         return self._body_pos(goal.target)[:2]
@@ -698,9 +759,12 @@ class ScriptedExpert:
         return False
 
     # ---- control ----
-    def _servo(self, target: np.ndarray, yaw: float, gripper: float, max_speed: float) -> np.ndarray:
-        """Action that moves the eef toward ``target`` / ``yaw`` by at most ``max_speed``."""
-        pos, rot = self._eef()
+    def _servo(
+        self, target: np.ndarray, yaw: float, gripper: float, max_speed: float, rot: np.ndarray | None = None
+    ) -> np.ndarray:
+        """Action that moves the eef toward ``target`` / ``yaw`` (top-down; or toward the orientation
+        ``rot`` when given, e.g. a hand held sideways at a drawer handle) by at most ``max_speed``."""
+        pos, eef_rot = self._eef()
         err = target - pos
         delta = self.config.pos_gain * err
         norm = np.linalg.norm(delta)
@@ -708,7 +772,8 @@ class ScriptedExpert:
             delta = delta * (max_speed / norm)
         elif np.linalg.norm(err) > 0.002 and norm < self.config.min_command:
             delta = delta * (min(self.config.min_command, max_speed) / norm)  # beat friction near the goal
-        rot_err = _mat_to_axis_angle(_rot_z(yaw) @ _R_DOWN @ rot.T) * self.config.rot_gain
+        goal_rot = _rot_z(yaw) @ _R_DOWN if rot is None else rot
+        rot_err = _mat_to_axis_angle(goal_rot @ eef_rot.T) * self.config.rot_gain
         action = np.concatenate([delta / _POS_SCALE, rot_err / _ROT_SCALE, [gripper]])
         return np.clip(action, -1.0, 1.0)
 
@@ -743,7 +808,11 @@ class ScriptedExpert:
         target = np.array([g.pos[0], g.pos[1], safe_z])
         if np.linalg.norm(target[:2] - pos[:2]) > 0.03 and pos[2] < safe_z - 0.02:
             target = np.array([pos[0], pos[1], safe_z])  # rise first, then move over
-        if self._reached(np.array([g.pos[0], g.pos[1], safe_z]), g.yaw, tol=0.015) or self._timed_out():
+        reached = self._reached(np.array([g.pos[0], g.pos[1], safe_z]), g.yaw, tol=0.015)
+        if self._tilted and reached:  # the hand comes from a sideways push (a handle): level it first
+            reached = self._tilt() < self.config.yaw_tol
+        if reached or self._timed_out():
+            self._tilted = False
             self._set_phase(Phase.DESCEND)
         return self._servo(target, g.yaw, GRIPPER_OPEN, cfg.max_speed)
 
@@ -947,6 +1016,101 @@ class ScriptedExpert:
         yaw = _yaw_for_closing_axis(np.array([-push[1], push[0]]), self._eef_yaw())
         return _PushPlan(start, target, closed, yaw, lambda: yaw)
 
+    def _plan_open(self, goal: JointGoal) -> _PushPlan:
+        """Open a drawer (slide joint): grasp its handle bar from the front, the hand level and pointing
+        into the drawer, the fingers closing across the bar, and pull along the slide axis until the joint
+        is past LIBERO's "open" threshold."""
+        model = self._model
+        j = self._joint_of(goal.target)
+        if model.jnt_type[j] != 2:  # mjJNT_SLIDE
+            raise NotImplementedError(f"scripted expert: opening {goal.target!r} (not a drawer) is not done")
+        sign, threshold = self._open_threshold(goal.target)
+        lo, hi = model.jnt_range[j] if model.jnt_limited[j] else (-np.inf, np.inf)
+        goal_q = threshold + 0.01 * sign if goal.room <= 0 else sign * goal.room  # closed at q = 0
+        goal_q = float(np.clip(goal_q, lo + 0.004, hi - 0.004))
+        threshold = threshold if goal.room <= 0 else goal_q
+        out = self._drawer_out(goal.target)
+        corners = self._body_corners(int(model.jnt_bodyid[j]))
+        front = (corners @ out).max(1)
+        bar = corners[front > front.max() - 0.004].reshape(-1, 3)  # the handle's front-most geoms
+        grip = 0.5 * (bar.max(0) + bar.min(0))
+        side = np.array([-out[1], out[0], 0.0])
+        across = np.array([0.0, 0.0, 1.0]) if np.ptp(bar[:, 2]) < np.ptp(bar @ side) else side
+        rot = self._hand_rot(-out, across)
+        start = grip + out * 0.08  # in front of the handle, at its height
+
+        def target() -> np.ndarray:
+            pos, _ = self._eef()
+            return grip + out * (max(float((pos - grip) @ out), 0.0) + 0.05)
+
+        def past(q_at: float) -> Callable[[], bool]:
+            return lambda: (self._qpos(j) - q_at) * sign > 0
+
+        # back off out of the handle, and toward the robot: turning the hand down again where the handle
+        # was can stretch the arm straight (the elbow at its limit, OSC then stalls)
+        home = self._data.xpos[self._robot_root][:2] - grip[:2]
+        home = np.array([*(home / np.linalg.norm(home)), 0.0])
+        back_off = out * 0.07 + home * 0.1 + np.array([0.0, 0.0, 0.03])
+        yaw = self._eef_yaw()
+        return _PushPlan(
+            start, target, past(goal_q), yaw, lambda: yaw, grasp=True, rot=rot, reach=grip,
+            back_off=back_off, holds=past(threshold),
+        )  # fmt: skip
+
+    def _drawer_out(self, target: str) -> np.ndarray:
+        """Unit horizontal direction in which the drawer of region ``target`` opens."""
+        j = self._joint_of(target)
+        out = self._data.xaxis[j].copy() * self._open_threshold(target)[0]
+        out[2] = 0.0
+        return out / np.linalg.norm(out)
+
+    def _drawer_window_xy(self, goal: PlaceGoal) -> np.ndarray:
+        """Where an object goes in an open drawer: the region's centre moved along the slide to the middle
+        of the part that sticks out of the cabinet (between the cabinet's front, where the drawer front
+        is when closed, and the inside of the drawer front); the region's centre is under the cabinet."""
+        model = self._model
+        j = self._joint_of(goal.target)
+        sign, _ = self._open_threshold(goal.target)
+        out = self._drawer_out(goal.target)
+        corners = self._body_corners(int(model.jnt_bodyid[j]))
+        tall = np.ptp(corners[..., 2], axis=1) > 0.03  # the front panel and walls, not the handle
+        front = float((corners[tall] @ out).max())
+        cabinet_front = front - self._qpos(j) * sign  # closed at q = 0
+        middle = 0.5 * (cabinet_front + front - 0.015)  # the front panel and its inner wall: 1.5 cm
+        site = self._base.sim.data.get_site_xpos(goal.target)
+        return (site + out * (middle - float(site @ out)))[:2]
+
+    def _open_threshold(self, target: str) -> tuple[float, float]:
+        """``(sign, q)``: the joint value past which LIBERO calls ``target`` open, and the direction (+1:
+        opening raises the joint value), from the object's ``default_open_ranges``."""
+        base = self._base
+        site = base.object_sites_dict.get(target)
+        obj = base.get_object(site.parent_name if site is not None else target)
+        art = obj.object_properties["articulation"]
+        opened, closed = art["default_open_ranges"], art["default_close_ranges"]
+        sign = 1.0 if np.mean(opened) > np.mean(closed) else -1.0
+        return sign, float(min(opened) if sign > 0 else max(opened))
+
+    def _hand_rot(self, approach: np.ndarray, closing: np.ndarray) -> np.ndarray:
+        """Grip-site orientation whose z axis (the fingers' direction) is ``approach`` and whose x axis (the
+        closing axis) is ``closing`` up to sign: the sign that turns the hand least from where it is."""
+        _, now = self._eef()
+        best = None
+        for x in (closing, -closing):
+            rot = np.stack([x, np.cross(approach, x), approach], axis=1)
+            turn = float(np.linalg.norm(_mat_to_axis_angle(rot @ now.T)))
+            if best is None or turn < best[0]:
+                best = (turn, rot)
+        return best[1]
+
+    def _push_aligned(self, target: np.ndarray) -> bool:
+        """Whether the eef is at ``target`` with the orientation the push starts with."""
+        p = self._push
+        if p.rot is None:
+            return self._reached(target, p.yaw, tol=0.015)
+        turn = float(np.linalg.norm(_mat_to_axis_angle(p.rot @ self._eef()[1].T)))
+        return self._reached(target, tol=0.015) and turn < 2.0 * self.config.yaw_tol
+
     def _push_gripper(self) -> float:
         return GRIPPER_OPEN if self._push.grasp else GRIPPER_CLOSE
 
@@ -959,9 +1123,9 @@ class ScriptedExpert:
         target = above
         if np.linalg.norm(above[:2] - pos[:2]) > 0.03 and pos[2] < safe_z - 0.02:
             target = np.array([pos[0], pos[1], safe_z])
-        if self._reached(above, p.yaw, tol=0.015) or self._timed_out():
+        if self._push_aligned(above) or self._timed_out():
             self._set_phase(Phase.PUSH_DESCEND)
-        return self._servo(target, p.yaw, self._push_gripper(), cfg.max_speed)
+        return self._servo(target, p.yaw, self._push_gripper(), cfg.max_speed, p.rot)
 
     def _act_push_descend(self, goal: JointGoal) -> np.ndarray:
         cfg, p = self.config, self._push
@@ -969,32 +1133,45 @@ class ScriptedExpert:
         speed = cfg.fine_speed if pos[2] - p.start[2] < 0.03 else cfg.max_speed
         stuck = self._z_stalled(pos[2]) and pos[2] - p.start[2] < 0.02
         if self._reached(p.start, tol=0.006) or stuck or self._timed_out():
-            self._set_phase(Phase.PUSH_GRASP if p.grasp else Phase.PUSH)
-        return self._servo(p.start, p.yaw, self._push_gripper(), speed)
+            nxt = Phase.PUSH_REACH if p.reach is not None else Phase.PUSH_GRASP if p.grasp else Phase.PUSH
+            self._set_phase(nxt)
+        return self._servo(p.start, p.yaw, self._push_gripper(), speed, p.rot)
+
+    def _act_push_reach(self, goal: JointGoal) -> np.ndarray:
+        """Move in from the start to the handle (the fingers open around it)."""
+        p = self._push
+        if self._reached(p.reach, tol=0.006) or self._phase_steps > self.config.phase_timeout // 2:
+            self._set_phase(Phase.PUSH_GRASP)
+        return self._servo(p.reach, p.yaw, GRIPPER_OPEN, self.config.fine_speed, p.rot)
 
     def _act_push_grasp(self, goal: JointGoal) -> np.ndarray:
+        p = self._push
         if self._phase_steps >= self.config.grasp_max_steps // 2:
             self._set_phase(Phase.PUSH)
-        return self._servo(self._push.start, self._push.yaw, GRIPPER_CLOSE, self.config.fine_speed)
+        hold = p.start if p.reach is None else p.reach
+        return self._servo(hold, p.yaw, GRIPPER_CLOSE, self.config.fine_speed, p.rot)
 
     def _act_push(self, goal: JointGoal) -> np.ndarray:
         p = self._push
         if p.done() or self._timed_out():
             self._set_phase(Phase.PUSH_RELEASE if p.grasp else Phase.PUSH_RETREAT)
-            self._retreat = self._eef()[0] + np.array([0.0, 0.0, 0.08])
-        return self._servo(p.target(), p.push_yaw(), GRIPPER_CLOSE, self.config.push_speed)
+            back_off = np.array([0.0, 0.0, 0.08]) if p.back_off is None else p.back_off
+            self._retreat = self._eef()[0] + back_off
+        return self._servo(p.target(), p.push_yaw(), GRIPPER_CLOSE, self.config.push_speed, p.rot)
 
     def _act_push_release(self, goal: JointGoal) -> np.ndarray:
         pos, _ = self._eef()
         if self._phase_steps >= self.config.release_steps:
             self._set_phase(Phase.PUSH_RETREAT)
-        return self._servo(pos, self._eef_yaw(), GRIPPER_OPEN, 0.0)
+        return self._servo(pos, self._eef_yaw(), GRIPPER_OPEN, 0.0, self._push.rot)
 
     def _act_push_retreat(self, goal: JointGoal) -> np.ndarray:
         if self._reached(self._retreat, tol=0.02) or self._timed_out():
+            self._tilted = self._push.rot is not None
             self._goal_idx += 1
             self._start_goal()
-        return self._servo(self._retreat, self._eef_yaw(), self._push_gripper(), self.config.max_speed)
+        p = self._push
+        return self._servo(self._retreat, self._eef_yaw(), self._push_gripper(), self.config.max_speed, p.rot)
 
 
 @dataclass
@@ -1005,6 +1182,10 @@ class _PushPlan:
     yaw: float  # hand yaw on the way to the start
     push_yaw: Callable[[], float]  # live hand yaw while pushing (a twist changes it)
     grasp: bool = False  # grasp at the start, push (twist) holding, then release
+    rot: np.ndarray | None = None  # hand orientation throughout, instead of top-down at `yaw` (a handle)
+    reach: np.ndarray | None = None  # where the hand moves in from `start` before it grasps (a handle)
+    back_off: np.ndarray | None = None  # retreat displacement after the push (default: 8 cm up)
+    holds: Callable[[], bool] | None = None  # the goal already holds: skip it (default: `done`)
 
 
 def _axis_rotation(axis: np.ndarray, angle: float) -> np.ndarray:
