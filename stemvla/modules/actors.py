@@ -20,6 +20,9 @@ writes
 (``steps=slice(K - K', None)`` keeps only the last ``K'`` denoising steps, DPPO's fine-tuned ones);
 :meth:`chain_dist` returns the per-step ``Normal`` (entropy, KL). Sampling itself runs under
 ``torch.no_grad``. The network has no dropout by default, which keeps the first PPO ratio at 1.
+:class:`ChainActor` is the rollout sampler of DPPO (a frozen copy runs the early denoising steps); it
+drives an actor through its public sampling API (:meth:`~_ChunkActor.denoise`,
+:meth:`~_ChunkActor.transition`, :meth:`~_ChunkActor.sampling_grid`).
 
 Example:
     >>> import torch

@@ -382,12 +382,12 @@ def build_stemvla(
         if load_pretrained or meta:
             blocks.append(TextEncoder(maybe_pretrained(cfg.text)))
         else:
-            blocks.append(text_encoder_from_dir(cfg.text, parts_dir or "."))
+            blocks.append(text_encoder_from_dir(cfg.text, parts_dir))
         blocks.append(StateEncoder(cfg.state))
         if load_pretrained or meta:
             blocks.append(ImageEncoder(maybe_pretrained(cfg.image)))
         else:
-            blocks.append(image_encoder_from_dir(cfg.image, parts_dir or "."))
+            blocks.append(image_encoder_from_dir(cfg.image, parts_dir))
         blocks.append(
             StemBackbone(cfg.backbone, history_key=keys.TOKENS_HISTORY if cfg.use_history else None)
         )

@@ -16,9 +16,11 @@ the recipes, next to these files.
 
 Example:
     >>> from stemvla.modules.text_encoder import TextEncoderConfig
-    >>> type(text_encoder_from_dir(TextEncoderConfig(out_dim=8, hidden_size=16, num_layers=1, num_heads=2,
-    ...                                              intermediate_size=32), "/nonexistent")).__name__
-    'TextEncoder'
+    >>> cfg = TextEncoderConfig(out_dim=8, pretrained="openai/clip-vit-base-patch32")
+    >>> text_encoder_from_dir(cfg, None)
+    Traceback (most recent call last):
+    ...
+    FileNotFoundError: no parts_dir: no saved text encoder architecture; the config names pretrained='openai/clip-vit-base-patch32', so a random-init build needs the directory save_pretrained wrote (or build with load_pretrained=True)
 """
 
 from __future__ import annotations
@@ -89,28 +91,31 @@ def save_encoder_parts(
     return written
 
 
-def text_encoder_from_dir(config: TextEncoderConfig, directory: str | Path) -> TextEncoder:
+def text_encoder_from_dir(config: TextEncoderConfig, directory: str | Path | None) -> TextEncoder:
     """A :class:`TextEncoder` of ``config`` whose pretrained CLIP model and tokenizer come from
     ``directory/text_encoder`` (random-init weights, to be overwritten); ``config`` without
     ``pretrained`` builds as usual."""
-    saved = Path(directory) / TEXT_DIR
-    tokenizer = _saved_tokenizer(saved) if (saved / TOKENIZER_FILE).is_file() else build_tokenizer(config)
+    saved = _parts(directory, TEXT_DIR)
+    if config.pretrained is not None:
+        saved = _required(saved, "text encoder", config)
+    has_tokenizer = saved is not None and (saved / TOKENIZER_FILE).is_file()
+    tokenizer = _saved_tokenizer(saved) if has_tokenizer else build_tokenizer(config)
     if config.pretrained is None:
         return TextEncoder(config, tokenizer=tokenizer)
     from transformers import CLIPTextConfig
 
-    clip = clip_text_from_config(CLIPTextConfig.from_pretrained(_required(saved, "text encoder", config)))
+    clip = clip_text_from_config(CLIPTextConfig.from_pretrained(saved))
     return TextEncoder(config, clip=clip, tokenizer=tokenizer)
 
 
-def image_encoder_from_dir(config: ImageEncoderConfig, directory: str | Path) -> ImageEncoder:
+def image_encoder_from_dir(config: ImageEncoderConfig, directory: str | Path | None) -> ImageEncoder:
     """An :class:`ImageEncoder` of ``config`` whose pretrained ViT's architecture comes from
     ``directory/image_encoder`` (random-init weights, to be overwritten)."""
     if config.pretrained is None:
         return ImageEncoder(config)
     from transformers import ViTMAEConfig
 
-    saved = _required(Path(directory) / IMAGE_DIR, "image encoder", config)
+    saved = _required(_parts(directory, IMAGE_DIR), "image encoder", config)
     return ImageEncoder(config, vit=vit_from_config(ViTMAEConfig.from_pretrained(saved)))
 
 
@@ -131,16 +136,21 @@ def resolve_pretrained_dir(model_id: str | Path, **hub_kwargs: Any) -> Path:
     return Path(snapshot_download(repo_id=str(model_id), allow_patterns=patterns, **hub_kwargs))
 
 
+def _parts(directory: str | Path | None, name: str) -> Path | None:
+    return Path(directory) / name if directory is not None else None
+
+
 def _saved_tokenizer(saved: Path) -> Any:
     from transformers import CLIPTokenizer  # as build_tokenizer loads it
 
     return CLIPTokenizer.from_pretrained(saved)
 
 
-def _required(saved: Path, what: str, config: Any) -> Path:
-    if not (saved / CONFIG_FILE).is_file():
+def _required(saved: Path | None, what: str, config: Any) -> Path:
+    if saved is None or not (saved / CONFIG_FILE).is_file():
         raise FileNotFoundError(
-            f"{saved}: no saved {what} architecture; this policy names pretrained={config.pretrained!r} but was not "
-            f"saved with save_pretrained (rebuild it with stemvla.policy.build_stemvla instead)"
+            f"{saved or 'no parts_dir'}: no saved {what} architecture; the config names "
+            f"pretrained={config.pretrained!r}, so a random-init build needs the directory save_pretrained "
+            f"wrote (or build with load_pretrained=True)"
         )
     return saved
