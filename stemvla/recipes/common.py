@@ -275,7 +275,9 @@ def restore_rng(state: dict[str, Any], streams: dict[str, Any] | None = None) ->
         device = key.removeprefix("torch_")
         backend = getattr(torch, device, None)
         if key in saved and not (backend is not None and backend.is_available()):
-            print(f"resume: the checkpoint has {device} RNG states but this machine has no {device}; not restored")
+            print(
+                f"resume: the checkpoint has {device} RNG states but this machine has no {device}; not restored"
+            )
             saved.pop(key)
     GlobalRNGState().load_state_dict(saved)
     missing = []
@@ -649,8 +651,6 @@ def load_policy(
     ``path`` is a checkpoint or run directory. With ``expect_model`` (a model config dict), a
     checkpoint of another architecture raises a one-line :class:`RecipeError`.
     """
-    from safetensors.torch import load_model
-
     from stemvla.configs.model import StemVLAConfig
     from stemvla.modules.policy import build_stemvla
 
@@ -664,12 +664,37 @@ def load_policy(
         raise RecipeError(f"{ckpt / CONFIG_FILE}: not a StemVLA model config: {exc}") from exc
     policy = build_stemvla(model_cfg)
     _ensure_normalizers(policy, ckpt)
-    try:
-        load_model(policy, str(ckpt / MODEL_FILE), strict=True)
-    except RuntimeError as exc:
-        first = str(exc).strip().splitlines()[0]
-        raise RecipeError(f"{ckpt / MODEL_FILE}: does not match its config.json: {first}") from exc
+    load_weights(policy, ckpt / MODEL_FILE)
     return policy.to(device)
+
+
+def load_weights(module: nn.Module, path: Path, **kwargs: Any) -> None:
+    r"""``safetensors.torch.load_model(module, path, strict=True)`` with one-line :class:`RecipeError`\ s
+    for a file that is not (a whole) safetensors file or whose tensors do not fit ``module``."""
+    from safetensors import SafetensorError
+    from safetensors.torch import load_model
+
+    try:
+        load_model(module, str(path), strict=True, **kwargs)
+    except SafetensorError as exc:
+        raise RecipeError(
+            f"{path}: not a complete safetensors file (truncated or another format?): {exc}"
+        ) from exc
+    except RuntimeError as exc:  # torch: "Error(s) in loading state_dict for X:\n\tsize mismatch for ..."
+        lines = [line.strip() for line in str(exc).strip().splitlines()]
+        raise RecipeError(f"{path}: does not match its config.json: {' '.join(lines[:2])}") from exc
+
+
+def load_state_file(path: Path) -> Any:
+    """``torch.load(path, weights_only=True)`` of a checkpoint's ``.pt`` file; a truncated or foreign
+    file is a one-line :class:`RecipeError` naming it."""
+    try:
+        return torch.load(path, weights_only=True, map_location="cpu")
+    except Exception as exc:  # torch raises UnpicklingError, RuntimeError, EOFError ... for a bad file
+        detail = " ".join(str(exc).split())[:160]
+        raise RecipeError(
+            f"{path}: cannot read this checkpoint file (truncated or not ours?): {detail}"
+        ) from exc
 
 
 def _ensure_normalizers(policy: nn.Module, ckpt: Path) -> None:
@@ -678,6 +703,16 @@ def _ensure_normalizers(policy: nn.Module, ckpt: Path) -> None:
 
     if (ckpt / STATS_FILE).is_file():
         stats = DatasetStats.load(ckpt / STATS_FILE)
+        config = policy.config
+        for name, found, want in (
+            ("action", stats.action.mean.numel(), config.action_dim),
+            ("state", stats.state.mean.numel(), config.state_dim),
+        ):
+            if found != want:
+                raise RecipeError(
+                    f"{ckpt / STATS_FILE}: {name} statistics have {found} dims but the model of "
+                    f"{CONFIG_FILE} has {name}_dim={want} (stats of other data?)"
+                )
         train = read_checkpoint_config(ckpt).get("train") or {}
         mode = (train.get("data") or {}).get("action_norm", "min_max")
         policy.set_normalizers(*make_normalizers(stats, action_mode=mode))
@@ -695,12 +730,15 @@ def load_training_state(
 ) -> dict[str, Any]:
     """Load ``optimizer.pt`` (``weights_only=True``) into ``optimizer``/``scheduler``; return ``trainer_state``."""
     if optimizer is not None and (ckpt / OPTIMIZER_FILE).is_file():
-        state = torch.load(ckpt / OPTIMIZER_FILE, weights_only=True, map_location="cpu")
+        state = load_state_file(ckpt / OPTIMIZER_FILE)
         optimizer.load_state_dict(state["optimizer"])
         if scheduler is not None and state.get("scheduler") is not None:
             scheduler.load_state_dict(state["scheduler"])
     path = ckpt / TRAINER_FILE
-    return json.loads(path.read_text()) if path.is_file() else {}
+    try:
+        return json.loads(path.read_text()) if path.is_file() else {}
+    except (OSError, json.JSONDecodeError) as exc:
+        raise RecipeError(f"{path}: cannot read the trainer state: {exc}") from exc
 
 
 def prune_checkpoints(run_dir: Path, keep: int = 2) -> None:

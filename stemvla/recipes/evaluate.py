@@ -35,7 +35,14 @@ from tensordict.nn import TensorDictModuleBase
 from tqdm.auto import tqdm
 
 from stemvla import keys
-from stemvla.configs.train import ConfigError, EvalConfig, _coerce, _literal, parse_overrides
+from stemvla.configs.train import (
+    ConfigError,
+    EvalConfig,
+    _coerce,
+    _literal,
+    check_eval_config,
+    parse_overrides,
+)
 from stemvla.envs.suites import SUITE_MAX_STEPS
 from stemvla.recipes.common import (
     RecipeError,
@@ -160,6 +167,32 @@ def check_protocol(cfg: EvalConfig) -> None:
         )
 
 
+def check_suite_tasks(suite: str, tasks: Any, key: str = "eval.suite", tasks_key: str = "eval.tasks") -> None:
+    """One-line :class:`ConfigError` for a suite LIBERO does not have or a task id outside it (skipped
+    without LIBERO: the run then stops on the missing simulator instead). ``key``/``tasks_key`` are
+    the config keys named in the message.
+
+    Example:
+        >>> check_suite_tasks("libero_object", (0, 12))  # doctest: +SKIP
+        Traceback (most recent call last):
+        ...
+        stemvla.configs.train.ConfigError: eval.tasks=(0, 12): task 12 out of range for 'libero_object' (10 tasks: 0..9)
+    """
+    from stemvla.envs.libero import has_libero, num_tasks
+
+    if not has_libero():
+        return
+    try:
+        n = num_tasks(suite)
+    except ValueError as exc:
+        raise ConfigError(f"{key}={suite!r}: {exc}") from exc
+    bad = [t for t in tasks if not 0 <= int(t) < n]
+    if bad:
+        raise ConfigError(
+            f"{tasks_key}={tuple(tasks)}: task {bad[0]} out of range for {suite!r} ({n} tasks: 0..{n - 1})"
+        )
+
+
 def task_protocol(cfg: EvalConfig, task_id: int) -> TaskProtocol:
     """The :class:`TaskProtocol` of ``task_id`` under ``cfg``'s instruction mode and perturbation.
 
@@ -199,6 +232,24 @@ class EpisodeResult:
     success: bool
     steps: int
     action_checksum: float  # sum of |executed actions|: same checkpoint + seed => same value
+    fault: str | None = None  # the simulator failed in this episode (why); it counts as a failure
+
+
+class SimulatorFault(RuntimeError):
+    """The env failed during :func:`run_episodes` (a worker process died, MuJoCo raised on an unstable
+    state, a step timed out). ``results`` holds the episodes finished before it plus the faulted ones
+    (``fault`` set, ``success=False``); ``remaining`` the init ids still to run, in order, on a new env;
+    ``steps`` the env steps that env completed before it failed.
+    """
+
+    def __init__(self, reason: str, results: list[EpisodeResult], remaining: list[int], steps: int) -> None:
+        super().__init__(reason)
+        self.reason, self.results, self.remaining, self.steps = reason, results, remaining, steps
+
+
+# A rebuilt env that fails again before any step completes this many times in a row is not a
+# passing fault but a broken setup: the evaluation stops instead of recording every episode as failed.
+MAX_FAULTS_IN_A_ROW = 3
 
 
 def max_steps_for(cfg: EvalConfig) -> int:
@@ -225,37 +276,91 @@ def rollout_task(
     protocol = task_protocol(cfg, task_id)
     model_cfg = policy.config
     ids = [(cfg.init_state_offset + i) % 50 for i in range(cfg.num_episodes)]
-    num_envs = max(d for d in range(1, max(1, min(cfg.num_envs, len(ids))) + 1) if len(ids) % d == 0)
     max_steps = max_steps_for(cfg)
-    env = make_libero_env(
-        protocol.env_suite,
-        task_id,
-        instruction=protocol.instruction,
-        init_states_task=protocol.init_states_task,
-        image_size=model_cfg.camera_size,
-        history=model_cfg.history_len,
-        init_state_mode="cycle",
-        init_state_ids=ids,
-        max_episode_steps=max_steps,
-        settle_steps=cfg.settle_steps,
-        num_workers=num_envs,
-        hard_reset=cfg.hard_reset,
-        render_mode=cfg.render_mode,
-        wrist_every=cfg.replan_every,  # the policy reads the wrist image only where it re-plans
-    )
     actor = receding_horizon(
         InferencePolicy(policy, amp=cfg.amp, still_history=cfg.still_history),
         replan_interval=cfg.replan_every,
         chunk_size=model_cfg.chunk_size,
     )
     bar = tqdm(total=len(ids), desc=f"eval {cfg.suite}/{task_id}", unit="ep", disable=not progress)
+    results: list[EpisodeResult] = []
+    pending, in_a_row = ids, 0
     try:
-        with torch.no_grad():
-            results = run_episodes(env, actor, ids, num_envs, cfg, task_id, video_dir=video_dir, bar=bar)
+        while pending:  # one env per pass; a simulator fault ends the pass and a new env runs the rest
+            num_envs = max(
+                d for d in range(1, max(1, min(cfg.num_envs, len(pending))) + 1) if len(pending) % d == 0
+            )
+            env = make_libero_env(
+                protocol.env_suite,
+                task_id,
+                instruction=protocol.instruction,
+                init_states_task=protocol.init_states_task,
+                image_size=model_cfg.camera_size,
+                history=model_cfg.history_len,
+                init_state_mode="cycle",
+                init_state_ids=pending,
+                max_episode_steps=max_steps,
+                settle_steps=cfg.settle_steps,
+                num_workers=num_envs,
+                hard_reset=cfg.hard_reset,
+                render_mode=cfg.render_mode,
+                wrist_every=cfg.replan_every,  # the policy reads the wrist image only where it re-plans
+            )
+            try:
+                with torch.no_grad():
+                    results += run_episodes(
+                        env, actor, pending, num_envs, cfg, task_id, video_dir=video_dir, bar=bar
+                    )
+                pending = []
+            except SimulatorFault as fault:
+                results += fault.results
+                in_a_row = 0 if fault.steps > 0 else in_a_row + 1
+                lost = [r.init_state_id for r in fault.results if r.fault is not None]
+                print(
+                    f"[evaluate] {cfg.suite} task {task_id}: simulator fault ({fault.reason}); init state(s) "
+                    f"{lost} recorded as failed, rebuilding the env for the {len(fault.remaining)} left",
+                    flush=True,
+                )
+                if in_a_row >= MAX_FAULTS_IN_A_ROW:
+                    raise RecipeError(
+                        f"{cfg.suite} task {task_id}: the simulator failed {in_a_row} times in a row right after "
+                        f"being rebuilt ({fault.reason}); stopping the evaluation"
+                    ) from fault
+                pending = fault.remaining
+            finally:
+                _close_quietly(env)
     finally:
         bar.close()
+    position = {init_id: i for i, init_id in enumerate(ids)}
+    return sorted(results, key=lambda r: position[r.init_state_id])
+
+
+def _close_quietly(env: Any) -> None:
+    """Close an env whose workers may already be dead (closing one that failed must not raise)."""
+    try:
         env.close()
-    return results
+    except Exception:  # a dead worker's pipe: nothing left to close
+        pass
+
+
+def _fault_reason(exc: BaseException) -> str:
+    """One line: the exception's type and first line (torchrl wraps worker errors; show the cause)."""
+    cause = exc.__cause__ or exc
+    first = (str(cause).strip().splitlines() or [""])[0][:200]
+    return f"{type(cause).__name__}: {first}" if first else type(cause).__name__
+
+
+def _faulted_worker(exc: BaseException, num_envs: int) -> int | None:
+    """The worker an env failure belongs to: the only one, or the one a ParallelEnv reports dead."""
+    if num_envs == 1:
+        return 0
+    import re
+
+    for err in (exc, exc.__cause__):
+        found = re.search(r"worker (\d+) dead", str(err or ""))
+        if found and int(found.group(1)) < num_envs:
+            return int(found.group(1))
+    return None
 
 
 def run_episodes(
@@ -278,6 +383,11 @@ def run_episodes(
     episode. With one env the policy's RNG is re-seeded per episode (an episode's numbers do not
     depend on the episodes before it); with several, once per task (same ``num_envs`` and seed, same
     numbers).
+
+    When the env fails (reset or step raises: a dead worker, MuJoCo on an unstable state) this raises
+    :class:`SimulatorFault`: the episode of the worker at fault (all running ones when it cannot be
+    told) is recorded as failed with the reason, the other running episodes start again on the next
+    env. :func:`rollout_task` builds that env and goes on.
     """
     bar = bar if bar is not None else tqdm(disable=True)
     queues = [ids[w::num_envs] for w in range(num_envs)]
@@ -289,10 +399,32 @@ def run_episodes(
     frames: list[list[torch.Tensor]] = [[] for _ in range(num_envs)]
     results: list[EpisodeResult] = []
     torch.manual_seed(_episode_seed(cfg.seed, task_id, ids[0]))
-    td = env.reset()
+
+    def fault(exc: BaseException) -> SimulatorFault:
+        reason, culprit = _fault_reason(exc), _faulted_worker(exc, num_envs)
+        running = [w for w in range(num_envs) if finished[w] < len(queues[w])]
+        faulted = [w for w in running if culprit is None or w == culprit]
+        for w in faulted:
+            init_id = queues[w][finished[w]]
+            results.append(EpisodeResult(cfg.suite, task_id, init_id, False, steps[w], 0.0, fault=reason))
+            finished[w] += 1
+            bar.update(1)
+        remaining = [i for i in ids if i not in {r.init_state_id for r in results}]
+        return SimulatorFault(reason, results, remaining, env_steps)
+
+    env_steps = 0
+
+    try:
+        td = env.reset()
+    except Exception as exc:  # the simulator, not the policy: the actor runs outside these blocks
+        raise fault(exc) from exc
     while any(finished[w] < len(queues[w]) for w in range(num_envs)):
         td = actor(td)
-        td, td_next = env.step_and_maybe_reset(td)
+        try:
+            td, td_next = env.step_and_maybe_reset(td)
+        except Exception as exc:
+            raise fault(exc) from exc
+        env_steps += 1
         batched = td if td.batch_dims else td.unsqueeze(0)
         action = batched.get(keys.ACTION).abs().sum(-1)
         ok = batched.get(("next", keys.SUCCESS)).reshape(num_envs)
@@ -350,7 +482,8 @@ def summarize(
     """
     tasks: dict[str, Any] = {}
     for r in results:
-        t = tasks.setdefault(str(r.task_id), {"successes": 0, "episodes": 0, "steps": []})
+        t = tasks.setdefault(str(r.task_id), {"successes": 0, "episodes": 0, "faults": 0, "steps": []})
+        t["faults"] += int(r.fault is not None)
         p = (protocols or {}).get(r.task_id)
         if p is not None:
             t["instruction"] = p.instruction
@@ -369,6 +502,7 @@ def summarize(
         "ci95": list(wilson_interval(k, n)),
         "successes": k,
         "episodes": n,
+        "faults": sum(r.fault is not None for r in results),  # simulator failures, counted as failed episodes
         "tasks": tasks,
         "protocol": {
             "replan_every": cfg.replan_every,
@@ -413,6 +547,13 @@ def markdown_table(summary: dict[str, Any]) -> str:
         ),
         *([_INSTRUCTION_NOTE[p["instruction"]]] if p.get("instruction", "own") != "own" else []),
         *([f"LIBERO-PRO perturbation: {p['perturbation']}."] if p.get("perturbation") else []),
+        *(
+            [
+                f"{summary['faults']} episode(s) hit a simulator fault and count as failures (results.json: fault)."
+            ]
+            if summary.get("faults")
+            else []
+        ),
         "",
         "| suite | task | instruction | success | 95% CI | episodes | mean steps |",
         "|---|---|---|---|---|---|---|",
@@ -445,6 +586,8 @@ def evaluate_policy(
     """Evaluate every task of ``cfg``; writes ``results.json``/``results.md``/``videos/`` under ``out_dir``."""
     start = time.time()
     check_protocol(cfg)
+    check_eval_config(cfg)
+    check_suite_tasks(f"{cfg.suite}_{cfg.perturbation}" if cfg.perturbation else cfg.suite, cfg.tasks)
     results: list[EpisodeResult] = []
     protocols = {int(t): task_protocol(cfg, int(t)) for t in cfg.tasks}
     for task_id in cfg.tasks:
@@ -523,7 +666,7 @@ def eval_config_from(base: dict[str, Any] | None, overrides: dict[str, str]) -> 
                 f"unknown eval key {key!r}; valid keys: {', '.join(names)}, out_dir, device, actor.<setting>"
             )
         setattr(cfg, key, _coerce(key, value, hints[key]))
-    return cfg
+    return check_eval_config(cfg, prefix="")
 
 
 USAGE = (
@@ -539,7 +682,10 @@ def main(argv: list[str]) -> int:
     target, overrides = argv[0], parse_overrides(argv[1:])
     out_dir = overrides.pop("out_dir", None)
     device = overrides.pop("device", "cpu")
-    configure_threads(int(overrides.pop("threads", 0)))
+    threads = overrides.pop("threads", "0")
+    if not str(threads).isdigit():
+        raise ConfigError(f"threads: expected an integer >= 0, got {threads!r}")
+    configure_threads(int(threads))
     actor = {k.removeprefix("actor."): overrides.pop(k) for k in list(overrides) if k.startswith("actor.")}
     ckpt = resolve_checkpoint(target)
     saved = read_checkpoint_config(ckpt)

@@ -525,13 +525,19 @@ def generate(cfg: GenerateConfig) -> dict[int, Path | None]:
     """
     from tqdm import tqdm
 
+    from stemvla.recipes.common import RecipeError
+
     if cfg.init_states not in ("random", "benchmark"):
-        raise ValueError(f"--init-states must be 'random' or 'benchmark', got {cfg.init_states!r}")
+        raise RecipeError(f"--init-states must be 'random' or 'benchmark', got {cfg.init_states!r}")
     if not 0.0 <= cfg.action_noise <= 1.0:
-        raise ValueError(f"--action-noise must be in [0, 1] (action units), got {cfg.action_noise}")
+        raise RecipeError(f"--action-noise must be in [0, 1] (action units), got {cfg.action_noise}")
     check_render_mode(cfg.render_mode, "--render-mode")
     bench = get_benchmark(cfg.suite)
     task_ids = list(range(bench.n_tasks)) if cfg.tasks is None else list(cfg.tasks)
+    if any(not 0 <= t < bench.n_tasks for t in task_ids):
+        raise RecipeError(
+            f"--tasks {task_ids}: {cfg.suite} has {bench.n_tasks} tasks (0..{bench.n_tasks - 1})"
+        )
     results: dict[int, Path | None] = {}
     todo: list[_TaskState] = []
     for task_id in task_ids:
@@ -630,6 +636,16 @@ def parse_args(argv: Sequence[str] | None = None) -> GenerateConfig:
     a = p.parse_args(argv)
     if a.drop_height < 0:
         p.error(f"--drop-height must be >= 0 (metres), got {a.drop_height}")
+    for flag, value, low in (
+        ("--num-demos", a.num_demos, 1), ("--workers", a.workers, 1), ("--image-size", a.image_size, 8),
+        ("--seed", a.seed, 0), ("--max-steps", 1 if a.max_steps is None else a.max_steps, 1),
+    ):  # fmt: skip
+        if value < low:
+            p.error(f"{flag} must be >= {low}, got {value}")
+    if not a.max_attempts > 0:
+        p.error(f"--max-attempts must be > 0 (episodes per demo), got {a.max_attempts}")
+    if a.tasks is not None and (not a.tasks or min(a.tasks) < 0):
+        p.error(f"--tasks must be task ids >= 0, got {a.tasks}")
     return GenerateConfig(
         suite=a.suite, tasks=a.tasks, num_demos=a.num_demos, out=a.out, workers=a.workers,
         image_size=a.image_size, init_states=a.init_states, seed=a.seed, max_attempts=a.max_attempts,
@@ -649,4 +665,6 @@ def main(argv: Sequence[str] | None = None) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    from stemvla.recipes.common import run_cli
+
+    run_cli(main)

@@ -45,6 +45,7 @@ from stemvla.configs.train import (
     ConfigError,
     TrainConfig,
     apply_overrides,
+    check_train_config,
     geometry_coeff,
     parse_overrides,
     train_config,
@@ -73,7 +74,9 @@ from stemvla.recipes.common import (
     configure_threads,
     fused_adamw_ok,
     init_distributed,
+    load_state_file,
     load_training_state,
+    load_weights,
     make_logger,
     make_normalizers,
     make_run_dir,
@@ -393,6 +396,16 @@ def evaluate_batches(
 def train(cfg: TrainConfig, info: DistInfo) -> dict[str, Any]:
     """The whole recipe; returns ``{"run_dir", "checkpoint", "step", "val", "eval"}``."""
     t_start = time.time()
+    check_train_config(cfg)  # before the run directory fills: a bad value is one line, now
+    if cfg.final_eval or cfg.sim_eval_every > 0:
+        from stemvla.recipes.evaluate import check_protocol, check_suite_tasks
+
+        check_protocol(cfg.eval)
+        check_suite_tasks(cfg.eval.suite, cfg.eval.tasks)
+    if cfg.data.source == "generated":
+        from stemvla.recipes.evaluate import check_suite_tasks
+
+        check_suite_tasks(cfg.data.suite, cfg.data.tasks, key="data.suite", tasks_key="data.tasks")
     # the run's config.json and checkpoints record the FSGWP weight it trains with, not None
     cfg = dataclasses.replace(cfg, optim=dataclasses.replace(cfg.optim, geometry_coeff=geometry_coeff(cfg)))
     code = code_version()  # now, not when training ends: the checkout may change during a long run
@@ -675,13 +688,13 @@ def _resume(
     streams: dict[str, Any],
     ema: WeightEMA | None,
 ) -> tuple[int, Any]:
-    from safetensors.torch import load_file, load_model
+    from safetensors.torch import load_file
 
     ckpt = resolve_checkpoint(run_dir, prefer=LATEST)
     saved = read_checkpoint_config(ckpt)
     check_compatible(ckpt, saved["model"], policy.config.to_dict())
     report_config_changes("offline_bc", ckpt, saved.get("train"), cfg.to_dict(), ignore=_RUN_KEYS)
-    load_model(policy, str(ckpt / "model.safetensors"), strict=True)
+    load_weights(policy, ckpt / "model.safetensors")
     state = load_training_state(ckpt, optimizer, scheduler)
     raw_file = ckpt / TRAIN_WEIGHTS_FILE
     if ema is not None:
@@ -697,7 +710,7 @@ def _resume(
                 if name in raw:
                     param.copy_(raw[name])
     if (ckpt / RNG_FILE).is_file():
-        missing = restore_rng(torch.load(ckpt / RNG_FILE, weights_only=True), streams)
+        missing = restore_rng(load_state_file(ckpt / RNG_FILE), streams)
         if missing:
             print(f"[offline_bc] resume: {ckpt / RNG_FILE} has no {missing} state; they restart from their seeds")
     else:  # written before RNG_FILE: the CPU generators only

@@ -617,13 +617,12 @@ def _checkpoint(run_dir: Path, it: int, parts: dict[str, Any], cfg: RLConfig, hi
 
 
 def _resume(run_dir: Path, cfg: RLConfig, parts: dict[str, Any], device: torch.device) -> tuple[int, dict]:
-    from safetensors.torch import load_model
 
     ckpt = common.resolve_checkpoint(run_dir, prefer=common.LATEST)
     saved = common.read_checkpoint_config(ckpt).get("train")
     common.report_config_changes("online_finetune", ckpt, saved, cfg.to_dict(), ignore=_RUN_KEYS)
-    load_model(parts["policy"], str(ckpt / common.MODEL_FILE), strict=True, device=str(device))
-    state = torch.load(ckpt / RL_STATE_FILE, weights_only=True, map_location=device)
+    common.load_weights(parts["policy"], ckpt / common.MODEL_FILE, device=str(device))
+    state = common.load_state_file(ckpt / RL_STATE_FILE)
     if parts["critic"] is not None:
         parts["critic"].load_state_dict(state["critic"])
         parts["opt_critic"].load_state_dict(state["opt_critic"])
@@ -632,8 +631,7 @@ def _resume(run_dir: Path, cfg: RLConfig, parts: dict[str, Any], device: torch.d
     parts["opt_actor"].load_state_dict(state["opt_actor"])
     trainer = json.loads((ckpt / common.TRAINER_FILE).read_text())
     if (ckpt / common.RNG_FILE).is_file():
-        rng = torch.load(ckpt / common.RNG_FILE, weights_only=True)
-        common.restore_rng(rng, {"minibatch": parts["gen"]})
+        common.restore_rng(common.load_state_file(ckpt / common.RNG_FILE), {"minibatch": parts["gen"]})
     elif "rng" in trainer:  # written before RNG_FILE: the CPU generators only
         common.set_rng_state(trainer["rng"])
     print(f"[online_finetune] resumed from {ckpt} at iteration {trainer['iteration']}", flush=True)
@@ -663,6 +661,9 @@ def _check_config(cfg: RLConfig) -> None:
         if not ok:
             raise common.RecipeError(msg)
     if e.kind == "libero":  # before the run dir fills: both evaluations need one init state per episode
+        from stemvla.recipes.evaluate import check_suite_tasks
+
+        check_suite_tasks(e.task_suite, (e.task_id,), key="env.task_suite", tasks_key="env.task_id")
         _check_libero_episodes(cfg, "eval", cfg.eval.episodes)
         _check_libero_episodes(cfg, "train", cfg.eval.train_episodes)
     if e.backend == "ray" and importlib.util.find_spec("ray") is None:
