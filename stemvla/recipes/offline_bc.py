@@ -439,7 +439,9 @@ def train(cfg: TrainConfig, info: DistInfo) -> dict[str, Any]:
     # after the demo generation and feature precompute, so "auto" sees the cores free for training
     configure_threads(cfg.threads, world_size=info.world_size)
     augment = (
-        RandomShift(cfg.data.image_shift, seed=cfg.seed * 1000 + info.rank) if cfg.data.image_shift > 0 else None
+        RandomShift(cfg.data.image_shift, seed=cfg.seed * 1000 + info.rank)
+        if cfg.data.image_shift > 0
+        else None
     )
     train_rb = make_replay_buffer(
         store,
@@ -548,61 +550,63 @@ def train(cfg: TrainConfig, info: DistInfo) -> dict[str, Any]:
     t_window, n_window = time.time(), 0
     step_fn.train()
     stopped_by = None
-    with stop_on_signal("offline_bc") as stop:
-        while step < total_steps:
-            if stop_requested_anywhere(stop, info):  # between two steps: weights, optimizer,
-                stopped_by = stop.signal_name or "a signal on another rank"  # schedule and step agree
-                break
-            batch = train_rb.sample().to(device)
-            with autocast(device, cfg.amp):
-                loss, losses = step_fn(batch)
-            optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            grad_norm = nn.utils.clip_grad_norm_(policy.parameters(), cfg.optim.grad_clip)
-            optimizer.step()
-            scheduler.step()
-            if ema is not None:
-                ema.update(policy)
-            step += 1
-            n_window += batch.shape[0] * info.world_size
-            bar.update(1)
-            if logger is not None and (step % cfg.log.log_every == 0 or step == total_steps):
-                rate = n_window / max(time.time() - t_window, 1e-9)
-                t_window, n_window = time.time(), 0
-                logger.log_scalar("train_loss", loss.item(), step=step)
-                for k, v in losses.items():
-                    if isinstance(k, str) and k.startswith("loss_"):
-                        logger.log_scalar(f"train_{k}", float(v), step=step)
-                logger.log_scalar("train_grad_norm", float(grad_norm), step=step)
-                logger.log_scalar("train_lr", scheduler.get_last_lr()[0], step=step)
-                logger.log_scalar("train_samples_per_s", rate, step=step)
-                bar.set_postfix(loss=f"{loss.item():.4f}", sps=f"{rate:.1f}")
-            at_val = cfg.val_every > 0 and step % cfg.val_every == 0
-            at_ckpt = cfg.checkpoint_every > 0 and step % cfg.checkpoint_every == 0
-            if (at_val or step == total_steps) and val_rb is not None:
-                with averaged():
-                    val_metrics = evaluate_batches(step_fn, val_rb, cfg.val_batches, device, cfg.amp)
-                if logger is not None:
-                    for k, v in val_metrics.items():
-                        logger.log_scalar(f"val_{k}", v, step=step)
-            sim = None
-            if (
-                info.is_main
-                and cfg.sim_eval_every > 0
-                and step % cfg.sim_eval_every == 0
-                and step < total_steps
-            ):
-                with averaged():
-                    sim = _periodic_eval(policy, cfg, run_dir, step, logger)
-            if info.is_main and (at_ckpt or at_val or sim is not None or step == total_steps):
-                path = checkpoint(step, val_metrics)
-                best = _update_best(run_dir, path, step, best, cfg, val_metrics, sim)
-                prune_checkpoints(run_dir, keep=2)
-            barrier(info) if (at_ckpt or at_val) else None
-        if stopped_by is None and stop_requested_anywhere(stop, info):  # during the last step
-            stopped_by = stop.signal_name or "a signal on another rank"
-    if stopped_by is not None:
+    try:
+        with stop_on_signal("offline_bc") as stop:
+            while step < total_steps:
+                if stop_requested_anywhere(stop, info):  # between two steps: weights, optimizer,
+                    stopped_by = stop.signal_name or "a signal on another rank"  # schedule and step agree
+                    break
+                batch = train_rb.sample().to(device)
+                with autocast(device, cfg.amp):
+                    loss, losses = step_fn(batch)
+                optimizer.zero_grad(set_to_none=True)
+                loss.backward()
+                grad_norm = nn.utils.clip_grad_norm_(policy.parameters(), cfg.optim.grad_clip)
+                optimizer.step()
+                scheduler.step()
+                if ema is not None:
+                    ema.update(policy)
+                step += 1
+                n_window += batch.shape[0] * info.world_size
+                bar.update(1)
+                if logger is not None and (step % cfg.log.log_every == 0 or step == total_steps):
+                    rate = n_window / max(time.time() - t_window, 1e-9)
+                    t_window, n_window = time.time(), 0
+                    logger.log_scalar("train_loss", loss.item(), step=step)
+                    for k, v in losses.items():
+                        if isinstance(k, str) and k.startswith("loss_"):
+                            logger.log_scalar(f"train_{k}", float(v), step=step)
+                    logger.log_scalar("train_grad_norm", float(grad_norm), step=step)
+                    logger.log_scalar("train_lr", scheduler.get_last_lr()[0], step=step)
+                    logger.log_scalar("train_samples_per_s", rate, step=step)
+                    bar.set_postfix(loss=f"{loss.item():.4f}", sps=f"{rate:.1f}")
+                at_val = cfg.val_every > 0 and step % cfg.val_every == 0
+                at_ckpt = cfg.checkpoint_every > 0 and step % cfg.checkpoint_every == 0
+                if (at_val or step == total_steps) and val_rb is not None:
+                    with averaged():
+                        val_metrics = evaluate_batches(step_fn, val_rb, cfg.val_batches, device, cfg.amp)
+                    if logger is not None:
+                        for k, v in val_metrics.items():
+                            logger.log_scalar(f"val_{k}", v, step=step)
+                sim = None
+                if (
+                    info.is_main
+                    and cfg.sim_eval_every > 0
+                    and step % cfg.sim_eval_every == 0
+                    and step < total_steps
+                ):
+                    with averaged():
+                        sim = _periodic_eval(policy, cfg, run_dir, step, logger)
+                if info.is_main and (at_ckpt or at_val or sim is not None or step == total_steps):
+                    path = checkpoint(step, val_metrics)
+                    best = _update_best(run_dir, path, step, best, cfg, val_metrics, sim)
+                    prune_checkpoints(run_dir, keep=2)
+                barrier(info) if (at_ckpt or at_val) else None
+            if stopped_by is None and stop_requested_anywhere(stop, info):  # during the last step
+                stopped_by = stop.signal_name or "a signal on another rank"
+    finally:
         bar.close()
+    if stopped_by is not None:
         saved = None
         latest = read_pointer(run_dir, LATEST)
         if latest is not None and latest.get("step") == step:  # this step's checkpoint is written
@@ -616,7 +620,6 @@ def train(cfg: TrainConfig, info: DistInfo) -> dict[str, Any]:
             f"python -m stemvla.recipes.offline_bc resume=true run_name={run_dir.name} out_dir={cfg.out_dir}",
             stopped_by if stopped_by.startswith("SIG") else "SIGTERM",
         )
-    bar.close()
     result: dict[str, Any] = {
         "run_dir": str(run_dir),
         "step": step,
@@ -712,7 +715,9 @@ def _resume(
     if (ckpt / RNG_FILE).is_file():
         missing = restore_rng(load_state_file(ckpt / RNG_FILE), streams)
         if missing:
-            print(f"[offline_bc] resume: {ckpt / RNG_FILE} has no {missing} state; they restart from their seeds")
+            print(
+                f"[offline_bc] resume: {ckpt / RNG_FILE} has no {missing} state; they restart from their seeds"
+            )
     else:  # written before RNG_FILE: the CPU generators only
         if "rng" in state:
             set_rng_state(state["rng"])
