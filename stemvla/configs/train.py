@@ -428,3 +428,118 @@ def _restore(value: Any, hint: Any) -> Any:
     if typing.get_origin(hint) is tuple and isinstance(value, list):
         return tuple(value)
     return value
+
+
+# ------------------------------------------------------------------------------------------ value ranges
+def _int_at_least(low: int) -> tuple[Any, str]:
+    return (lambda v: isinstance(v, int) and not isinstance(v, bool) and v >= low), f"an integer >= {low}"
+
+
+def _number(low: float, high: float | None = None, *, open_low: bool = False, open_high: bool = False):
+    def ok(v: Any) -> bool:
+        if isinstance(v, bool) or not isinstance(v, int | float) or v != v:  # NaN
+            return False
+        above = v > low if open_low else v >= low
+        below = high is None or (v < high if open_high else v <= high)
+        return above and below
+
+    lo, hi = ("(" if open_low else "["), (")" if open_high else "]")
+    return ok, f"a number in {lo}{low:g}, {'inf' if high is None else f'{high:g}'}{hi}"
+
+
+def _one_of(*choices: str) -> tuple[Any, str]:
+    return (lambda v: v in choices), f"one of {choices}"
+
+
+# key -> (test, what was expected); the keys a run cannot start with. Values that the blocks check
+# themselves (model.*, optim.noise_draws, render modes) are left to them.
+_TRAIN_RANGES: dict[str, tuple[Any, str]] = {
+    "seed": _int_at_least(0),
+    "threads": _int_at_least(0),
+    "checkpoint_every": _int_at_least(0),
+    "val_every": _int_at_least(0),
+    "val_batches": _int_at_least(1),
+    "sim_eval_every": _int_at_least(0),
+    "sim_eval_episodes": (lambda v: isinstance(v, int) and 1 <= v <= 50, "an integer in [1, 50]"),
+    "select_by": _one_of("success", "val_loss", "last"),
+    "actor": _one_of("dit", "flow"),
+    "data.num_demos": _int_at_least(1),
+    "data.val_fraction": _number(0.0, 1.0, open_high=True),
+    "data.image_shift": _int_at_least(0),
+    "data.action_norm": _one_of("min_max", "quantile", "mean_std"),
+    "data.feature_dtype": _one_of("float32", "bfloat16", "float16"),
+    "data.action_noise": _number(0.0, 1.0),
+    "data.drop_height": _number(0.0),
+    "optim.lr": _number(0.0, open_low=True),
+    "optim.head_lr": _number(0.0, open_low=True),
+    "optim.weight_decay": _number(0.0),
+    "optim.warmup_fraction": _number(0.0, 1.0),
+    "optim.min_lr_fraction": _number(0.0, 1.0),
+    "optim.grad_clip": _number(0.0, open_low=True),
+    "optim.batch_size": _int_at_least(1),
+    "optim.epochs": _number(0.0),
+    "optim.max_steps": _int_at_least(0),
+    "optim.ema_decay": _number(0.0, 1.0, open_high=True),
+    "log.log_every": _int_at_least(1),
+}
+_EVAL_RANGES: dict[str, tuple[Any, str]] = {
+    "num_episodes": (
+        lambda v: isinstance(v, int) and 1 <= v <= 50,
+        "an integer in [1, 50] (init states per task)",
+    ),
+    "init_state_offset": (lambda v: isinstance(v, int) and 0 <= v < 50, "an integer in [0, 49]"),
+    "max_steps": _int_at_least(0),
+    "settle_steps": _int_at_least(0),
+    "replan_every": _int_at_least(1),
+    "num_envs": _int_at_least(1),
+    "seed": _int_at_least(0),
+    "num_videos": _int_at_least(0),
+    "video_fps": _int_at_least(1),
+}
+
+
+def check_values(cfg: Any, ranges: dict[str, tuple[Any, str]], prefix: str = "") -> None:
+    """One-line :class:`ConfigError` for the first value of ``cfg`` outside its range.
+
+    Example:
+        >>> check_eval_config(EvalConfig(num_envs=0))
+        Traceback (most recent call last):
+        ...
+        stemvla.configs.train.ConfigError: config key 'eval.num_envs': expected an integer >= 1, got 0
+    """
+    for key, (ok, expected) in ranges.items():
+        value: Any = cfg
+        for part in key.split("."):
+            value = getattr(value, part)
+        if not ok(value):
+            raise ConfigError(f"config key {prefix + key!r}: expected {expected}, got {value!r}")
+
+
+def check_eval_config(cfg: EvalConfig, prefix: str = "eval.") -> EvalConfig:
+    """Range checks of an :class:`EvalConfig` (the suite and task ids are checked against LIBERO by
+    :func:`stemvla.recipes.evaluate.check_protocol`)."""
+    check_values(cfg, _EVAL_RANGES, prefix)
+    if not cfg.tasks or any(isinstance(t, bool) or not isinstance(t, int) or t < 0 for t in cfg.tasks):
+        raise ConfigError(
+            f"config key {prefix + 'tasks'!r}: expected task ids >= 0, got {tuple(cfg.tasks)!r}"
+        )
+    return cfg
+
+
+def check_train_config(cfg: TrainConfig) -> TrainConfig:
+    """Range checks of a whole :class:`TrainConfig`, its evaluation protocol included, so a bad value
+    fails before training instead of in the final evaluation hours later.
+
+    Example:
+        >>> check_train_config(train_config("quick", **{"optim.batch_size": "-1"}))
+        Traceback (most recent call last):
+        ...
+        stemvla.configs.train.ConfigError: config key 'optim.batch_size': expected an integer >= 1, got -1
+    """
+    check_values(cfg, _TRAIN_RANGES)
+    if not cfg.data.tasks or any(
+        isinstance(t, bool) or not isinstance(t, int) or t < 0 for t in cfg.data.tasks
+    ):
+        raise ConfigError(f"config key 'data.tasks': expected task ids >= 0, got {tuple(cfg.data.tasks)!r}")
+    check_eval_config(cfg.eval)
+    return cfg
