@@ -675,6 +675,7 @@ def load_policy(
     except (KeyError, TypeError) as exc:
         raise RecipeError(f"{ckpt / CONFIG_FILE}: not a StemVLA model config: {exc}") from exc
     if config.get("format", 1) >= 2:
+        _checked_stats(ckpt, model_cfg)  # the normalizers load from the weights; the stats must agree
         with weights_file_errors(ckpt / MODEL_FILE):
             return StemVLAPolicy.from_pretrained(ckpt, config=model_cfg, device=device)
     policy = build_stemvla(model_cfg)
@@ -720,22 +721,30 @@ def load_state_file(path: Path) -> Any:
         ) from exc
 
 
-def _ensure_normalizers(policy: nn.Module, ckpt: Path) -> None:
-    """Give the policy normalizers of the right modes before the buffers are loaded."""
+def _checked_stats(ckpt: Path, config: Any) -> Any:
+    """The checkpoint's ``stats.json`` (``None`` when absent), refused in one line when its action or
+    state dims are not the model's (statistics of other data)."""
     from stemvla.data.stats import DatasetStats
 
-    if (ckpt / STATS_FILE).is_file():
-        stats = DatasetStats.load(ckpt / STATS_FILE)
-        config = policy.config
-        for name, found, want in (
-            ("action", stats.action.mean.numel(), config.action_dim),
-            ("state", stats.state.mean.numel(), config.state_dim),
-        ):
-            if found != want:
-                raise RecipeError(
-                    f"{ckpt / STATS_FILE}: {name} statistics have {found} dims but the model of "
-                    f"{CONFIG_FILE} has {name}_dim={want} (stats of other data?)"
-                )
+    if not (ckpt / STATS_FILE).is_file():
+        return None
+    stats = DatasetStats.load(ckpt / STATS_FILE)
+    for name, found, want in (
+        ("action", stats.action.mean.numel(), config.action_dim),
+        ("state", stats.state.mean.numel(), config.state_dim),
+    ):
+        if found != want:
+            raise RecipeError(
+                f"{ckpt / STATS_FILE}: {name} statistics have {found} dims but the model of "
+                f"{CONFIG_FILE} has {name}_dim={want} (stats of other data?)"
+            )
+    return stats
+
+
+def _ensure_normalizers(policy: nn.Module, ckpt: Path) -> None:
+    """Give the policy normalizers of the right modes before the buffers are loaded."""
+    stats = _checked_stats(ckpt, policy.config)
+    if stats is not None:
         train = read_checkpoint_config(ckpt).get("train") or {}
         mode = (train.get("data") or {}).get("action_norm", "min_max")
         policy.set_normalizers(*make_normalizers(stats, action_mode=mode))
