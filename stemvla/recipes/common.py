@@ -254,7 +254,7 @@ def capture_rng(streams: dict[str, Any] | None = None) -> dict[str, Any]:
     Example:
         >>> g = torch.Generator().manual_seed(0)
         >>> state = capture_rng({"sampler": g}); a = torch.rand(2, generator=g)
-        >>> restore_rng(state, {"sampler": g}); torch.equal(a, torch.rand(2, generator=g))
+        >>> _ = restore_rng(state, {"sampler": g}); torch.equal(a, torch.rand(2, generator=g))
         True
     """
     from torchrl.checkpoint import GlobalRNGState
