@@ -133,12 +133,13 @@ def test_stop_requested_exits_with_the_signal_code_and_one_line(capsys) -> None:
     assert capsys.readouterr().err.strip().splitlines() == [
         "[x] stopped by SIGTERM at step 3/8; saved y; resume with: z"
     ]
+    before = signal.getsignal(signal.SIGINT)  # Python's, or one a library installed earlier (torchrl)
     with common.stop_on_signal("t") as stop:
         os.kill(os.getpid(), signal.SIGINT)  # handled: a request, not a KeyboardInterrupt
         assert stop.requested and stop.signal_name == "SIGINT"
         with pytest.raises(KeyboardInterrupt):
             os.kill(os.getpid(), signal.SIGINT)  # the second one interrupts at once
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    assert signal.getsignal(signal.SIGINT) is before  # the previous handler is back
 
 
 def _rl_cfg(out: Path, name: str, **kw):
