@@ -858,6 +858,31 @@ def read_scalars(run_dir: Path, exp_name: str = "logs") -> dict[str, list[tuple[
     return out
 
 
+def read_jsonl_scalars(path: Path) -> dict[str, list[tuple[int, float]]]:
+    """Finite numbers of a ``metrics.jsonl`` (one ``{"step": n, name: value, ...}`` per line) as
+    ``{name: [(step, value), ...]}``, the last value per step (a resumed run logs some steps again).
+
+    Example:
+        >>> import tempfile
+        >>> p = Path(tempfile.mkdtemp()) / "m.jsonl"
+        >>> _ = p.write_text('{"step": 1, "a": 0.5}\n{"step": 1, "a": 0.7}\n{"step": 2, "a": NaN}\n')
+        >>> read_jsonl_scalars(p)
+        {'a': [(1, 0.7)]}
+    """
+    rows: dict[str, dict[int, float]] = {}
+    lines = Path(path).read_text().splitlines() if Path(path).is_file() else []
+    for line in lines:
+        try:
+            row = json.loads(line)
+        except json.JSONDecodeError:  # a line cut short by a kill -9
+            continue
+        step = row.pop("step", None)
+        for name, value in row.items():
+            if isinstance(step, int) and isinstance(value, int | float) and np.isfinite(value):
+                rows.setdefault(name, {})[step] = float(value)
+    return {name: sorted(values.items()) for name, values in rows.items()}
+
+
 def plot_curves(
     series: dict[str, list[tuple[int, float]]], path: Path, *, title: str, ylabel: str, logy: bool = False
 ) -> Path | None:

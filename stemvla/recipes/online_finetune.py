@@ -22,6 +22,7 @@ Example:
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import importlib.util
 import json
@@ -38,6 +39,7 @@ from tensordict import TensorDictBase
 from torch import nn
 from torchrl.envs import Compose, SerialEnv, StepCounter, SuccessReward, ToyVLAEnv, TransformedEnv
 from torchrl.objectives.value import GAE
+from tqdm.auto import tqdm
 
 from stemvla import keys, make_stemvla
 from stemvla.configs.rl import RLConfig, rl_config
@@ -46,6 +48,7 @@ from stemvla.modules.critic import ValueHead
 from stemvla.objectives.rl import DenoisingPPOLoss, add_values, group_advantage
 from stemvla.policy import StemVLAConfig
 from stemvla.recipes import common
+from stemvla.recipes.collection import SeededCollection
 from stemvla.recipes.evaluate import wilson_interval
 
 __all__ = [
@@ -216,7 +219,9 @@ def executed_prefix(policy: nn.Module, cfg: RLConfig) -> nn.Module:
 
 def _warn_render_mode_mismatch(cfg: RLConfig) -> None:
     """Warn when a LIBERO env renders in another mode than the offline_bc run evaluated in."""
-    saved = common.read_checkpoint_config(cfg.model.init_from).get("train") or {}  # None: not an offline_bc run
+    saved = (
+        common.read_checkpoint_config(cfg.model.init_from).get("train") or {}
+    )  # None: not an offline_bc run
     mode = (saved.get("eval") or {}).get("render_mode")
     if cfg.env.kind == "libero" and mode is not None and mode != cfg.env.render_mode:
         warnings.warn(
@@ -359,7 +364,11 @@ def make_collector(cfg: RLConfig, policy: nn.Module) -> Any:
     e = cfg.env
     per_worker = (e.toy_envs if e.kind == "toy" else 1) * e.max_decisions
     frames = per_worker * e.num_workers
-    common_kw: dict[str, Any] = dict(frames_per_batch=frames, total_frames=-1)
+    # GAE batches start from fresh episodes, so a batch depends only on the weights and its seed
+    # (stemvla.recipes.collection); GRPO groups span batches and keep their episodes running
+    common_kw: dict[str, Any] = dict(
+        frames_per_batch=frames, total_frames=-1, reset_at_each_iter=cfg.algo.advantage == "gae"
+    )
     device = common.resolve_device(cfg.run.device)
     if device.type != "cpu":  # envs on the CPU, the policy where the learner is, batches back on the CPU
         common_kw.update(policy_device=device, env_device="cpu", storing_device="cpu")
@@ -507,6 +516,10 @@ def _rollout_stats(batch: TensorDictBase) -> dict[str, float]:
         "rollout/episodes": float(episodes),
         "rollout/success": float(succ.sum()) / episodes if episodes else float("nan"),
         "rollout/reward": float(batch.get(("next", "reward")).float().mean()),
+        # reward per finished episode (sparse success: the success rate; a cut-off episode's part counts)
+        "rollout/return": float(batch.get(("next", "reward")).float().sum()) / episodes
+        if episodes
+        else float("nan"),
     }
 
 
@@ -573,6 +586,35 @@ class _Metrics:
             for k, v in row.items():
                 if math.isfinite(v):
                     self.logger.log_scalar(k.replace("/", "_"), float(v), step=step)
+
+
+# The PNG curves of a run: file -> (title, y label, the metrics.jsonl keys drawn)
+CURVES = {
+    "success.png": ("greedy and rollout success", "success rate", ("eval/success", "rollout/success")),
+    "return.png": ("return per finished episode", "return", ("rollout/return",)),
+    "ratio.png": ("PPO ratio", "ratio", ("train/ratio", "train/clip_fraction")),
+    "kl.png": ("approximate KL", "approx KL", ("train/approx_kl",)),
+    "value_loss.png": ("critic", "loss", ("train/loss_critic",)),
+}
+
+
+def plot_metrics(run_dir: Path) -> list[Path]:
+    """Write the :data:`CURVES` PNGs from ``metrics.jsonl`` (whatever the logger backend); returns them.
+
+    Example:
+        >>> import tempfile
+        >>> d = Path(tempfile.mkdtemp()); _ = (d / "metrics.jsonl").write_text('{"step": 1, "train/ratio": 1.0}\n')
+        >>> [p.name for p in plot_metrics(d)]
+        ['ratio.png']
+    """
+    series = common.read_jsonl_scalars(run_dir / "metrics.jsonl")
+    written = []
+    for name, (title, ylabel, names) in CURVES.items():
+        path = common.plot_curves(
+            {k: series.get(k, []) for k in names}, run_dir / name, title=title, ylabel=ylabel
+        )
+        written += [path] if path is not None else []
+    return written
 
 
 def resolve_run_dir(cfg: RLConfig) -> Path:
@@ -745,13 +787,30 @@ def train(cfg: RLConfig, *, log_fn: Callable[[dict], None] | None = None) -> dic
 
         mc = MCAdvantage(a.grpo_size, prompt_key="group_id", trajectory_return="sum")
     t0 = time.time()
-    collector = make_collector(cfg, rollout_policy) if it < t.iterations else None
+    collection = None
+    if it < t.iterations:
+        e = cfg.env
+        collection = SeededCollection(
+            functools.partial(make_collector, cfg, rollout_policy),
+            cfg.run.seed,
+            running_episodes=e.num_workers * (e.toy_envs if e.kind == "toy" else 1),
+            seeded=a.advantage == "gae",
+        )
+    history.setdefault("faulted_episodes", 0)
+    bar = tqdm(
+        total=t.iterations, initial=it, desc="online_finetune", unit="it", disable=None
+    )  # None: off without a TTY
     stopped_by = None
     try:
         with common.stop_on_signal("online_finetune") as stop:
-            for batch in collector if collector is not None else ():
+            while collection is not None and it < t.iterations:
+                batch, fault = collection.collect(it)
                 batch = batch.to(device)
                 stats = _rollout_stats(batch)
+                stats["rollout/faulted_episodes"] = float(fault.episodes if fault else 0)
+                if fault is not None:
+                    history["faulted_episodes"] += fault.episodes
+                    history.setdefault("faults", []).append(dataclasses.asdict(fault))
                 add_values(batch, policy, critic)
                 if not a.bootstrap_truncated:  # a time-out is a failure of the success-within-budget task
                     batch.set(("next", "terminated"), batch.get(("next", "done")).clone())
@@ -769,28 +828,30 @@ def train(cfg: RLConfig, *, log_fn: Callable[[dict], None] | None = None) -> dic
                     stats.update(
                         _update(loss, data, opt_actor, opt_critic, cfg, actor_step=not warm, generator=gen)
                     )
-                collector.update_policy_weights_()  # push the new weights to the rollout workers
+                collection.update_policy_weights_()  # push the new weights to the rollout workers
                 it += 1
                 stats["time/elapsed_s"] = time.time() - t0
                 if cfg.eval.every and it % cfg.eval.every == 0 and it < t.iterations:
                     stats.update({f"eval/{k}": v for k, v in evaluate(cfg, greedy_policy).items()})
                 metrics.log(stats, it)
+                bar.update(1)
+                bar.set_postfix(success=f"{stats['rollout/success']:.2f}")
                 if log_fn is not None:
                     log_fn({"iteration": it, **stats})
                 if t.save_every and it % t.save_every == 0 and it < t.iterations:
                     _checkpoint(run_dir, it, parts, cfg, history)
-                if it >= t.iterations:
-                    break
-                if stop.requested:  # between two iterations: weights, optimizers and counter agree
-                    stopped_by = stop.signal_name
+                if it < t.iterations and stop.requested:  # between two iterations: weights, optimizers
+                    stopped_by = stop.signal_name  # and counter agree
                     break
             if stopped_by is None and stop.requested:  # during the last iteration
                 stopped_by = stop.signal_name
     finally:
-        if collector is not None:
-            collector.shutdown()
+        bar.close()
+        if collection is not None:
+            collection.shutdown()
     if stopped_by is not None:
         path = _checkpoint(run_dir, it, parts, cfg, history)
+        plot_metrics(run_dir)
         raise common.StopRequested(
             f"[online_finetune] stopped by {stopped_by} at iteration {it}/{t.iterations}; saved {path}; "
             f"resume with: python -m stemvla.recipes.online_finetune run.resume=true "
@@ -810,6 +871,7 @@ def train(cfg: RLConfig, *, log_fn: Callable[[dict], None] | None = None) -> dic
     }
     summary.update(history)
     common.atomic_write_text(run_dir / "summary.json", json.dumps(summary, indent=2))
+    plot_metrics(run_dir)
     return summary
 
 

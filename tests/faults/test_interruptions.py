@@ -183,3 +183,74 @@ def test_online_finetune_stops_between_iterations_with_a_consistent_checkpoint(t
         assert torch.equal(rl_a["opt_actor"]["state"][k]["exp_avg"], s["exp_avg"])
     out = online_finetune.train(_rl_cfg(tmp_path, "s", **{"run.resume": True}))
     assert out["iterations"] == 4
+
+
+# Runs online_finetune's CLI; SIGKILLs itself inside the $KILL_AT-th PPO update (1-based).
+RL_WRAPPER = """
+import os, signal, sys
+from stemvla.recipes import common, online_finetune
+count, kill_at, update = [0], int(os.environ["KILL_AT"]), online_finetune._update
+def counted(*a, **k):
+    count[0] += 1
+    if count[0] == kill_at:
+        os.kill(os.getpid(), signal.SIGKILL)
+    return update(*a, **k)
+online_finetune._update = counted
+common.run_cli(online_finetune.main, sys.argv[1:])
+"""
+
+
+def _rl_argv(cfg) -> list[str]:
+    """The command line of an :func:`_rl_cfg` config (the keys it sets, as ``key=value``)."""
+    keys = [
+        "env.toy_envs", "env.max_decisions", "train.iterations", "train.epochs", "train.minibatch",
+        "train.critic_warmup", "train.save_every", "eval.episodes", "eval.every", "run.out_dir",
+        "run.run_name", "run.log",
+    ]  # fmt: skip
+    flat = {f"{s}.{k}": v for s, d in cfg.to_dict().items() if isinstance(d, dict) for k, v in d.items()}
+    return ["quick", *(f"{k}={flat[k]}" for k in keys), "run.threads=1"]
+
+
+def _rl_weights(ckpt: Path) -> dict[str, torch.Tensor]:
+    from stemvla.recipes import online_finetune
+
+    rl = torch.load(ckpt / online_finetune.RL_STATE_FILE, weights_only=True)
+    out = {f"policy.{k}": v for k, v in load_file(str(ckpt / MODEL_FILE)).items()}
+    out.update({f"critic.{k}": v for k, v in rl["critic"].items()})
+    for name in ("opt_actor", "opt_critic"):
+        for i, s in rl[name]["state"].items():
+            out.update({f"{name}.{i}.{k}": v for k, v in s.items() if torch.is_tensor(v)})
+    return out
+
+
+def test_online_finetune_kill_9_then_resume_ends_bitwise_equal_to_an_uninterrupted_run(tmp_path) -> None:
+    """SIGKILL inside the 4th iteration's update (checkpoints every 2): the run resumes from iteration 2
+    and its final policy, critic and optimizer states equal an uninterrupted run's bit for bit, because
+    each iteration's collection is seeded from (seed, iteration) on freshly reset envs."""
+    from stemvla.recipes import online_finetune
+
+    iterations, every, kill_at = 5, 2, 4
+    ref_cfg = _rl_cfg(tmp_path, "ref", **{"train.iterations": iterations, "train.save_every": every})
+    online_finetune.train(ref_cfg)
+    cfg = _rl_cfg(tmp_path, "k", **{"train.iterations": iterations, "train.save_every": every})
+    env = {**os.environ, "KILL_AT": str(kill_at)}
+    proc = subprocess.run(
+        [sys.executable, "-c", RL_WRAPPER, *_rl_argv(cfg)],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert proc.returncode == -signal.SIGKILL, proc.stderr[-2000:]
+    latest = json.loads((tmp_path / "k" / "checkpoints" / LATEST).read_text())
+    assert kill_at - every <= latest["step"] < kill_at  # at most one checkpoint interval lost
+    summary = online_finetune.train(
+        _rl_cfg(tmp_path, "k", **{"train.iterations": iterations, "run.resume": True})
+    )
+    assert summary["iterations"] == iterations
+    got = _rl_weights(common.resolve_checkpoint(tmp_path / "k", prefer=LATEST))
+    want = _rl_weights(common.resolve_checkpoint(tmp_path / "ref", prefer=LATEST))
+    assert got.keys() == want.keys()
+    differ = [k for k in want if not torch.equal(got[k], want[k])]
+    assert not differ, f"{len(differ)} of {len(want)} tensors differ, e.g. {differ[:3]}"
+    assert summary["after"] == json.loads((tmp_path / "ref" / "summary.json").read_text())["after"]

@@ -1,0 +1,158 @@
+"""On-policy batches from a torchrl collector that a resumed run can reproduce and a dying simulator
+cannot stop: each iteration's collection is seeded from ``(seed, iteration)``, and a collection that
+raises (a worker process killed, MuJoCo raising on an unstable state) is discarded and collected again
+on a rebuilt collector.
+
+Why re-seed instead of saving the envs: torchrl's ``Collector`` does not save runtime env state (its
+``load_state_dict`` says so) and a LIBERO worker's MuJoCo state cannot travel through a checkpoint.
+With ``reset_at_each_iter=True`` and a seed derived from ``(seed, iteration)``, what iteration ``i``
+collects depends only on the weights and ``i``, so a run resumed at ``i`` collects what an uninterrupted
+one would have collected there.
+
+Example:
+    >>> iteration_seed(0, 3) == iteration_seed(0, 3) != iteration_seed(0, 4)
+    True
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+from tensordict import TensorDictBase
+
+from stemvla.recipes.common import RecipeError
+
+__all__ = ["MAX_FAULTS_IN_A_ROW", "CollectionFault", "SeededCollection", "iteration_seed"]
+
+# A rebuilt collector that fails again this many times in a row is a broken setup, not a passing
+# fault (as evaluate.MAX_FAULTS_IN_A_ROW): the run stops in one line instead of retrying for ever.
+MAX_FAULTS_IN_A_ROW = 3
+
+
+def iteration_seed(seed: int, iteration: int, attempt: int = 0) -> int:
+    """A 31-bit seed for one iteration's collection (``attempt`` > 0: its retry after a fault, so a
+    fault that the seed provokes is not replayed), from numpy's ``SeedSequence`` (well mixed, stable
+    across platforms and Python's hash randomisation).
+
+    Example:
+        >>> iteration_seed(0, 0), iteration_seed(0, 0, attempt=1) != iteration_seed(0, 0)
+        (1812458917, True)
+    """
+    return int(np.random.SeedSequence([int(seed), int(iteration), int(attempt)]).generate_state(1)[0] >> 1)
+
+
+@dataclass
+class CollectionFault:
+    """A collection that raised: the iteration, the one-line reason and the episodes it cut short."""
+
+    iteration: int
+    reason: str
+    episodes: int
+    attempts: list[str] = field(default_factory=list)
+
+
+def fault_reason(exc: BaseException) -> str:
+    """One line: the innermost exception's type and first line (torchrl wraps worker errors).
+
+    Example:
+        >>> fault_reason(RuntimeError("Cannot proceed, worker 0 dead.\\nmore"))
+        'RuntimeError: Cannot proceed, worker 0 dead.'
+    """
+    cause = exc
+    while cause.__cause__ is not None:
+        cause = cause.__cause__
+    first = (str(cause).strip().splitlines() or [""])[0][:200]
+    return f"{type(cause).__name__}: {first}" if first else type(cause).__name__
+
+
+class SeededCollection:
+    """One batch per :meth:`collect` call from ``make_collector()``'s collector, seeded per iteration.
+
+    Args:
+        make_collector: builds the torchrl ``Collector`` (with ``reset_at_each_iter=True`` when
+            ``seeded``); called again after a fault.
+        seed: the run's seed.
+        running_episodes: episodes running at any time (workers x envs), the count a fault cuts short.
+        seeded: re-seed torch and the collector's envs from :func:`iteration_seed` before each batch.
+            ``False`` (GRPO, whose groups span batches) collects as torchrl does.
+        max_faults_in_a_row: consecutive faults after which :meth:`collect` raises a one-line
+            :class:`~stemvla.recipes.common.RecipeError`.
+
+    Example:
+        >>> from torchrl.collectors import Collector
+        >>> from torchrl.envs import ToyVLAEnv
+        >>> from torchrl.envs.utils import RandomPolicy
+        >>> env = lambda: ToyVLAEnv(batch_size=[2], seed=0)
+        >>> make = lambda: Collector(env(), RandomPolicy(env().action_spec), frames_per_batch=4,
+        ...                          total_frames=-1, reset_at_each_iter=True)
+        >>> a, _ = SeededCollection(make, 0, running_episodes=2).collect(5)
+        >>> b, _ = SeededCollection(make, 0, running_episodes=2).collect(5)
+        >>> bool((a["action"] == b["action"]).all())
+        True
+    """
+
+    def __init__(
+        self,
+        make_collector: Callable[[], Any],
+        seed: int,
+        *,
+        running_episodes: int,
+        seeded: bool = True,
+        max_faults_in_a_row: int = MAX_FAULTS_IN_A_ROW,
+        log: Callable[[str], None] = print,
+    ) -> None:
+        self.make_collector, self.seed, self.seeded = make_collector, int(seed), seeded
+        self.running_episodes, self.max_faults_in_a_row, self.log = running_episodes, max_faults_in_a_row, log
+        self.collector: Any = None
+        self._batches: Any = None
+
+    def collect(self, iteration: int) -> tuple[TensorDictBase, CollectionFault | None]:
+        """The batch of ``iteration`` and, when some tries failed before it, what they hit."""
+        fault: CollectionFault | None = None
+        for attempt in range(self.max_faults_in_a_row + 1):
+            if self.collector is None:
+                self.collector = self.make_collector()
+                self._batches = iter(self.collector)
+            if self.seeded:
+                s = iteration_seed(self.seed, iteration, attempt)
+                torch.manual_seed(s)  # the in-process policy's noise (workers seed theirs in set_seed)
+                self.collector.set_seed(s)
+            try:
+                return next(self._batches), fault
+            except StopIteration:
+                raise
+            except Exception as exc:  # a simulator (or its worker) failed inside the collector
+                reason = fault_reason(exc)
+                if fault is None:
+                    fault = CollectionFault(iteration, reason, 0)
+                fault.attempts.append(reason)
+                fault.episodes += self.running_episodes
+                self.log(
+                    f"[online_finetune] iteration {iteration}: collection failed ({reason}); its batch is "
+                    f"discarded, {self.running_episodes} running episode(s) count as faulted; rebuilding "
+                    "the collector"
+                )
+                self.shutdown()
+        raise RecipeError(
+            f"iteration {iteration}: the collection failed {self.max_faults_in_a_row + 1} times in a row, "
+            f"each on a rebuilt collector ({fault.reason if fault else 'unknown'}); stopping the run"
+        )
+
+    def update_policy_weights_(self) -> None:
+        """Push the learner's weights to the workers (torchrl's weight sync)."""
+        if self.collector is not None:
+            self.collector.update_policy_weights_()
+
+    def shutdown(self) -> None:
+        """Close the collector; a dead worker's pipe must not hide the fault that killed it."""
+        collector, self.collector, self._batches = self.collector, None, None
+        if collector is None:
+            return
+        try:
+            collector.shutdown(timeout=10, raise_on_error=False)
+        except Exception:  # torchrl's shutdown can still raise on a broken pipe
+            pass
