@@ -5,9 +5,9 @@ on a rebuilt collector.
 
 Why re-seed instead of saving the envs: torchrl's ``Collector`` does not save runtime env state (its
 ``load_state_dict`` says so) and a LIBERO worker's MuJoCo state cannot travel through a checkpoint.
-With ``reset_at_each_iter=True`` and a seed derived from ``(seed, iteration)``, what iteration ``i``
-collects depends only on the weights and ``i``, so a run resumed at ``i`` collects what an uninterrupted
-one would have collected there.
+Seeded from ``(seed, iteration)`` and reset (``Collector.reset``) before each batch, what iteration
+``i`` collects depends only on the weights and ``i``, so a run resumed at ``i`` collects what an
+uninterrupted one would have collected there.
 
 Example:
     >>> iteration_seed(0, 3) == iteration_seed(0, 3) != iteration_seed(0, 4)
@@ -40,7 +40,7 @@ def iteration_seed(seed: int, iteration: int, attempt: int = 0) -> int:
 
     Example:
         >>> iteration_seed(0, 0), iteration_seed(0, 0, attempt=1) != iteration_seed(0, 0)
-        (1812458917, True)
+        (1484405855, True)
     """
     return int(np.random.SeedSequence([int(seed), int(iteration), int(attempt)]).generate_state(1)[0] >> 1)
 
@@ -56,28 +56,26 @@ class CollectionFault:
 
 
 def fault_reason(exc: BaseException) -> str:
-    """One line: the innermost exception's type and first line (torchrl wraps worker errors).
+    r"""One line: the exception's type and first line. The outer exception, not its cause: torchrl's
+    "worker 0 (exit code -9)" wraps an error about closing the dead process.
 
     Example:
-        >>> fault_reason(RuntimeError("Cannot proceed, worker 0 dead.\\nmore"))
-        'RuntimeError: Cannot proceed, worker 0 dead.'
+        >>> fault_reason(RuntimeError("At least one process failed: worker 0 (exit code -9).\nmore"))
+        'RuntimeError: At least one process failed: worker 0 (exit code -9).'
     """
-    cause = exc
-    while cause.__cause__ is not None:
-        cause = cause.__cause__
-    first = (str(cause).strip().splitlines() or [""])[0][:200]
-    return f"{type(cause).__name__}: {first}" if first else type(cause).__name__
+    first = (str(exc).strip().splitlines() or [""])[0][:200]
+    return f"{type(exc).__name__}: {first}" if first else type(exc).__name__
 
 
 class SeededCollection:
     """One batch per :meth:`collect` call from ``make_collector()``'s collector, seeded per iteration.
 
     Args:
-        make_collector: builds the torchrl ``Collector`` (with ``reset_at_each_iter=True`` when
-            ``seeded``); called again after a fault.
+        make_collector: builds the torchrl ``Collector``; called again after a fault.
         seed: the run's seed.
         running_episodes: episodes running at any time (workers x envs), the count a fault cuts short.
-        seeded: re-seed torch and the collector's envs from :func:`iteration_seed` before each batch.
+        seeded: re-seed torch and the collector's envs from :func:`iteration_seed` and reset the envs
+            before each batch (each batch starts new episodes).
             ``False`` (GRPO, whose groups span batches) collects as torchrl does.
         max_faults_in_a_row: consecutive faults after which :meth:`collect` raises a one-line
             :class:`~stemvla.recipes.common.RecipeError`.
@@ -87,8 +85,7 @@ class SeededCollection:
         >>> from torchrl.envs import ToyVLAEnv
         >>> from torchrl.envs.utils import RandomPolicy
         >>> env = lambda: ToyVLAEnv(batch_size=[2], seed=0)
-        >>> make = lambda: Collector(env(), RandomPolicy(env().action_spec), frames_per_batch=4,
-        ...                          total_frames=-1, reset_at_each_iter=True)
+        >>> make = lambda: Collector(env(), RandomPolicy(env().action_spec), frames_per_batch=4, total_frames=-1)
         >>> a, _ = SeededCollection(make, 0, running_episodes=2).collect(5)
         >>> b, _ = SeededCollection(make, 0, running_episodes=2).collect(5)
         >>> bool((a["action"] == b["action"]).all())
@@ -117,11 +114,14 @@ class SeededCollection:
             if self.collector is None:
                 self.collector = self.make_collector()
                 self._batches = iter(self.collector)
-            if self.seeded:
-                s = iteration_seed(self.seed, iteration, attempt)
-                torch.manual_seed(s)  # the in-process policy's noise (workers seed theirs in set_seed)
-                self.collector.set_seed(s)
             try:
+                if self.seeded:  # set_seed talks to the workers: a dead one fails here already
+                    s = iteration_seed(self.seed, iteration, attempt)
+                    torch.manual_seed(s)  # the in-process policy's noise (workers seed theirs in set_seed)
+                    self.collector.set_seed(s)
+                    # reset in place (Collector.reset); reset_at_each_iter replaces the carrier's entries
+                    # and LIBERO's instruction then stacks with two devices (cpu and None)
+                    self.collector.reset()
                 return next(self._batches), fault
             except StopIteration:
                 raise
@@ -143,9 +143,16 @@ class SeededCollection:
         )
 
     def update_policy_weights_(self) -> None:
-        """Push the learner's weights to the workers (torchrl's weight sync)."""
-        if self.collector is not None:
+        """Push the learner's weights to the workers (torchrl's weight sync). A worker that died
+        between two batches makes the push fail: the collector is dropped, and the next
+        :meth:`collect` builds one from the learner's weights (no episode was running)."""
+        if self.collector is None:
+            return
+        try:
             self.collector.update_policy_weights_()
+        except Exception as exc:
+            self.log(f"[online_finetune] weight push failed ({fault_reason(exc)}); rebuilding the collector")
+            self.shutdown()
 
     def shutdown(self) -> None:
         """Close the collector; a dead worker's pipe must not hide the fault that killed it."""

@@ -859,7 +859,7 @@ def read_scalars(run_dir: Path, exp_name: str = "logs") -> dict[str, list[tuple[
 
 
 def read_jsonl_scalars(path: Path) -> dict[str, list[tuple[int, float]]]:
-    """Finite numbers of a ``metrics.jsonl`` (one ``{"step": n, name: value, ...}`` per line) as
+    r"""Finite numbers of a ``metrics.jsonl`` (one ``{"step": n, name: value, ...}`` per line) as
     ``{name: [(step, value), ...]}``, the last value per step (a resumed run logs some steps again).
 
     Example:

@@ -364,11 +364,7 @@ def make_collector(cfg: RLConfig, policy: nn.Module) -> Any:
     e = cfg.env
     per_worker = (e.toy_envs if e.kind == "toy" else 1) * e.max_decisions
     frames = per_worker * e.num_workers
-    # GAE batches start from fresh episodes, so a batch depends only on the weights and its seed
-    # (stemvla.recipes.collection); GRPO groups span batches and keep their episodes running
-    common_kw: dict[str, Any] = dict(
-        frames_per_batch=frames, total_frames=-1, reset_at_each_iter=cfg.algo.advantage == "gae"
-    )
+    common_kw: dict[str, Any] = dict(frames_per_batch=frames, total_frames=-1)
     device = common.resolve_device(cfg.run.device)
     if device.type != "cpu":  # envs on the CPU, the policy where the learner is, batches back on the CPU
         common_kw.update(policy_device=device, env_device="cpu", storing_device="cpu")
@@ -599,7 +595,7 @@ CURVES = {
 
 
 def plot_metrics(run_dir: Path) -> list[Path]:
-    """Write the :data:`CURVES` PNGs from ``metrics.jsonl`` (whatever the logger backend); returns them.
+    r"""Write the :data:`CURVES` PNGs from ``metrics.jsonl`` (whatever the logger backend); returns them.
 
     Example:
         >>> import tempfile
@@ -794,7 +790,7 @@ def train(cfg: RLConfig, *, log_fn: Callable[[dict], None] | None = None) -> dic
             functools.partial(make_collector, cfg, rollout_policy),
             cfg.run.seed,
             running_episodes=e.num_workers * (e.toy_envs if e.kind == "toy" else 1),
-            seeded=a.advantage == "gae",
+            seeded=a.advantage == "gae",  # GRPO's groups span batches: their episodes keep running
         )
     history.setdefault("faulted_episodes", 0)
     bar = tqdm(

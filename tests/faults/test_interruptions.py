@@ -233,7 +233,8 @@ def test_online_finetune_kill_9_then_resume_ends_bitwise_equal_to_an_uninterrupt
     ref_cfg = _rl_cfg(tmp_path, "ref", **{"train.iterations": iterations, "train.save_every": every})
     online_finetune.train(ref_cfg)
     cfg = _rl_cfg(tmp_path, "k", **{"train.iterations": iterations, "train.save_every": every})
-    env = {**os.environ, "KILL_AT": str(kill_at)}
+    root = str(Path(__file__).resolve().parents[2])  # this checkout, whatever the venv installed
+    env = {**os.environ, "KILL_AT": str(kill_at), "PYTHONPATH": root}
     proc = subprocess.run(
         [sys.executable, "-c", RL_WRAPPER, *_rl_argv(cfg)],
         env=env,

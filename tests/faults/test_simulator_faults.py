@@ -145,3 +145,112 @@ def test_a_simulator_that_keeps_failing_stops_the_evaluation_in_one_line(monkeyp
         evaluate.rollout_task(make_stemvla("tiny"), cfg, 0, progress=False)
     assert "\n" not in str(exc.value) and "worker 0 dead" in str(exc.value)
     assert Broken.built == evaluate.MAX_FAULTS_IN_A_ROW
+
+
+# ------------------------------------------------------------------------------- during online_finetune
+def _rl_cfg(tmp_path: Path, name: str, **kw):
+    from stemvla.configs.rl import rl_config
+
+    over = {
+        "env.toy_envs": 4, "env.max_decisions": 3, "train.iterations": 3, "train.epochs": 1,
+        "train.minibatch": 12, "train.critic_warmup": 1, "train.save_every": 1, "eval.episodes": 4,
+        "eval.every": 0, "run.out_dir": str(tmp_path), "run.run_name": name, "run.log": "",
+    }  # fmt: skip
+    return rl_config("quick", **{**over, **kw})
+
+
+def test_a_collector_worker_killed_during_online_finetune_is_rebuilt_and_the_run_goes_on(
+    tmp_path, monkeypatch
+) -> None:
+    """Two process workers; worker 0 is SIGKILLed after iteration 1: iteration 2's collection fails, its
+    batch is discarded, a new collector (with the current weights) collects it again, and the run,
+    its metrics and its checkpoint count the 2 x 4 episodes that were running."""
+    from stemvla.recipes import online_finetune
+
+    built: list = []
+    make = online_finetune.make_collector
+
+    def recording(*args, **kwargs):
+        built.append(make(*args, **kwargs))
+        return built[-1]
+
+    monkeypatch.setattr(online_finetune, "make_collector", recording)
+
+    def kill_worker_0(row):
+        if row["iteration"] == 1:
+            os.kill(built[0].procs[0].pid, signal.SIGKILL)
+            built[0].procs[0].join(timeout=10)
+
+    # one minibatch per iteration and a big step: a batch collected with stale weights shows in its ratio
+    over = {"train.critic_warmup": 0, "train.minibatch": 1000, "train.actor_lr": 0.05}
+    cfg = _rl_cfg(tmp_path, "w", **{"env.backend": "process", "env.num_workers": 2, **over})
+    rows: list = []
+    summary = online_finetune.train(cfg, log_fn=lambda row: (rows.append(row), kill_worker_0(row)))
+    assert summary["iterations"] == 3 and len(built) == 2
+    assert [r["rollout/faulted_episodes"] for r in rows] == [0.0, 8.0, 0.0]
+    assert summary["faulted_episodes"] == 8
+    (fault,) = summary["faults"]
+    assert (
+        fault["iteration"] == 1 and fault["episodes"] == 8 and "worker 0 (exit code -9)" in fault["reason"]
+    ), fault
+    ckpt = online_finetune.common.resolve_checkpoint(tmp_path / "w", prefer="LATEST")
+    trainer = json.loads((ckpt / "trainer_state.json").read_text())
+    assert trainer["history"]["faulted_episodes"] == 8
+    assert rows[1]["train/ratio_dev"] < 1e-4  # the rebuilt workers collected with the current weights
+
+
+def test_a_collection_that_keeps_failing_stops_the_run_in_one_line(tmp_path, monkeypatch) -> None:
+    from stemvla.recipes import collection, online_finetune
+
+    make = online_finetune._toy_env
+
+    def broken(*args, **kwargs):
+        env = make(*args, **kwargs)
+        if kwargs["seed"] < 10**6:  # the training envs; the held-out evaluation's seeds start at 10**6
+            env.append_transform(RaiseOnStep(1))
+        return env
+
+    monkeypatch.setattr(online_finetune, "_toy_env", broken)
+    with pytest.raises(RecipeError, match="failed 4 times in a row") as exc:
+        online_finetune.train(_rl_cfg(tmp_path, "b"))
+    assert "\n" not in str(exc.value) and UNSTABLE in str(exc.value)
+    assert collection.MAX_FAULTS_IN_A_ROW == 3
+
+
+@pytest.mark.libero
+def test_mujoco_raising_during_online_finetune_collection_is_a_counted_fault_and_the_run_goes_on(
+    tmp_path, checkpoint, monkeypatch
+) -> None:
+    """Real LIBERO (direct backend): the first training env raises as MuJoCo does on its 2nd decision;
+    the batch is collected again on a rebuilt env, the run finishes, its summary, metrics and checkpoint
+    count the fault, and ``python -m stemvla.recipes.evaluate`` runs the online checkpoint."""
+    from stemvla.configs.rl import rl_config
+    from stemvla.recipes import online_finetune
+
+    built: list = []
+    make = online_finetune._libero_env
+
+    def first_unstable(*args, **kwargs):
+        built.append(make(*args, **kwargs))
+        if len(built) == 1:
+            built[0].append_transform(RaiseOnStep(2))
+        return built[-1]
+
+    monkeypatch.setattr(online_finetune, "_libero_env", first_unstable)
+    over = {
+        "model.init_from": str(checkpoint), "env.backend": "direct", "env.num_workers": 1,
+        "env.max_decisions": 2, "env.max_env_steps": 8, "env.settle_steps": 2, "algo.num_exec_steps": 2,
+        "env.eval_init_states": 2, "eval.episodes": 1, "eval.num_envs": 1, "eval.every": 0,
+        "train.iterations": 2, "train.epochs": 1, "train.minibatch": 4, "train.critic_warmup": 0,
+        "train.save_every": 0, "run.out_dir": str(tmp_path), "run.run_name": "l", "run.log": "",
+    }  # fmt: skip
+    summary = online_finetune.train(rl_config("libero", **over))
+    assert summary["iterations"] == 2 and len(built) == 2
+    assert summary["faulted_episodes"] == 1
+    assert summary["faults"][0]["reason"] == f"RuntimeError: {UNSTABLE}"
+    logged = [json.loads(line) for line in (tmp_path / "l" / "metrics.jsonl").read_text().splitlines()]
+    assert [r["rollout/faulted_episodes"] for r in logged if "rollout/faulted_episodes" in r] == [1.0, 0.0]
+    out = tmp_path / "eval"
+    argv = [str(tmp_path / "l"), "num_episodes=1", *ARGS, f"out_dir={out}"]
+    assert evaluate.main(argv) == 0
+    assert json.loads((out / "results.json").read_text())["episodes"] == 1
