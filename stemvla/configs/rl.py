@@ -143,6 +143,8 @@ class RunConfig:
     resume: bool = False  # continue run_name's (or the newest run's) LATEST checkpoint
     seed: int = 0
     log: str = "csv"  # "csv" | "wandb" | "" (metrics.jsonl only)
+    wandb_project: str = "stemvla"
+    wandb_mode: str = "auto"  # auto | online | offline | disabled (stemvla.recipes.common.make_logger)
     threads: int | None = None
     device: str = "cpu"  # learner and policy inference ("cuda", "auto"); the simulators stay on the CPU
 

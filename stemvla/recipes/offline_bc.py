@@ -77,6 +77,7 @@ from stemvla.recipes.common import (
     load_state_file,
     load_training_state,
     load_weights,
+    log_evaluation,
     make_logger,
     make_normalizers,
     make_run_dir,
@@ -491,7 +492,7 @@ def train(cfg: TrainConfig, info: DistInfo) -> dict[str, Any]:
             step_fn, device_ids=[device.index] if device.type == "cuda" else None
         )
 
-    logger = make_logger(cfg.log, run_dir) if info.is_main else None
+    logger = make_logger(cfg.log, run_dir, config=cfg) if info.is_main else None
     if info.is_main:
         atomic_write_text(
             run_dir / "config.json",
@@ -777,8 +778,7 @@ def final_eval(cfg: TrainConfig, run_dir: Path, ckpt: Path, step: int, logger: A
     summary = evaluate_policy(
         policy, cfg.eval, out_dir=run_dir / "eval", progress=cfg.log.progress, checkpoint=str(ckpt)
     )
-    if logger is not None:
-        logger.log_scalar("eval_success_rate", summary["success_rate"], step=step)
+    log_evaluation(logger, summary, step, video_dir=run_dir / "eval" / "videos")
     print(markdown_table(summary), flush=True)
     return summary
 

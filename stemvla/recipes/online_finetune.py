@@ -565,14 +565,16 @@ def _update(
 
 
 class _Metrics:
-    """Scalars to the shared recipe logger (torchrl CSV/wandb, :func:`stemvla.recipes.common.make_logger`)
-    plus a ``metrics.jsonl`` copy in the run dir."""
+    """Scalars to the shared recipe logger (torchrl CSV/wandb, :func:`stemvla.recipes.common.make_logger`,
+    which also logs the full config to W&B) plus a ``metrics.jsonl`` copy in the run dir."""
 
-    def __init__(self, run_dir: Path, backend: str) -> None:
+    def __init__(self, run_dir: Path, cfg: RLConfig) -> None:
         from stemvla.configs.train import LogConfig
 
+        r = cfg.run
         self.path = run_dir / "metrics.jsonl"
-        self.logger = common.make_logger(LogConfig(backend=backend), run_dir) if backend else None
+        log_cfg = LogConfig(backend=r.log, wandb_project=r.wandb_project, wandb_mode=r.wandb_mode)
+        self.logger = common.make_logger(log_cfg, run_dir, config=cfg) if r.log else None
 
     def log(self, metrics: dict[str, Any], step: int) -> None:
         row = {k: v for k, v in metrics.items() if isinstance(v, int | float) and not isinstance(v, bool)}
@@ -582,6 +584,10 @@ class _Metrics:
             for k, v in row.items():
                 if math.isfinite(v):
                     self.logger.log_scalar(k.replace("/", "_"), float(v), step=step)
+
+    def close(self) -> None:
+        if self.logger is not None:
+            common.close_logger(self.logger)
 
 
 # The PNG curves of a run: file -> (title, y label, the metrics.jsonl keys drawn)
@@ -625,7 +631,9 @@ def resolve_run_dir(cfg: RLConfig) -> Path:
 
 RL_STATE_FILE = "rl_state.pt"
 # Keys that name or steer the run rather than what it trains; resume does not report them as changed.
-_RUN_KEYS = ("run.resume", "run.run_name", "run.out_dir", "run.threads", "run.device", "run.log")
+_RUN_KEYS = (
+    "run.resume", "run.run_name", "run.out_dir", "run.threads", "run.device", "run.log", "run.wandb_mode",
+)  # fmt: skip
 
 
 def _checkpoint(run_dir: Path, it: int, parts: dict[str, Any], cfg: RLConfig, history: dict) -> Path:
@@ -717,7 +725,7 @@ def train(cfg: RLConfig, *, log_fn: Callable[[dict], None] | None = None) -> dic
     common.seed_everything(cfg.run.seed)
     run_dir = resolve_run_dir(cfg)
     common.atomic_write_text(run_dir / "rl_config.json", json.dumps(cfg.to_dict(), indent=2, default=str))
-    metrics = _Metrics(run_dir, cfg.run.log)
+    metrics = _Metrics(run_dir, cfg)
     a, t = cfg.algo, cfg.train
 
     device = common.resolve_device(cfg.run.device)
@@ -848,6 +856,7 @@ def train(cfg: RLConfig, *, log_fn: Callable[[dict], None] | None = None) -> dic
     if stopped_by is not None:
         path = _checkpoint(run_dir, it, parts, cfg, history)
         plot_metrics(run_dir)
+        metrics.close()
         raise common.StopRequested(
             f"[online_finetune] stopped by {stopped_by} at iteration {it}/{t.iterations}; saved {path}; "
             f"resume with: python -m stemvla.recipes.online_finetune run.resume=true "
@@ -868,6 +877,7 @@ def train(cfg: RLConfig, *, log_fn: Callable[[dict], None] | None = None) -> dic
     summary.update(history)
     common.atomic_write_text(run_dir / "summary.json", json.dumps(summary, indent=2))
     plot_metrics(run_dir)
+    metrics.close()  # an error instead ends the process, and wandb finishes its run at exit
     return summary
 
 

@@ -175,6 +175,59 @@ class TestToyRun:
         printed = capsys.readouterr().out
         assert "(saved vs now): train.iterations: 2 vs 3\n" in printed and "run.resume" not in printed
 
+    def test_wandb_logs_the_config_and_a_resumed_run_continues_the_same_run(self, tmp_path, monkeypatch):
+        """Real wandb, offline (no network): the full config is the run's config, the run id is kept in
+        the run dir, and the resumed run logs to the same id; ``wandb_mode=disabled`` imports nothing."""
+        pytest.importorskip("wandb")
+        monkeypatch.setenv("WANDB_MODE", "offline")
+        monkeypatch.setenv("WANDB_SILENT", "true")
+        monkeypatch.setenv("WANDB_DIR", str(tmp_path / "wandb-home"))
+        seen = []
+        make = common.make_logger
+
+        def recording(*args, **kwargs):
+            seen.append(make(*args, **kwargs))
+            return seen[-1]
+
+        monkeypatch.setattr(common, "make_logger", recording)
+        over = {"run.log": "wandb", "run.wandb_mode": "offline", "train.iterations": 1, "eval.every": 0}
+        train(_tiny_cfg(tmp_path, **over))
+        run = tmp_path / "t"
+        run_id = (run / common.WANDB_RUN_ID_FILE).read_text().strip()
+        first = seen[0].loggers[1].experiment
+        assert first.id == run_id
+        assert first.config["train"]["iterations"] == 1 and first.config["run"]["wandb_mode"] == "offline"
+        train(_tiny_cfg(tmp_path, **{**over, "train.iterations": 2, "run.resume": True}))
+        assert seen[1].loggers[1].experiment.id == run_id
+        offline_runs = sorted(p.name for p in (run / "wandb").glob("offline-run-*"))
+        assert len(offline_runs) == 2 and all(name.endswith(run_id) for name in offline_runs), offline_runs
+        assert (run / "logs" / "scalars").is_dir()  # the CSV copy is kept next to W&B
+
+        over = {**over, "run.wandb_mode": "disabled", "run.run_name": "off"}
+        train(_tiny_cfg(tmp_path, **over))
+        assert type(seen[2]).__name__ == "CSVLogger"
+        assert (
+            not (tmp_path / "off" / "wandb").exists()
+            and not (tmp_path / "off" / common.WANDB_RUN_ID_FILE).exists()
+        )
+
+    def test_the_run_dir_has_curves_and_a_progress_bar(self, tmp_path, capsys, monkeypatch):
+        import tqdm.auto
+
+        bars = []
+        real = tqdm.auto.tqdm
+
+        def recording(*args, **kwargs):
+            bars.append(real(*args, **{**kwargs, "disable": False}))
+            return bars[-1]
+
+        monkeypatch.setattr("stemvla.recipes.online_finetune.tqdm", recording)
+        train(_tiny_cfg(tmp_path, **{"eval.every": 1, "train.critic_warmup": 0}))
+        names = {"success.png", "return.png", "ratio.png", "kl.png", "value_loss.png"}
+        assert names <= {p.name for p in (tmp_path / "t").glob("*.png")}
+        assert bars[0].n == bars[0].total == 2
+        assert "online_finetune: 100%" in capsys.readouterr().err
+
     def test_grpo_run(self, tmp_path):
         cfg = _tiny_cfg(
             tmp_path,
