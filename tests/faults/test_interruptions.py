@@ -255,3 +255,63 @@ def test_online_finetune_kill_9_then_resume_ends_bitwise_equal_to_an_uninterrupt
     differ = [k for k in want if not torch.equal(got[k], want[k])]
     assert not differ, f"{len(differ)} of {len(want)} tensors differ, e.g. {differ[:3]}"
     assert summary["after"] == json.loads((tmp_path / "ref" / "summary.json").read_text())["after"]
+
+
+# One torchrun rank of offline_bc: writes its pid at start, its optimizer steps and exit status at exit.
+DDP_WRAPPER = """
+import os, sys, time, torch
+from stemvla.recipes import common, offline_bc
+out, rank, count = sys.argv[1], os.environ["RANK"], [0]
+step = torch.optim.AdamW.step
+def counted(self, *a, **k):
+    result = step(self, *a, **k)
+    count[0] += 1
+    time.sleep(0.2)  # time to send the signal while both ranks train
+    return result
+torch.optim.AdamW.step = counted
+open(f"{out}/pid{rank}", "w").write(str(os.getpid()))
+try:
+    common.run_cli(offline_bc.main, sys.argv[2:])
+except SystemExit as exc:
+    open(f"{out}/exit{rank}", "w").write(f"{exc.code} {count[0]}")
+    raise
+"""
+
+
+def test_sigterm_to_both_torchrun_ranks_stops_them_at_one_step_with_one_checkpoint(tmp_path) -> None:
+    """offline_bc under ``torchrun --nproc-per-node 2`` (gloo, CPU): SIGTERM to each rank; both exit 143
+    after the same number of optimizer steps, and rank 0's checkpoint holds exactly that step."""
+    script = tmp_path / "rank.py"
+    script.write_text(DDP_WRAPPER)
+    argv = [
+        "quick", "data.source=synthetic", "final_eval=false", "log.progress=false", "data.cache_features=false",
+        "optim.max_steps=500", "optim.batch_size=4", "checkpoint_every=3", "val_every=1000", "device=cpu",
+        "threads=1", f"out_dir={tmp_path}", "run_name=ddp",
+    ]  # fmt: skip
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2"]
+    root = str(Path(__file__).resolve().parents[2])
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONWARNINGS": "ignore", "PYTHONPATH": root}
+    proc = subprocess.Popen(
+        [*cmd, str(script), str(tmp_path), *argv], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+        text=True, start_new_session=True,
+    )  # fmt: skip
+    latest = tmp_path / "ddp" / "checkpoints" / LATEST
+    try:
+        deadline = time.time() + 240
+        while not latest.exists() and proc.poll() is None and time.time() < deadline:
+            time.sleep(0.1)
+        assert latest.exists(), proc.communicate(timeout=60)[1][-3000:]
+        for rank in (0, 1):
+            os.kill(int((tmp_path / f"pid{rank}").read_text()), signal.SIGTERM)
+        _, err = proc.communicate(timeout=180)
+    except BaseException:
+        os.killpg(proc.pid, signal.SIGKILL)  # torchrun and both ranks: no orphans left behind
+        proc.communicate()
+        raise
+    codes = [(tmp_path / f"exit{rank}").read_text().split() for rank in (0, 1)]
+    assert [c[0] for c in codes] == ["143", "143"], err[-3000:]
+    assert codes[0][1] == codes[1][1], codes  # the stop request is all-reduced: the same last step
+    assert proc.returncode != 0
+    ckpt = common.resolve_checkpoint(tmp_path / "ddp", prefer=LATEST)
+    assert json.loads((ckpt / TRAINER_FILE).read_text())["step"] == int(codes[0][1])
+    assert json.loads(latest.read_text())["step"] == int(codes[0][1])
