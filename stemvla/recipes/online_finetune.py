@@ -701,6 +701,11 @@ def _check_config(cfg: RLConfig) -> None:
         (cfg.train.minibatch >= 1, f"train.minibatch must be >= 1, got {cfg.train.minibatch}"),
         (cfg.eval.episodes >= 1, f"eval.episodes must be >= 1, got {cfg.eval.episodes}"),
         (cfg.eval.num_envs >= 1, f"eval.num_envs must be >= 1, got {cfg.eval.num_envs}"),
+        (cfg.run.log in ("csv", "wandb", ""), f"run.log must be csv, wandb or '', got {cfg.run.log!r}"),
+        (
+            cfg.run.wandb_mode in common.WANDB_MODES,
+            f"run.wandb_mode must be one of {', '.join(common.WANDB_MODES)}, got {cfg.run.wandb_mode!r}",
+        ),
     ]
     for ok, msg in checks:
         if not ok:
@@ -798,7 +803,8 @@ def train(cfg: RLConfig, *, log_fn: Callable[[dict], None] | None = None) -> dic
             functools.partial(make_collector, cfg, rollout_policy),
             cfg.run.seed,
             running_episodes=e.num_workers * (e.toy_envs if e.kind == "toy" else 1),
-            seeded=a.advantage == "gae",  # GRPO's groups span batches: their episodes keep running
+            # GRPO's groups span batches, so their episodes keep running; RayCollector has no reset
+            seeded=a.advantage == "gae" and e.backend != "ray",
         )
     history.setdefault("faulted_episodes", 0)
     bar = tqdm(
