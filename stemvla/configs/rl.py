@@ -4,12 +4,17 @@ and ``libero``.
 Sections: ``model`` (what to fine-tune), ``env`` (toy or LIBERO, workers, collector backend),
 ``algo`` (DPPO loss and advantages), ``train`` (iterations, optimizers, critic warm-up), ``eval``
 (held-out greedy success) and ``run`` (run dir, seed, logging). :func:`rl_config` applies dotted
-overrides exactly like :func:`stemvla.policy.config.model_config`.
+overrides typed by the fields (:mod:`stemvla.configs.cli`); ``model.overrides.<dotted>`` entries
+are typed by the model preset's fields. Each field's attribute docstring is its ``--help`` text.
 
 Example:
     >>> cfg = rl_config("quick", **{"model.actor": "flow", "train.iterations": 3})
     >>> cfg.model.actor, cfg.train.iterations, cfg.env.kind
     ('flow', 3, 'toy')
+    >>> rl_config("quick", **{"train.iterations": "ten"})
+    Traceback (most recent call last):
+    ...
+    stemvla.configs.cli.ConfigError: train.iterations: expected an int, got 'ten'
 """
 
 from __future__ import annotations
@@ -17,9 +22,10 @@ from __future__ import annotations
 import copy
 import dataclasses
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Literal
 
-from stemvla.policy.config import apply_override
+from stemvla.configs import cli
+from stemvla.configs.cli import ConfigError
 
 __all__ = [
     "AlgoConfig",
@@ -36,102 +42,162 @@ __all__ = [
 
 @dataclass
 class ModelConfig:
-    """What to fine-tune. ``init_from``: an offline_bc run dir or checkpoint file; ``None`` builds
-    ``preset`` fresh (with a warning). ``overrides``: extra :func:`make_stemvla` overrides."""
+    """What to fine-tune and how its sampler explores."""
 
     init_from: str | None = None
-    preset: str = "tiny"
-    actor: str = "dit"
+    """An offline_bc run dir or checkpoint file; none builds ``preset`` fresh (with a warning)."""
+    preset: Literal["tiny", "small", "paper"] = "tiny"
+    """Model preset of a fresh policy."""
+    actor: Literal["dit", "flow"] = "dit"
+    """Action head of a fresh policy."""
     overrides: dict[str, Any] = field(default_factory=dict)
-    min_std: float = 0.1  # DPPO std floor, sampling and log-prob
-    inference_steps: int | None = None  # denoising steps for RL and evaluation (None: the policy's own)
-    rl_eta: float | None = 1.0  # DiT: DDIM eta of the RL transitions (DPPO trains with eta=1)
-    flow_noise_method: str = "fixed"  # flow actor: "fixed" (ReinFlow fixed std) | "sde" (Flow-SDE)
+    """Extra make_stemvla overrides of a fresh policy (``model.overrides.camera_size=64``)."""
+    min_std: float = 0.1
+    """DPPO std floor, sampling and log-prob."""
+    inference_steps: int | None = None
+    """Denoising steps for RL and evaluation (none: the policy's own)."""
+    rl_eta: float | None = 1.0
+    """DiT: DDIM eta of the RL transitions (DPPO trains with eta=1)."""
+    flow_noise_method: Literal["fixed", "sde"] = "fixed"
+    """Flow actor: ``fixed`` (ReinFlow fixed std) or ``sde`` (Flow-SDE)."""
     flow_noise_std: float = 0.1
-    flow_min_std: float | None = None  # flow actor's std floor (None: min_std)
-    flow_x0_clip: float | None = 1.5  # flow actor: clamp of each step's predicted action (ReinFlow)
+    """Flow actor, fixed method: std of each Euler step's noise."""
+    flow_min_std: float | None = None
+    """Flow actor's std floor (none: ``min_std``)."""
+    flow_x0_clip: float | None = 1.5
+    """Flow actor: clamp of each step's predicted action (ReinFlow)."""
     flow_noise_level: float = 0.5
-    noise_clip: float | None = 3.0  # clamp of the standard-normal draws (DPPO)
-    toy_bc_steps: int = 0  # toy env, fresh policy: BC steps on oracle demos first (imperfect start)
+    """Flow actor, sde method: noise level."""
+    noise_clip: float | None = 3.0
+    """Clamp of the standard-normal draws (DPPO)."""
+    toy_bc_steps: int = 0
+    """Toy env, fresh policy: BC steps on oracle demos first (an imperfect start)."""
     toy_bc_lr: float = 1e-3
-    toy_demo_bias: float = 0.0  # offset of the toy demonstrator's actions (suboptimal demos)
+    """Learning rate of those BC steps."""
+    toy_demo_bias: float = 0.0
+    """Offset of the toy demonstrator's actions (suboptimal demos)."""
 
 
 @dataclass
 class EnvConfig:
-    """Environment. ``kind``: ``"toy"`` (torchrl ``ToyVLAEnv``, tracking mode) or ``"libero"``.
+    """Environment and collector."""
 
-    ``backend``: torchrl ``Collector`` backend, ``"direct"`` (in process; one batched toy env or
-    one LIBERO worker), ``"process"`` (one process per worker, weights synced after every update)
-    or ``"ray"`` (needs ``ray`` and a running cluster, see docs/rl.md).
-    """
-
-    kind: str = "toy"
+    kind: Literal["toy", "libero"] = "toy"
+    """``toy`` (torchrl ToyVLAEnv, tracking mode) or ``libero``."""
     num_workers: int = 1
-    backend: str = "direct"
-    max_decisions: int = 8  # StepCounter limit, in chunk decisions
-    # "success": 1 at success (sparse); "env": the env's own reward (toy: minus the tracking error)
-    reward: str = "success"
-    # toy
-    toy_envs: int = 32  # batch size of the vectorized ToyVLAEnv per worker
+    """Collector workers."""
+    backend: Literal["direct", "process", "ray"] = "direct"
+    """torchrl Collector backend: ``direct`` (in process; one batched toy env or one LIBERO worker),
+    ``process`` (one process per worker, weights synced after every update) or ``ray`` (needs ray and
+    a running cluster, docs/rl.md)."""
+    max_decisions: int = 8
+    """StepCounter limit, in chunk decisions."""
+    reward: Literal["success", "env"] = "success"
+    """``success``: 1 at success (sparse); ``env``: the env's own reward (toy: minus the tracking error)."""
+    toy_envs: int = 32
+    """Toy: batch size of the vectorized ToyVLAEnv per worker."""
     toy_action_dim: int = 2
+    """Toy: action dimensions."""
     toy_success_steps: int = 2
+    """Toy: consecutive steps within tolerance that count as success."""
     toy_success_tol: float = 0.25
-    # libero
+    """Toy: tracking tolerance."""
     task_suite: str = "libero_spatial"
+    """LIBERO: suite."""
     task_id: int = 0
-    eval_init_states: int = 10  # the first k init states are held out for evaluation, the rest train
+    """LIBERO: task id."""
+    eval_init_states: int = 10
+    """LIBERO: the first k init states are held out for evaluation, the rest train."""
     settle_steps: int = 10
-    max_env_steps: int | None = None  # None: the suite's standard limit
-    render_mode: str = "default"  # "fast": no reflections / MSAA; "lowpoly": fast + decimated visual meshes
-    # ray backend
-    ray_address: str | None = None  # None: a local ray instance; "auto" or "<head>:6379": a running cluster
-    ray_worker_memory_gb: float = 2.0  # memory reserved per ray collector worker
+    """LIBERO: no-op steps after reset."""
+    max_env_steps: int | None = None
+    """LIBERO: episode step limit (none: the suite's standard limit)."""
+    render_mode: Literal["default", "fast", "lowpoly"] = "default"
+    """LIBERO rendering: ``fast`` has no reflections / MSAA; ``lowpoly`` is fast with decimated meshes."""
+    ray_address: str | None = None
+    """Ray backend: none starts a local ray; ``auto`` or ``<head>:6379`` joins a running cluster."""
+    ray_worker_memory_gb: float = 2.0
+    """Ray backend: memory reserved per collector worker."""
 
 
 @dataclass
 class AlgoConfig:
     """Loss and advantages (see :class:`stemvla.objectives.rl.DenoisingPPOLoss`)."""
 
-    advantage: str = "gae"  # "gae" (critic) | "grpo" (MCAdvantage, critic-free)
+    advantage: Literal["gae", "grpo"] = "gae"
+    """``gae`` (critic) or ``grpo`` (MCAdvantage, critic-free)."""
     gamma: float = 0.99
+    """Discount per decision."""
     lmbda: float = 0.95
-    bootstrap_truncated: bool = False  # False: a time-out ends the return (failure), no V(s') bootstrap
+    """GAE lambda."""
+    bootstrap_truncated: bool = False
+    """False: a time-out ends the return (failure), no V(s') bootstrap."""
     grpo_size: int = 8
-    ft_steps: int | None = None  # fine-tuned last denoising steps (None: all)
-    explore_frozen: bool = True  # exploration noise in the frozen steps too (False: their means only)
-    num_exec_steps: int | None = None  # executed chunk prefix (None: the whole chunk)
+    """GRPO: episodes per group."""
+    ft_steps: int | None = None
+    """Fine-tuned last denoising steps (none: all)."""
+    explore_frozen: bool = True
+    """Exploration noise in the frozen steps too (false: their means only)."""
+    num_exec_steps: int | None = None
+    """Executed chunk prefix per decision (none: the whole chunk)."""
     clip_epsilon: float = 0.01
+    """PPO clip of the ratio."""
     clip_epsilon_base: float | None = None
-    ratio_level: str = "step"
-    log_prob_reduction: str = "mean"
+    """DPPO: clip of the earliest denoising step, growing to ``clip_epsilon`` (none: constant)."""
+    ratio_level: Literal["step", "chain"] = "step"
+    """One ratio per denoising step (DPPO) or per decision on the chain's log-prob (ReinFlow)."""
+    log_prob_reduction: Literal["mean", "sum"] = "mean"
+    """Reduction of the log-prob over executed steps and action dims."""
     gamma_denoising: float = 1.0
+    """DPPO: discount of earlier denoising steps in the loss."""
     entropy_coeff: float = 0.0
+    """Weight of the entropy bonus."""
     critic_coeff: float = 0.5
+    """Weight of the critic loss."""
     normalize_advantage: bool = True
+    """Normalize advantages per minibatch."""
     train_backbone: bool = False
+    """Also train the backbone and encoders (false: the action head and critic only)."""
 
 
 @dataclass
 class TrainConfig:
+    """Iterations and optimizers."""
+
     iterations: int = 40
-    epochs: int = 4  # PPO epochs per iteration
-    minibatch: int = 128  # decisions per minibatch
+    """Collect-then-update iterations."""
+    epochs: int = 4
+    """PPO epochs per iteration."""
+    minibatch: int = 128
+    """Decisions per minibatch."""
     actor_lr: float = 1e-4
+    """Learning rate of the actor."""
     critic_lr: float = 1e-3
+    """Learning rate of the critic."""
     weight_decay: float = 0.0
+    """AdamW weight decay."""
     grad_clip: float = 1.0
-    critic_warmup: int = 2  # iterations that train only the critic
-    target_kl: float | None = None  # stop an iteration's epochs early above this approx-KL
+    """Gradient-norm clip."""
+    critic_warmup: int = 2
+    """Iterations that train only the critic."""
+    target_kl: float | None = None
+    """Stop an iteration's epochs early above this approximate KL (none: never)."""
     save_every: int = 10
+    """Iterations between checkpoints."""
 
 
 @dataclass
 class EvalConfig:
-    episodes: int = 200  # greedy episodes per evaluation (held-out init states / seeds)
+    """Held-out greedy evaluation."""
+
+    episodes: int = 200
+    """Greedy episodes per evaluation (held-out init states / seeds)."""
     every: int = 10
-    train_episodes: int = 0  # also evaluate on training init states (0: use rollout success)
-    num_envs: int = 1  # LIBERO: parallel envs of the greedy evaluation (the toy env is batched anyway)
+    """Iterations between evaluations."""
+    train_episodes: int = 0
+    """Also evaluate on training init states (0: use the rollout success)."""
+    num_envs: int = 1
+    """LIBERO: parallel envs of the greedy evaluation (the toy env is batched anyway)."""
 
 
 @dataclass
@@ -139,23 +205,39 @@ class RunConfig:
     """Run directory, seed, logging: the offline_bc conventions (``out_dir/run_name/checkpoints``)."""
 
     out_dir: str = "runs/online_finetune"
-    run_name: str = ""  # default: <preset>-<env>-<actor>-<time>
-    resume: bool = False  # continue run_name's (or the newest run's) LATEST checkpoint
+    """Runs are written to ``out_dir/run_name``."""
+    run_name: str = ""
+    """Run directory name (default: <preset>-<env>-<actor>-<time>)."""
+    resume: bool = False
+    """Continue run_name's (or the newest run's) LATEST checkpoint."""
     seed: int = 0
-    log: str = "csv"  # "csv" | "wandb" | "" (metrics.jsonl only)
+    """Seed of the weights, envs and sampling."""
+    log: Literal["csv", "wandb", ""] = "csv"
+    """``csv``, ``wandb`` or empty (metrics.jsonl only)."""
     threads: int | None = None
-    device: str = "cpu"  # learner and policy inference ("cuda", "auto"); the simulators stay on the CPU
+    """Torch threads (none: torch's default)."""
+    device: str = "cpu"
+    """Learner and policy inference (``cuda``, ``auto``); the simulators stay on the CPU."""
 
 
 @dataclass
 class RLConfig:
+    """Everything ``python -m stemvla.recipes.online_finetune`` needs."""
+
     preset: str = "toy"
+    """The preset this config started from (the first word of the command line)."""
     model: ModelConfig = field(default_factory=ModelConfig)
+    """What to fine-tune."""
     env: EnvConfig = field(default_factory=EnvConfig)
+    """Environment and collector."""
     algo: AlgoConfig = field(default_factory=AlgoConfig)
+    """Loss and advantages."""
     train: TrainConfig = field(default_factory=TrainConfig)
+    """Iterations and optimizers."""
     eval: EvalConfig = field(default_factory=EvalConfig)
+    """Held-out evaluation."""
     run: RunConfig = field(default_factory=RunConfig)
+    """Run dir, seed, logging."""
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -169,19 +251,7 @@ class RLConfig:
             >>> RLConfig.from_dict(cfg.to_dict()) == cfg
             True
         """
-        cfg = cls()
-        _fill(cfg, data)
-        return cfg
-
-
-def _fill(section: Any, data: dict[str, Any]) -> None:
-    """Set ``section``'s fields from ``data``, recursing into nested sections (dict fields are leaves)."""
-    for key, value in data.items():
-        current = getattr(section, key, None) if isinstance(key, str) else None
-        if isinstance(value, dict) and dataclasses.is_dataclass(current):
-            _fill(current, value)
-        else:
-            apply_override(section, key, value)  # KeyError naming the field for a key that is gone
+        return cli.restore(cls(), data)
 
 
 def _toy() -> RLConfig:
@@ -248,18 +318,28 @@ RL_PRESETS = {"toy": _toy, "quick": _quick, "libero": _libero}
 
 
 def rl_config(preset: str | RLConfig = "toy", **overrides: Any) -> RLConfig:
-    """A preset with dotted overrides applied (``"train.iterations": 10``).
+    """A preset (or a copy of a config) with dotted overrides applied, typed by the fields.
 
     Example:
         >>> rl_config("libero").env.backend
         'process'
+        >>> rl_config("quick", **{"model.overrides.camera_size": "64"}).model.overrides
+        {'camera_size': 64}
     """
     if isinstance(preset, RLConfig):
         cfg = copy.deepcopy(preset)  # the overrides below must not reach into the caller's sections
     else:
         if preset not in RL_PRESETS:
-            raise ValueError(f"unknown RL preset {preset!r}; choose one of {sorted(RL_PRESETS)}")
+            raise ConfigError(f"unknown RL preset {preset!r}; choose one of {', '.join(RL_PRESETS)}")
         cfg = RL_PRESETS[preset]()
-    for key, value in overrides.items():
-        apply_override(cfg, key, value)
-    return cfg
+    own = {k: v for k, v in overrides.items() if not k.startswith("model.overrides")}
+    cfg = cli.apply_overrides(cfg, own)
+    rest = {k: v for k, v in overrides.items() if k.startswith("model.overrides")}
+    return cli.apply_overrides(cfg, rest, entries={"model.overrides": model_entries(cfg.model.preset)})
+
+
+def model_entries(preset: str) -> Any:
+    """The typing of ``model.overrides.<dotted>`` entries: the fields of model preset ``preset``."""
+    from stemvla.policy.config import SHORTCUTS, model_config
+
+    return cli.typed_entries(model_config(preset), "model.overrides.", SHORTCUTS)

@@ -9,81 +9,120 @@ and ``paper`` (Table 1 of the paper: batch 20, 40 epochs, 6e-4 / 1.5e-4, GPU).
 
 Overrides follow the torchrl-recipe / nanoGPT style: ``optim.lr=3e-4 data.num_demos=20
 eval.num_episodes=10``; top-level fields need no prefix (``seed=1 resume=true``). ``model.<dotted>``
-reaches any field of the model config (``model.backbone.num_layers=2``). An unknown key raises a
-:class:`ConfigError` whose one-line message lists the valid keys.
+reaches any field of the model config (``model.backbone.num_layers=2``). Values are typed by the
+fields (:mod:`stemvla.configs.cli`); a bad value or an unknown key raises a one-line
+:class:`ConfigError`. Each field's attribute docstring is its ``--help`` text.
 
 Example:
-    >>> cfg = train_config("quick", **parse_overrides(["optim.lr=1e-3", "eval.num_episodes=2"]))
+    >>> cfg = train_config("quick", **{"optim.lr": "1e-3", "eval.num_episodes": "2"})
     >>> cfg.optim.lr, cfg.eval.num_episodes, cfg.model
     (0.001, 2, 'tiny')
     >>> train_config("quick", **{"optim.lrr": 1.0})
     Traceback (most recent call last):
     ...
-    stemvla.configs.train.ConfigError: unknown config key 'optim.lrr'; valid keys in optim: ...
+    stemvla.configs.cli.ConfigError: unknown config key 'optim.lrr'; the closest valid key is 'optim.lr' (--help lists them)
 """
 
 from __future__ import annotations
 
-import ast
-import copy
 import dataclasses
 import functools
-import types
-import typing
+from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Literal
 
-from stemvla._checks import StemVLAInputError
+from stemvla.configs import cli
+from stemvla.configs.cli import ConfigError
 
+__all__ = [
+    "PRESETS",
+    "ConfigError",
+    "DataConfig",
+    "EvalConfig",
+    "LogConfig",
+    "OptimConfig",
+    "TrainConfig",
+    "apply_overrides",
+    "check_eval_config",
+    "check_train_config",
+    "geometry_coeff",
+    "parse_overrides",
+    "train_config",
+    "valid_keys",
+]
 
-class ConfigError(StemVLAInputError):
-    """A config key or value that does not exist or does not parse (one-line message)."""
+RenderMode = Literal["default", "fast", "lowpoly"]
 
 
 @dataclass
 class DataConfig:
-    """Where the demonstrations come from and how they are windowed.
-
-    ``source``: ``"generated"`` (scripted demos of ``suite``/``tasks``, made once into ``cache_dir``),
-    a file or directory of LIBERO HDF5 files (the released datasets), or ``"lerobot:<root-or-repo>"``.
-    """
+    """Where the demonstrations come from and how they are windowed."""
 
     source: str = "generated"
+    """``generated`` (scripted demos of ``suite``/``tasks``, made once into ``cache_dir``), a file or
+    directory of LIBERO HDF5 files (the released datasets), ``lerobot:<root-or-repo>`` or ``synthetic``."""
     suite: str = "libero_object"
+    """LIBERO suite of the generated demos (libero_object, libero_spatial, libero_goal, libero_10, libero_90)."""
     tasks: tuple[int, ...] = (0,)
-    num_demos: int = 50  # per task, for source="generated"
-    cache_dir: str = "~/.cache/stemvla"  # generated demos, frame stores and feature caches
+    """Task ids of the generated demos, e.g. ``(0,1)``."""
+    num_demos: int = 50
+    """Generated demos per task."""
+    cache_dir: str = "~/.cache/stemvla"
+    """Generated demos, frame stores and feature caches live here."""
     val_fraction: float = 0.1
-    cache_features: bool = True  # precompute the frozen VGGT features once (else recompute per step)
-    feature_dtype: str = "bfloat16"  # storage dtype of the feature cache
-    action_norm: str = "min_max"  # min_max | quantile | mean_std (the gripper stays +-1)
-    image_shift: int = 0  # training-time random shift of the camera images, in pixels (0: off)
-    render_mode: str = "default"  # generated demos: "default" (LIBERO's), "fast" or "lowpoly" (docs/envs.md)
-    action_noise: float = 0.0  # generated demos: DART noise on the executed arm command (labels stay clean)
-    # generated demos: release this high (m) above the basket's rim (0: at its floor; docs/expert.md)
+    """Fraction of the episodes held out for the validation loss."""
+    cache_features: bool = True
+    """Precompute the frozen VGGT features once (false: recompute them every step)."""
+    feature_dtype: Literal["float32", "bfloat16", "float16"] = "bfloat16"
+    """Storage dtype of the feature cache."""
+    action_norm: Literal["min_max", "quantile", "mean_std"] = "min_max"
+    """Normalisation of the arm actions (the gripper stays +-1)."""
+    image_shift: int = 0
+    """Training-time random shift of the camera images, in pixels (0: off)."""
+    render_mode: RenderMode = "default"
+    """Rendering of generated demos: LIBERO's ``default``, ``fast`` or ``lowpoly`` (docs/envs.md)."""
+    action_noise: float = 0.0
+    """Generated demos: DART noise std on the executed arm command (the labels stay clean)."""
     drop_height: float = 0.0
+    """Generated demos: release this high (m) above the basket's rim (0: at its floor; docs/expert.md)."""
 
 
 @dataclass
 class OptimConfig:
     """AdamW with two parameter groups (backbone + trainable encoders, action head), cosine + warm-up."""
 
-    lr: float = 6e-4  # backbone, encoders that train, foresight heads
-    head_lr: float = 1.5e-4  # action head (DiT / flow)
+    lr: float = 6e-4
+    """Learning rate of the backbone, the encoders that train and the foresight heads."""
+    head_lr: float = 1.5e-4
+    """Learning rate of the action head (DiT / flow)."""
     weight_decay: float = 1e-4
+    """AdamW weight decay."""
     betas: tuple[float, float] = (0.9, 0.95)
+    """AdamW betas."""
     warmup_fraction: float = 0.05
+    """Fraction of the steps spent in linear warm-up."""
     min_lr_fraction: float = 0.1
+    """The cosine schedule ends at this fraction of each learning rate."""
     grad_clip: float = 1.0
+    """Gradient-norm clip."""
     batch_size: int = 20
-    epochs: float = 40.0  # passes over the training frames; max_steps wins when > 0
+    """Samples per optimizer step, per process under DDP."""
+    epochs: float = 40.0
+    """Passes over the training frames; ``max_steps`` wins when > 0."""
     max_steps: int = 0
+    """Optimizer steps (0: from ``epochs``)."""
     action_coeff: float = 1.0
-    geometry_coeff: float | None = None  # None: the actor's own, GEOMETRY_COEFF (dit 0.1, flow 0.3)
+    """Weight of the action loss."""
+    geometry_coeff: float | None = None
+    """Weight of the FSGWP loss; none: the actor's own (GEOMETRY_COEFF: dit 0.1, flow 0.3)."""
     image_coeff: float = 0.1
-    noise_draws: int = 1  # noise draws per sample in the action loss, averaged (DreamVLA: 8)
-    flow_time: str = "uniform"  # flow actor's training time distribution: uniform | beta (pi0)
-    ema_decay: float = 0.0  # > 0: checkpoints and evaluation use an EMA of the weights (stemvla.recipes.ema)
+    """Weight of the future-pixel loss."""
+    noise_draws: int = 1
+    """Noise draws per sample in the action loss, averaged (DreamVLA: 8)."""
+    flow_time: Literal["uniform", "beta"] = "uniform"
+    """The flow actor's training time distribution (beta: pi0's)."""
+    ema_decay: float = 0.0
+    """> 0: checkpoints and evaluation use an EMA of the weights (stemvla.recipes.ema)."""
 
 
 @dataclass
@@ -91,35 +130,56 @@ class EvalConfig:
     """The LIBERO evaluation protocol (also used by ``python -m stemvla.recipes.evaluate``)."""
 
     suite: str = "libero_object"
+    """LIBERO suite to evaluate on."""
     tasks: tuple[int, ...] = (0,)
-    num_episodes: int = 50  # init states per task, in "cycle" order from init_state_offset
+    """Task ids to evaluate, e.g. ``(0,1)``."""
+    num_episodes: int = 50
+    """Init states per task, in "cycle" order from ``init_state_offset``."""
     init_state_offset: int = 0
-    max_steps: int = 0  # 0: the suite's standard limit (SUITE_MAX_STEPS)
+    """First init state of each task."""
+    max_steps: int = 0
+    """Episode step limit (0: the suite's standard limit, SUITE_MAX_STEPS)."""
     settle_steps: int = 10
-    render_mode: str = "default"  # the demos' render mode ("fast" / "lowpoly" for such demos; docs/envs.md)
-    hard_reset: bool = False  # rebuild the MuJoCo model at every reset (LIBERO's default; ~5 s each)
-    replan_every: int = 4  # env steps executed from each predicted chunk before replanning
-    num_envs: int = 1  # parallel envs (torchrl ParallelEnv) per task
+    """No-op steps before the policy acts."""
+    render_mode: RenderMode = "default"
+    """Rendering: the demos' mode (``fast`` / ``lowpoly`` for such demos; docs/envs.md)."""
+    hard_reset: bool = False
+    """Rebuild the MuJoCo model at every reset (LIBERO's default; ~5 s each)."""
+    replan_every: int = 4
+    """Env steps executed from each predicted chunk before replanning."""
+    num_envs: int = 1
+    """Parallel envs (torchrl ParallelEnv) per task."""
     seed: int = 0
-    num_videos: int = 3  # episodes per task saved as MP4
+    """Base of the per-episode seeds."""
+    num_videos: int = 3
+    """Episodes per task saved as MP4."""
     video_fps: int = 20
-    amp: bool = False  # bf16 autocast for inference (slower than fp32 for small models on these CPUs)
-    still_history: bool = False  # diagnostic: the policy sees every history frame as the current one
-    # own: each task's instruction; swapped: task k's goal and instruction in the scene (init states)
-    # of the next evaluated task; blank: an empty instruction (the control for "swapped")
-    instruction: str = "own"
-    perturbation: str = ""  # LIBERO-PRO: swap (positions) | lan (paraphrase) | object | task; "" = none
+    """Frame rate of the videos."""
+    amp: bool = False
+    """bf16 autocast for inference (slower than fp32 for small models on these CPUs)."""
+    still_history: bool = False
+    """Diagnostic: the policy sees every history frame as the current one."""
+    instruction: Literal["own", "swapped", "blank"] = "own"
+    """``own``: each task's instruction; ``swapped``: task k's goal and instruction in the scene (init
+    states) of the next evaluated task; ``blank``: an empty instruction (the control for swapped)."""
+    perturbation: Literal["", "swap", "lan", "object", "task"] = ""
+    """LIBERO-PRO perturbation: swap (positions), lan (paraphrase), object or task; empty: none."""
 
 
 @dataclass
 class LogConfig:
-    """Logging: ``backend`` is ``"csv"`` (default) or ``"wandb"`` (offline unless configured)."""
+    """Where the training metrics go."""
 
-    backend: str = "csv"
+    backend: Literal["csv", "wandb"] = "csv"
+    """``csv`` (default) or ``wandb`` (plus a CSV copy)."""
     wandb_project: str = "stemvla"
-    wandb_mode: str = "auto"  # auto: online if the user is logged in (WANDB_API_KEY / netrc), else offline
+    """wandb project name."""
+    wandb_mode: Literal["auto", "online", "offline"] = "auto"
+    """``auto``: online if the user is logged in (WANDB_API_KEY / netrc), else offline."""
     log_every: int = 10
+    """Steps between logged training metrics."""
     progress: bool = True
+    """Show a tqdm progress bar."""
 
 
 @dataclass
@@ -127,57 +187,72 @@ class TrainConfig:
     """Everything ``python -m stemvla.recipes.offline_bc`` needs."""
 
     preset: str = "default"
-    model: str = "small"  # model preset (stemvla.configs.model)
-    actor: str = "dit"  # dit | flow
-    model_overrides: dict[str, Any] = field(default_factory=dict)  # filled from model.* keys
+    """The preset this config started from (the first word of the command line)."""
+    model: Literal["tiny", "small", "paper"] = "small"
+    """Model preset (stemvla.policy.config); ``model.<field>`` keys change its fields."""
+    actor: Literal["dit", "flow"] = "dit"
+    """Action head: DiT (diffusion) or flow matching."""
+    model_overrides: dict[str, Any] = field(default_factory=dict)
+    """Model fields changed from the preset, filled from the ``model.<field>`` keys."""
     seed: int = 0
-    device: str = "auto"  # auto | cpu | cuda | cuda:1
-    amp: bool = (
-        False  # bf16 autocast; on these CPUs fp32 trains `small` faster (docs/results/training-throughput.md)
-    )
-    threads: int = 0  # torch threads per process; 0: auto (1 when the cores are oversubscribed)
-    compile: bool = False  # torch.compile the blocks' tensor nets (StemVLAPolicy.compile_nets)
+    """Seed of the weights, data order and noise."""
+    device: str = "auto"
+    """auto | cpu | cuda | cuda:1."""
+    amp: bool = False
+    """bf16 autocast; on these CPUs fp32 trains ``small`` faster (docs/results/training-throughput.md)."""
+    threads: int = 0
+    """Torch threads per process; 0: auto (1 when the cores are oversubscribed)."""
+    compile: bool = False
+    """torch.compile the blocks' tensor nets (StemVLAPolicy.compile_nets)."""
     out_dir: str = "runs"
-    run_name: str = ""  # default: <preset>-<model>-<actor>-<time>
-    init_from: str = ""  # checkpoint (dir) to initialise the weights from (fine-tuning)
-    resume: bool = False  # continue run_name's latest checkpoint
-    checkpoint_every: int = 200  # steps; a checkpoint is also written at the end
-    val_every: int = 200  # steps between validation-loss passes (0: only at the end)
+    """Runs are written to ``out_dir/run_name``."""
+    run_name: str = ""
+    """Run directory name (default: <preset>-<model>-<actor>-<time>)."""
+    init_from: str = ""
+    """Checkpoint (or run dir) to initialise the weights from (fine-tuning)."""
+    resume: bool = False
+    """Continue ``run_name``'s (or the newest run's) latest checkpoint with its saved config."""
+    checkpoint_every: int = 200
+    """Steps between checkpoints; one is also written at the end."""
+    val_every: int = 200
+    """Steps between validation-loss passes (0: only at the end)."""
     val_batches: int = 8
-    sim_eval_every: int = 0  # steps between periodic simulator evaluations (0: only at the end)
-    sim_eval_episodes: int = 5  # held-out init states of the periodic evaluation
-    select_by: str = "success"  # success | val_loss | last: which checkpoint BEST links
+    """Batches per validation-loss pass."""
+    sim_eval_every: int = 0
+    """Steps between periodic simulator evaluations (0: only at the end)."""
+    sim_eval_episodes: int = 5
+    """Held-out init states of the periodic evaluation."""
+    select_by: Literal["success", "val_loss", "last"] = "success"
+    """Which checkpoint BEST links."""
     final_eval: bool = True
+    """Evaluate in LIBERO after training (the ``eval`` protocol)."""
     data: DataConfig = field(default_factory=DataConfig)
+    """Demonstrations."""
     optim: OptimConfig = field(default_factory=OptimConfig)
+    """Optimizer and losses."""
     eval: EvalConfig = field(default_factory=EvalConfig)
+    """Evaluation protocol."""
     log: LogConfig = field(default_factory=LogConfig)
+    """Logging."""
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> TrainConfig:
-        """Inverse of :meth:`to_dict` (reads a checkpoint's ``config.json["train"]``)."""
-        cfg = cls()
-        for key, value in _flatten(data).items():
-            _set(cfg, key, value, parse=False)
-        return cfg
+        """Inverse of :meth:`to_dict` (reads a checkpoint's ``config.json["train"]``).
 
-
-def _flatten(data: dict[str, Any], prefix: str = "") -> dict[str, Any]:
-    out = {}
-    for key, value in data.items():
-        name = f"{prefix}{key}"
-        if isinstance(value, dict) and key != "model_overrides":
-            out.update(_flatten(value, name + "."))
-        else:
-            out[name] = value
-    return out
+        Example:
+            >>> cfg = train_config("quick", **{"model.camera_size": "32"})
+            >>> TrainConfig.from_dict(cfg.to_dict()) == cfg
+            True
+        """
+        return cli.restore(cls(), data)
 
 
 # ------------------------------------------------------------------------------------------ presets
 def _quick() -> TrainConfig:
+    """A smoke run in minutes: ``tiny``, 4 demos, 30 steps, a 2-episode evaluation."""
     cfg = TrainConfig(preset="quick", model="tiny")
     cfg.data.num_demos = 4
     cfg.data.render_mode = "lowpoly"
@@ -215,6 +290,7 @@ def _default() -> TrainConfig:
 
 
 def _paper() -> TrainConfig:
+    """Table 1 of the paper on GPUs: ``paper`` model, batch 20, 40 epochs, bf16 (LIBERO-90 data)."""
     cfg = TrainConfig(preset="paper", model="paper", amp=True, data=DataConfig(source="datasets/libero_90"))
     cfg.eval.amp = True
     cfg.optim.batch_size = 20
@@ -232,7 +308,7 @@ SUITES = {"spatial": "libero_spatial", "object": "libero_object", "goal": "liber
 
 
 def _suite_preset(name: str) -> TrainConfig:
-    """``<name>-suite``: the default run's recipe on all 10 tasks of one suite, one policy for all.
+    """One policy for all 10 tasks of the named suite: the default run's recipe, 8000 steps (long: 10000).
 
     Ten tasks share the training budget of one policy, so it trains longer than the one-task
     default; the instruction (each task's LIBERO language) is the only input that tells the ten
@@ -249,7 +325,7 @@ def _suite_preset(name: str) -> TrainConfig:
 
 
 def _suite_quick() -> TrainConfig:
-    """``suite-quick``: a two-task LIBERO-Goal smoke run of the suite path (tiny, minutes)."""
+    """A two-task LIBERO-Goal smoke run of the suite path (tiny, minutes)."""
     cfg = _quick()
     cfg.preset = "suite-quick"
     cfg.data.suite = cfg.eval.suite = "libero_goal"
@@ -294,42 +370,60 @@ def geometry_coeff(cfg: TrainConfig) -> float:
 
 
 # ------------------------------------------------------------------------------------------ overrides
-def parse_overrides(argv: list[str]) -> dict[str, Any]:
-    """``["a.b=1", "c=x"]`` -> ``{"a.b": "1", "c": "x"}`` (values stay strings; typed on apply).
+def parse_overrides(argv: Sequence[str]) -> dict[str, Any]:
+    """``["a.b=1", "--c", "x"]`` -> ``{"a.b": "1", "c": "x"}`` (values stay text; typed on apply).
 
     Example:
         >>> parse_overrides(["optim.lr=1e-3", "--seed=2"])
         {'optim.lr': '1e-3', 'seed': '2'}
     """
-    out: dict[str, Any] = {}
-    for arg in argv:
-        arg = arg.removeprefix("--")
-        if "=" not in arg:
-            raise ConfigError(f"expected key=value, got {arg!r} (example: optim.lr=3e-4)")
-        key, value = arg.split("=", 1)
-        out[key.strip()] = value
-    return out
+    return cli.parse_command_line(argv, TrainConfig()).overrides
 
 
 def train_config(preset: str = "default", **overrides: Any) -> TrainConfig:
-    """A preset with dotted overrides applied (strings are parsed to the field's type)."""
+    """A preset with dotted overrides applied (text is parsed to the field's type).
+
+    Example:
+        >>> train_config("quick", seed="3", **{"model.backbone.num_layers": "2"}).model_overrides
+        {'camera_size': 128, 'backbone.num_layers': 2}
+    """
     if preset not in PRESETS:
-        raise ConfigError(f"unknown train preset {preset!r}; choose one of {sorted(PRESETS)}")
+        raise ConfigError(f"unknown train preset {preset!r}; choose one of {', '.join(PRESETS)}")
     return apply_overrides(PRESETS[preset](), overrides)
 
 
 def apply_overrides(cfg: TrainConfig, overrides: dict[str, Any]) -> TrainConfig:
-    """A copy of ``cfg`` with dotted overrides applied (strings are parsed to the field's type).
+    """A copy of ``cfg`` with dotted overrides applied; ``model.<dotted>`` keys are typed by the
+    fields of the model preset (``model``, set first when the overrides change it).
 
     Example:
         >>> base = train_config("quick")
         >>> apply_overrides(base, {"seed": "3", "optim.lr": "1e-3"}).seed, base.seed
         (3, 0)
     """
-    cfg = copy.deepcopy(cfg)
-    for key, value in overrides.items():
-        _set(cfg, key, value, parse=True)
-    return cfg
+    own = {k: v for k, v in overrides.items() if not k.startswith("model.")}
+    cfg = cli.apply_overrides(cfg, own)
+    model = {
+        f"model_overrides.{k.removeprefix('model.')}": v
+        for k, v in overrides.items()
+        if k.startswith("model.")
+    }
+    return cli.apply_overrides(cfg, model, entries={"model_overrides": model_entries(cfg.model)})
+
+
+def model_entries(preset: str) -> Any:
+    """The typing of ``model.<dotted>`` keys: the fields of model preset ``preset``."""
+    from stemvla.policy.config import SHORTCUTS, model_config
+
+    return cli.typed_entries(model_config(preset), "model.", SHORTCUTS)
+
+
+def model_keys(preset: str, overrides: dict[str, Any] | None = None) -> list[cli.Key]:
+    """``model.<dotted>`` keys with the types and defaults of model preset ``preset`` with
+    ``overrides`` (a train preset's ``model_overrides``), for ``--help``."""
+    from stemvla.policy.config import model_config
+
+    return cli.config_keys(model_config(preset, **(overrides or {})), "model.")
 
 
 def valid_keys(cfg: Any, prefix: str = "") -> list[str]:
@@ -339,95 +433,7 @@ def valid_keys(cfg: Any, prefix: str = "") -> list[str]:
         >>> "optim.lr" in valid_keys(TrainConfig())
         True
     """
-    out = []
-    for f in dataclasses.fields(cfg):
-        value = getattr(cfg, f.name)
-        if dataclasses.is_dataclass(value):
-            out += valid_keys(value, f"{prefix}{f.name}.")
-        elif f.name != "model_overrides":
-            out.append(prefix + f.name)
-    return out
-
-
-def _set(cfg: TrainConfig, key: str, value: Any, *, parse: bool) -> None:
-    if key.startswith("model."):
-        cfg.model_overrides[key.removeprefix("model.")] = _literal(value) if parse else value
-        return
-    if key == "model_overrides":
-        cfg.model_overrides = dict(value)
-        return
-    parts = key.split(".")
-    target: Any = cfg
-    for i, part in enumerate(parts):
-        names = {f.name: f for f in dataclasses.fields(target)}
-        if part not in names or (i < len(parts) - 1 and not dataclasses.is_dataclass(getattr(target, part))):
-            where = ".".join(parts[:i])
-            scope = getattr(cfg, where.split(".")[0]) if where else cfg
-            listed = valid_keys(scope, f"{where}." if where else "")
-            raise ConfigError(
-                f"unknown config key {key!r}; valid keys{' in ' + where if where else ''}: "
-                f"{', '.join(listed)}{'' if where else ', model.<model field>'}"
-            )
-        if i == len(parts) - 1:
-            hint = typing.get_type_hints(type(target))[part]
-            setattr(target, part, _coerce(key, value, hint) if parse else _restore(value, hint))
-        else:
-            target = getattr(target, part)
-
-
-def _literal(text: Any) -> Any:
-    if not isinstance(text, str):
-        return text
-    lowered = text.strip().lower()
-    if lowered in ("true", "false"):
-        return lowered == "true"
-    if lowered in ("none", "null"):
-        return None
-    try:
-        return ast.literal_eval(text)
-    except (ValueError, SyntaxError):
-        return text
-
-
-def _coerce(key: str, value: Any, hint: Any) -> Any:
-    """Parse a CLI string to the annotated type (bool, int, float, str, tuple[int, ...])."""
-    raw = _literal(value)
-    origin = typing.get_origin(hint)
-    try:
-        if hint is bool:
-            if not isinstance(raw, bool | int):
-                raise ValueError
-            return bool(raw)
-        if hint is int:
-            if isinstance(raw, float) and raw.is_integer():
-                raw = int(raw)
-            if isinstance(raw, bool) or not isinstance(raw, int):
-                raise ValueError
-            return raw
-        if hint is float:
-            if isinstance(raw, bool) or not isinstance(raw, int | float):
-                raise ValueError
-            return float(raw)
-        if hint is str:
-            return str(value)
-        if origin is tuple:
-            items = raw if isinstance(raw, tuple | list) else (raw,)
-            inner = typing.get_args(hint)[0]
-            return tuple(inner(x) for x in items)
-        if origin in (types.UnionType, typing.Union):
-            return raw
-    except (ValueError, TypeError):
-        pass
-    else:
-        return raw
-    name = getattr(hint, "__name__", str(hint))
-    raise ConfigError(f"config key {key!r}: cannot read {value!r} as {name}")
-
-
-def _restore(value: Any, hint: Any) -> Any:
-    if typing.get_origin(hint) is tuple and isinstance(value, list):
-        return tuple(value)
-    return value
+    return [k.name for k in cli.config_keys(cfg, prefix) if k.name != prefix + "model_overrides"]
 
 
 # ------------------------------------------------------------------------------------------ value ranges

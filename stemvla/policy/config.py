@@ -287,7 +287,8 @@ def _paper() -> StemVLAConfig:
 
 PRESETS = {"tiny": _tiny, "small": _small, "paper": _paper}
 
-_SHORTCUTS = {
+# Short model keys and the fields they set (model.actor=flow sets actor.kind).
+SHORTCUTS = {
     "actor": "actor.kind",
     "hidden": "hidden_size",
 }
@@ -303,7 +304,7 @@ def model_config(preset: str | StemVLAConfig = "tiny", **overrides: Any) -> Stem
             raise ValueError(f"unknown preset {preset!r}; choose one of {sorted(PRESETS)}")
         cfg = PRESETS[preset]()
     for key, value in overrides.items():
-        apply_override(cfg, _SHORTCUTS.get(key, key), value)
+        apply_override(cfg, SHORTCUTS.get(key, key), value)
     return cfg
 
 

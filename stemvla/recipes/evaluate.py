@@ -1,6 +1,7 @@
 """Evaluate a StemVLA checkpoint in LIBERO with the standard protocol.
 
-``python -m stemvla.recipes.evaluate <run dir or checkpoint> [key=value ...]`` runs, per task, the
+``python -m stemvla.recipes.evaluate <run dir or checkpoint> [key=value ...]`` (or ``stemvla-eval``;
+``--help`` lists every key) runs, per task, the
 fixed init states in ``cycle`` order (default 50), the suite's step limit, 10 no-op settle steps, the
 chunk executor with ``replan_every`` (reported with every result), optional parallel envs
 (``num_envs``), and writes ``eval/results.json``, ``eval/results.md`` (per-task and per-suite success
@@ -24,7 +25,7 @@ import dataclasses
 import json
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -35,14 +36,8 @@ from tensordict.nn import TensorDictModuleBase
 from tqdm.auto import tqdm
 
 from stemvla import keys
-from stemvla.configs.train import (
-    ConfigError,
-    EvalConfig,
-    _coerce,
-    _literal,
-    check_eval_config,
-    parse_overrides,
-)
+from stemvla.configs import cli
+from stemvla.configs.train import ConfigError, EvalConfig, check_eval_config
 from stemvla.envs.suites import SUITE_MAX_STEPS
 from stemvla.recipes.common import (
     RecipeError,
@@ -643,7 +638,7 @@ def with_actor_settings(policy: torch.nn.Module, settings: dict[str, str]) -> to
     """
     if not settings:
         return policy
-    values = {name: _literal(value) for name, value in settings.items()}
+    values = {name: cli.coerce(f"actor.{name}", value, Any) for name, value in settings.items()}
     try:
         return policy.with_actor(policy.actor.get_new_version(**values))
     except ValueError as exc:
@@ -651,48 +646,92 @@ def with_actor_settings(policy: torch.nn.Module, settings: dict[str, str]) -> to
 
 
 # ------------------------------------------------------------------------------------------------ CLI
-def eval_config_from(base: dict[str, Any] | None, overrides: dict[str, str]) -> EvalConfig:
-    """An :class:`EvalConfig` from a checkpoint's ``train.eval`` dict plus CLI overrides (no prefix)."""
+@dataclass
+class EvaluateConfig(EvalConfig):
+    """The command line of ``evaluate``: the protocol (its defaults: the checkpoint's training
+    config's ``eval`` section) and where and how to run it."""
+
+    out_dir: str = ""
+    """Where results.json / results.md / videos go (default: <run>/eval)."""
+    device: str = "cpu"
+    """Device of the policy (cpu, cuda, auto)."""
+    threads: int = 0
+    """Torch threads; 0: auto (1 when the cores are oversubscribed)."""
+    actor: dict[str, Any] = field(default_factory=dict)
+    """Sampler settings of the policy's actor for this evaluation: ``actor.num_inference_steps=20``,
+    ``actor.eta=1.0`` (DiT) ... (see the actor's ``get_new_version``)."""
+
+
+_OPTIONS = ("out_dir", "device", "threads", "actor")
+
+
+def eval_config_from(base: dict[str, Any] | None, overrides: dict[str, Any]) -> EvalConfig:
+    """An :class:`EvalConfig` from a checkpoint's ``train.eval`` dict plus CLI overrides (``eval.``
+    prefix optional), typed by the fields.
+
+    Example:
+        >>> eval_config_from({"suite": "libero_goal"}, {"eval.num_episodes": "5"}).num_episodes
+        5
+    """
     cfg = EvalConfig()
-    for key, value in (base or {}).items():
-        if hasattr(cfg, key):
-            setattr(cfg, key, tuple(value) if isinstance(value, list) else value)
-    names = {f.name: f for f in dataclasses.fields(EvalConfig)}
-    hints = __import__("typing").get_type_hints(EvalConfig)
-    for key, value in overrides.items():
-        key = key.removeprefix("eval.")
-        if key not in names:
-            raise ConfigError(
-                f"unknown eval key {key!r}; valid keys: {', '.join(names)}, out_dir, device, actor.<setting>"
-            )
-        setattr(cfg, key, _coerce(key, value, hints[key]))
+    known = {f.name for f in dataclasses.fields(EvalConfig)}
+    cli.restore(cfg, {k: v for k, v in (base or {}).items() if k in known})
+    cfg = cli.apply_overrides(cfg, {k.removeprefix("eval."): v for k, v in overrides.items()})
     return check_eval_config(cfg, prefix="")
 
 
-USAGE = (
-    "usage: python -m stemvla.recipes.evaluate <run dir or checkpoint> [num_episodes=50 replan_every=4 ...]"
-    " [actor.num_inference_steps=20 ...]"
-)
+ARGS = "<run dir or checkpoint> [config=FILE.json|.toml] [key=value ...] [actor.<setting>=value ...]"
+
+
+def help_text() -> str:
+    """``--help``: usage and every key with its type, default and meaning."""
+    return cli.format_help(
+        usage=cli.usage("evaluate", "stemvla-eval", ARGS),
+        description=cli.description(__doc__),
+        keys=cli.config_keys(EvaluateConfig()),
+    ).replace("keys:", "keys (the protocol's defaults are the checkpoint's own eval settings):", 1)
+
+
+def parse_cli(argv: list[str]) -> tuple[str, dict[str, Any]]:
+    """``<run dir or checkpoint> key=value ...`` -> the target and its overrides, every value
+    checked against its field before anything is loaded.
+
+    Example:
+        >>> parse_cli(["runs/x", "num_episodes=5", "eval.seed=1", "actor.eta=1.0"])
+        ('runs/x', {'num_episodes': '5', 'seed': '1', 'actor.eta': '1.0'})
+        >>> parse_cli(["runs/x", "num_episodes=five"])
+        Traceback (most recent call last):
+        ...
+        stemvla.configs.cli.ConfigError: evaluate: num_episodes: expected an int, got 'five'
+    """
+    with cli.prefixed("evaluate"):
+        line = cli.parse_command_line(argv, EvaluateConfig(), max_positionals=1)
+        if not line.positionals:
+            raise ConfigError(f"expected a run dir or checkpoint first: {ARGS} (--help lists the keys)")
+        overrides = {k.removeprefix("eval."): v for k, v in line.overrides.items()}
+        options = cli.apply_overrides(EvaluateConfig(), overrides)
+        if options.threads < 0:
+            raise ConfigError(f"threads: expected an integer >= 0, got {options.threads}")
+        return line.positionals[0], overrides
 
 
 def main(argv: list[str]) -> int:
-    if not argv or argv[0] in ("-h", "--help") or "=" in argv[0]:
-        print(USAGE)
-        return 0 if argv and argv[0] in ("-h", "--help") else 2
-    target, overrides = argv[0], parse_overrides(argv[1:])
-    out_dir = overrides.pop("out_dir", None)
-    device = overrides.pop("device", "cpu")
-    threads = overrides.pop("threads", "0")
-    if not str(threads).isdigit():
-        raise ConfigError(f"threads: expected an integer >= 0, got {threads!r}")
-    configure_threads(int(threads))
-    actor = {k.removeprefix("actor."): overrides.pop(k) for k in list(overrides) if k.startswith("actor.")}
+    if cli.wants_help(argv):
+        print(help_text())
+        return 0
+    target, overrides = parse_cli(argv)
+    options = cli.apply_overrides(
+        EvaluateConfig(), {k: v for k, v in overrides.items() if k.split(".")[0] in _OPTIONS}
+    )
+    configure_threads(options.threads)
     ckpt = resolve_checkpoint(target)
     saved = read_checkpoint_config(ckpt)
-    cfg = eval_config_from((saved.get("train") or {}).get("eval"), overrides)
-    policy = with_actor_settings(load_policy(ckpt, device=device), actor)
+    with cli.prefixed("evaluate"):
+        protocol = {k: v for k, v in overrides.items() if k.split(".")[0] not in _OPTIONS}
+        cfg = eval_config_from((saved.get("train") or {}).get("eval"), protocol)
+    policy = with_actor_settings(load_policy(ckpt, device=options.device), options.actor)
     run_dir = ckpt.parent.parent if ckpt.parent.name == "checkpoints" else ckpt
-    out = Path(out_dir) if out_dir else run_dir / "eval"
+    out = Path(options.out_dir) if options.out_dir else run_dir / "eval"
     try:
         summary = evaluate_policy(policy, cfg, out_dir=out, checkpoint=str(ckpt))
     except ImportError as exc:
@@ -702,5 +741,10 @@ def main(argv: list[str]) -> int:
     return 0
 
 
-if __name__ == "__main__":
+def console_main() -> None:
+    """The ``stemvla-eval`` console script."""
     run_cli(main)
+
+
+if __name__ == "__main__":
+    console_main()

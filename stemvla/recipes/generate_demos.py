@@ -8,6 +8,9 @@ when a task has enough demos its HDF5 file is written atomically and the records
 the same command resumes: finished tasks are skipped, finished episodes are kept, and a file with fewer
 demos than asked for is extended.
 
+Keys (``--help`` lists them) are spelled ``--num-demos 3`` or ``num_demos=3``, or read from
+``config=FILE.json|.toml``; the console script is ``stemvla-demos``.
+
 Episodes are numbered "slots". With ``--init-states random`` (default) slot ``j`` starts from the placement
 ``env.reset()`` samples with seed ``(seed, task_id, j)``, so the 50 fixed evaluation init states stay
 unseen; ``--init-states benchmark`` uses the benchmark's init state ``j`` instead. Demo ``i`` of a file is
@@ -20,7 +23,6 @@ Example:
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import multiprocessing as mp
@@ -28,12 +30,13 @@ import os
 import shutil
 import sys
 from collections.abc import Iterator, Sequence
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 
+from stemvla.configs import cli
 from stemvla.data.hdf5_writer import (
     DemoData,
     FileAttrs,
@@ -53,7 +56,7 @@ from stemvla.envs.expert import (
     run_expert_episode,
     task_bddl_path,
 )
-from stemvla.envs.libero import RENDER_MODES, apply_render_mode, check_render_mode, render_mode_at_compile
+from stemvla.envs.libero import apply_render_mode, check_render_mode, render_mode_at_compile
 
 CAMERAS = {"agentview": "agentview_rgb", "robot0_eye_in_hand": "eye_in_hand_rgb"}
 PARTIAL_DIR = ".partial"
@@ -80,7 +83,7 @@ class GenerateConfig:
     """Worker processes (spawned); 1 runs in this process."""
     image_size: int = 128
     """Camera height = width in pixels."""
-    init_states: str = "random"
+    init_states: Literal["random", "benchmark"] = "random"
     """Where episodes start: "random" (fresh seeded placements) or "benchmark" (the fixed init states)."""
     seed: int = 0
     """Base seed of the random placements."""
@@ -92,11 +95,11 @@ class GenerateConfig:
     """DART-style demos: std of the correlated noise added to the *executed* arm command (0: none). The
     stored ``actions`` stay the expert's clean commands, the states and images follow the noisy
     execution, so the demos show recoveries (replaying ``actions`` then does not reproduce the states)."""
-    render_mode: str = "default"
+    render_mode: Literal["default", "fast", "lowpoly"] = "default"
     """Camera rendering: "default" (LIBERO's), "fast" (no MSAA or reflections, cheaper per frame) or
     "lowpoly" (fast plus decimated visual meshes, cheaper still); train and evaluate with the same
     mode, see docs/envs.md (measured: docs/results/rendering-and-eval-speed.md)."""
-    compression: str | None = None
+    compression: Literal["gzip", "lzf"] | None = None
     """HDF5 compression of the images: None (like the released files), "gzip" or "lzf"."""
     overwrite: bool = False
     """Regenerate tasks whose file already exists (the old file is replaced only when the new is done)."""
@@ -602,61 +605,69 @@ def _generate_task(cfg: GenerateConfig, st: _TaskState, pool: Any, tqdm: Any) ->
     return _finish_task(cfg, st)
 
 
+ARGS = "[config=FILE.json|.toml] [key=value | --key value ...]"
+ALIASES = {"drop_height": "expert.drop_height"}  # the documented --drop-height
+
+
 def parse_args(argv: Sequence[str] | None = None) -> GenerateConfig:
-    """Command line -> :class:`GenerateConfig`.
+    """Command line -> :class:`GenerateConfig`: ``--num-demos 3`` and ``num_demos=3`` alike,
+    ``--tasks 0 1`` or ``tasks=0,1``, ``--overwrite`` / ``--no-progress`` for the switches.
 
     Example:
         >>> parse_args(["--suite", "libero_spatial", "--tasks", "0", "1", "--num-demos", "3"]).tasks
         [0, 1]
+        >>> parse_args(["num_demos=ten"])
+        Traceback (most recent call last):
+        ...
+        stemvla.configs.cli.ConfigError: generate_demos: num_demos: expected an int, got 'ten'
     """
-    d = GenerateConfig()
-    p = argparse.ArgumentParser(
-        prog="python -m stemvla.recipes.generate_demos",
-        description="Scripted-expert LIBERO demos -> original LIBERO HDF5 (one file per task).",
-    )
-    p.add_argument("--suite", default=d.suite, choices=sorted(SUITE_MAX_STEPS))
-    p.add_argument("--tasks", type=int, nargs="*", default=None, help="task ids (default: all)")
-    p.add_argument("--num-demos", type=int, default=d.num_demos, help="successful demos per task")
-    p.add_argument("--out", default=d.out, help="output directory")
-    p.add_argument("--workers", type=int, default=d.workers, help="worker processes")
-    p.add_argument("--image-size", type=int, default=d.image_size, help="camera height = width")
-    p.add_argument("--init-states", default=d.init_states, choices=["random", "benchmark"])
-    p.add_argument("--seed", type=int, default=d.seed)
-    p.add_argument("--max-attempts", type=float, default=d.max_attempts, help="episode budget / num-demos")
-    p.add_argument("--max-steps", type=int, default=None, help="episode step limit (default: suite's)")
-    p.add_argument("--action-noise", type=float, default=d.action_noise, help="DART noise std (0: none)")
-    p.add_argument("--render-mode", default=d.render_mode, choices=list(RENDER_MODES))
-    p.add_argument(
-        "--drop-height", type=float, default=d.expert.drop_height,
-        help="release this high (m) above a basket's rim instead of at its floor (0: floor)",
-    )  # fmt: skip
-    p.add_argument("--compression", default=None, choices=["gzip", "lzf"], help="image compression")
-    p.add_argument("--overwrite", action="store_true", help="regenerate tasks whose file exists")
-    p.add_argument("--no-progress", dest="progress", action="store_false")
-    a = p.parse_args(argv)
-    if a.drop_height < 0:
-        p.error(f"--drop-height must be >= 0 (metres), got {a.drop_height}")
-    for flag, value, low in (
-        ("--num-demos", a.num_demos, 1), ("--workers", a.workers, 1), ("--image-size", a.image_size, 8),
-        ("--seed", a.seed, 0), ("--max-steps", 1 if a.max_steps is None else a.max_steps, 1),
+    with cli.prefixed("generate_demos"):
+        line = cli.parse_command_line(
+            sys.argv[1:] if argv is None else argv, GenerateConfig(), aliases=ALIASES
+        )
+        return check_generate_config(cli.apply_overrides(GenerateConfig(), line.overrides))
+
+
+def check_generate_config(cfg: GenerateConfig) -> GenerateConfig:
+    """One-line :class:`~stemvla.configs.cli.ConfigError` for the first value out of its range."""
+    if cfg.suite not in SUITE_MAX_STEPS:
+        raise cli.ConfigError(
+            f"suite: expected one of {', '.join(sorted(SUITE_MAX_STEPS))}, got {cfg.suite!r}"
+        )
+    for key, value, low in (
+        ("num_demos", cfg.num_demos, 1), ("workers", cfg.workers, 1), ("image_size", cfg.image_size, 8),
+        ("seed", cfg.seed, 0), ("max_steps", 1 if cfg.max_steps is None else cfg.max_steps, 1),
     ):  # fmt: skip
         if value < low:
-            p.error(f"{flag} must be >= {low}, got {value}")
-    if not a.max_attempts > 0:
-        p.error(f"--max-attempts must be > 0 (episodes per demo), got {a.max_attempts}")
-    if a.tasks is not None and (not a.tasks or min(a.tasks) < 0):
-        p.error(f"--tasks must be task ids >= 0, got {a.tasks}")
-    return GenerateConfig(
-        suite=a.suite, tasks=a.tasks, num_demos=a.num_demos, out=a.out, workers=a.workers,
-        image_size=a.image_size, init_states=a.init_states, seed=a.seed, max_attempts=a.max_attempts,
-        max_steps=a.max_steps, render_mode=a.render_mode, action_noise=a.action_noise, compression=a.compression,
-        overwrite=a.overwrite, progress=a.progress,
-        expert=replace(d.expert, drop_height=a.drop_height),
-    )  # fmt: skip
+            raise cli.ConfigError(f"{key}: expected an integer >= {low}, got {value}")
+    if not cfg.max_attempts > 0:
+        raise cli.ConfigError(
+            f"max_attempts: expected a number > 0 (episodes per demo), got {cfg.max_attempts}"
+        )
+    if cfg.tasks is not None and (not cfg.tasks or min(cfg.tasks) < 0):
+        raise cli.ConfigError(f"tasks: expected task ids >= 0, got {cfg.tasks}")
+    if cfg.expert.drop_height < 0:
+        raise cli.ConfigError(f"drop_height: expected a height >= 0 (metres), got {cfg.expert.drop_height}")
+    return cfg
+
+
+def help_text() -> str:
+    """``--help``: usage and every key with its type, default and meaning."""
+    return cli.format_help(
+        usage=cli.usage("generate_demos", "stemvla-demos", ARGS),
+        description=cli.description(__doc__)
+        + "\n\nEach key is also a flag: --num-demos 3, --tasks 0 1, --overwrite, --no-progress;"
+        " --drop-height is expert.drop_height.",
+        keys=cli.config_keys(GenerateConfig()),
+    )
 
 
 def main(argv: Sequence[str] | None = None) -> None:
     """Entry point of ``python -m stemvla.recipes.generate_demos``."""
+    argv = sys.argv[1:] if argv is None else argv
+    if cli.wants_help(argv):
+        print(help_text())
+        return
     os.environ.setdefault("MUJOCO_GL", "egl")
     results = generate(parse_args(argv))
     for task_id, path in results.items():
@@ -664,7 +675,12 @@ def main(argv: Sequence[str] | None = None) -> None:
         print(f"task {task_id}: {n} demos -> {path}")
 
 
-if __name__ == "__main__":
+def console_main() -> None:
+    """The ``stemvla-demos`` console script."""
     from stemvla.recipes.common import run_cli
 
     run_cli(main)
+
+
+if __name__ == "__main__":
+    console_main()

@@ -1,6 +1,7 @@
 """Offline behaviour cloning of a StemVLA policy, then evaluation in LIBERO.
 
-``python -m stemvla.recipes.offline_bc [preset] [key=value ...]`` with no arguments runs the
+``python -m stemvla.recipes.offline_bc [preset] [config=FILE] [key=value ...]`` (or ``stemvla-train``;
+``--help`` lists the presets and every key) with no arguments runs the
 embedded default: scripted demos of LIBERO-Object task 0 (generated once into
 ``~/.cache/stemvla/demos``), the ``small`` model trained on the CPU (AdamW, two parameter groups,
 cosine with 5% warm-up, fp32), then the standard evaluation on the task's 50 fixed init
@@ -41,13 +42,15 @@ from torch import nn
 from tqdm.auto import tqdm
 
 from stemvla import keys, make_stemvla
+from stemvla.configs import cli
 from stemvla.configs.train import (
+    PRESETS,
     ConfigError,
     TrainConfig,
     apply_overrides,
     check_train_config,
     geometry_coeff,
-    parse_overrides,
+    model_keys,
     train_config,
 )
 from stemvla.data.augment import RandomShift
@@ -829,7 +832,7 @@ def _check_ranks_agree(policy: nn.Module, run_dir: Path, info: DistInfo) -> dict
 
 # ------------------------------------------------------------------------------------------------ CLI
 def parse_cli(argv: list[str]) -> TrainConfig:
-    """``[preset] key=value ...`` -> :class:`TrainConfig` (``preset=quick`` works too).
+    """``[preset] [config=FILE] key=value ...`` -> :class:`TrainConfig` (``preset=quick`` works too).
 
     With ``resume=true`` the run's own config (see :func:`resumed_config`) is the base instead of
     the preset.
@@ -837,14 +840,34 @@ def parse_cli(argv: list[str]) -> TrainConfig:
     Example:
         >>> parse_cli(["quick", "seed=3"]).seed
         3
+        >>> parse_cli(["quick", "optim.max_steps=ten"])
+        Traceback (most recent call last):
+        ...
+        stemvla.configs.cli.ConfigError: offline_bc: optim.max_steps: expected an int, got 'ten'
     """
-    preset = None
-    if argv and "=" not in argv[0] and not argv[0].startswith("-"):
-        preset, argv = argv[0], argv[1:]
-    overrides = parse_overrides(argv)
-    preset = overrides.pop("preset", preset)
-    cfg = train_config(preset or "default", **overrides)
-    return resumed_config(cfg, overrides, preset=preset) if cfg.resume else cfg
+    with cli.prefixed("offline_bc"):
+        line = cli.parse_command_line(argv, TrainConfig(), presets=PRESETS)
+        cfg = train_config(line.preset or "default", **line.overrides)
+        return resumed_config(cfg, line.overrides, preset=line.preset) if cfg.resume else cfg
+
+
+def help_text(argv: list[str]) -> str:
+    """``--help``: the presets and every key, with the defaults of the preset ``argv`` names."""
+    line = cli.parse_command_line(
+        [a for a in argv if a not in cli.HELP_WORDS], TrainConfig(), presets=PRESETS
+    )
+    preset = line.preset or "default"
+    cfg = PRESETS[preset]()
+    model = model_keys(cfg.model, cfg.model_overrides)
+    return cli.format_help(
+        usage=cli.usage("offline_bc", "stemvla-train", "[preset] [config=FILE.json|.toml] [key=value ...]"),
+        description=cli.description(__doc__),
+        keys=[k for k in cli.config_keys(cfg) if k.name != "model_overrides"],
+        presets=PRESETS,
+        preset=preset,
+        default="default",
+        sections=[(f"model keys (fields of model preset {cfg.model!r}; docs/presets.md)", model)],
+    )
 
 
 def resumed_config(cfg: TrainConfig, overrides: dict[str, Any], *, preset: str | None = None) -> TrainConfig:
@@ -871,8 +894,9 @@ def resumed_config(cfg: TrainConfig, overrides: dict[str, Any], *, preset: str |
 
 
 def main(argv: list[str]) -> int:
-    if argv and argv[0] in ("-h", "--help"):
-        print(__doc__)
+    if cli.wants_help(argv):
+        with cli.prefixed("offline_bc"):
+            print(help_text(argv))
         return 0
     cfg = parse_cli(argv)
     info = init_distributed(cfg.device)
@@ -883,5 +907,10 @@ def main(argv: list[str]) -> int:
     return 0
 
 
-if __name__ == "__main__":
+def console_main() -> None:
+    """The ``stemvla-train`` console script."""
     run_cli(main)
+
+
+if __name__ == "__main__":
+    console_main()

@@ -1,8 +1,9 @@
 """On-policy RL fine-tuning (DPPO-style PPO over the denoising chain) of a StemVLA policy.
 
-``python -m stemvla.recipes.online_finetune [preset] [key=value ...]`` with presets ``quick`` (toy,
-< 5 min on CPU), ``toy`` (the learnability setting) and ``libero``; keys are dotted fields of
-:class:`stemvla.configs.rl.RLConfig` (``model.init_from=runs/offline_bc/x env.num_workers=2``).
+``python -m stemvla.recipes.online_finetune [preset] [config=FILE] [key=value ...]`` (or
+``stemvla-finetune``) with presets ``quick`` (toy, < 5 min on CPU), ``toy`` (the learnability
+setting) and ``libero``; keys are dotted fields of :class:`stemvla.configs.rl.RLConfig`
+(``model.init_from=runs/offline_bc/x env.num_workers=2``); ``--help`` lists them all.
 
 Loop, per iteration: the torchrl ``Collector`` (``direct``, ``process`` or ``ray`` backend) gathers
 ``workers x envs x max_decisions`` chunk decisions with the stochastic RL sampler
@@ -40,7 +41,8 @@ from torchrl.envs import Compose, SerialEnv, StepCounter, SuccessReward, ToyVLAE
 from torchrl.objectives.value import GAE
 
 from stemvla import keys, make_stemvla
-from stemvla.configs.rl import RLConfig, rl_config
+from stemvla.configs import cli
+from stemvla.configs.rl import RL_PRESETS, RLConfig, rl_config
 from stemvla.modules.actors import ChainActor, DiTActor, FlowMatchingActor
 from stemvla.modules.critic import ValueHead
 from stemvla.objectives.rl import DenoisingPPOLoss, add_values, group_advantage
@@ -216,7 +218,9 @@ def executed_prefix(policy: nn.Module, cfg: RLConfig) -> nn.Module:
 
 def _warn_render_mode_mismatch(cfg: RLConfig) -> None:
     """Warn when a LIBERO env renders in another mode than the offline_bc run evaluated in."""
-    saved = common.read_checkpoint_config(cfg.model.init_from).get("train") or {}  # None: not an offline_bc run
+    saved = (
+        common.read_checkpoint_config(cfg.model.init_from).get("train") or {}
+    )  # None: not an offline_bc run
     mode = (saved.get("eval") or {}).get("render_mode")
     if cfg.env.kind == "libero" and mode is not None and mode != cfg.env.render_mode:
         warnings.warn(
@@ -816,55 +820,58 @@ def train(cfg: RLConfig, *, log_fn: Callable[[dict], None] | None = None) -> dic
 # --------------------------------------------------------------------------------------------------
 # CLI
 # --------------------------------------------------------------------------------------------------
-def parse_value(text: str) -> Any:
-    """A command-line value: ``none``/``null``, ``true``/``false``, JSON, else the string itself.
-
-    Example:
-        >>> parse_value("3e-5"), parse_value("true"), parse_value("[1, 2]"), parse_value("dit")
-        (3e-05, True, [1, 2], 'dit')
-    """
-    lowered = text.strip().lower()
-    if lowered in ("none", "null"):
-        return None
-    if lowered in ("true", "false"):
-        return lowered == "true"
-    try:
-        return json.loads(text)
-    except json.JSONDecodeError:
-        return text
-
-
 def parse_overrides(args: Sequence[str]) -> dict[str, Any]:
-    """``["train.iterations=10", "--model.actor=flow"]`` -> ``{"train.iterations": 10, ...}``.
+    """``["train.iterations=10", "--model.actor=flow"]`` -> ``{"train.iterations": "10", ...}`` (text;
+    :func:`~stemvla.configs.rl.rl_config` types it by the fields).
 
     Example:
         >>> parse_overrides(["train.iterations=10", "--model.actor=flow"])
-        {'train.iterations': 10, 'model.actor': 'flow'}
+        {'train.iterations': '10', 'model.actor': 'flow'}
     """
-    overrides = {}
-    for arg in args:
-        if "=" not in arg:
-            raise common.RecipeError(f"expected key=value, got {arg!r} (example: train.iterations=10)")
-        key, value = arg.removeprefix("--").split("=", 1)
-        overrides[key.strip()] = parse_value(value)
-    return overrides
+    with cli.prefixed("online_finetune"):
+        return cli.parse_command_line(args, RLConfig()).overrides
 
 
 def parse_args(argv: Sequence[str]) -> RLConfig:
-    """``[preset] key=value ...`` -> :class:`RLConfig` (values parsed as JSON when possible).
+    """``[preset] [config=FILE] key=value ...`` -> :class:`RLConfig`, typed by the fields.
 
     Example:
         >>> parse_args(["quick", "train.iterations=2", "model.actor=flow"]).train.iterations
         2
+        >>> parse_args(["quick", "train.iterations=ten"])
+        Traceback (most recent call last):
+        ...
+        stemvla.configs.cli.ConfigError: online_finetune: train.iterations: expected an int, got 'ten'
     """
-    args = list(argv)
-    preset = args.pop(0) if args and "=" not in args[0] else None
-    overrides = parse_overrides(args)
-    try:
-        cfg = rl_config(preset or "toy", **overrides)
-        return resumed_config(cfg, overrides, preset=preset) if cfg.run.resume else cfg
-    except (KeyError, ValueError) as exc:
-        raise common.RecipeError(" ".join(str(exc).strip("'\"").split())) from exc
+    with cli.prefixed("online_finetune"):
+        line = cli.parse_command_line(argv, RLConfig(), presets=RL_PRESETS)
+        cfg = rl_config(line.preset or "toy", **line.overrides)
+        return resumed_config(cfg, line.overrides, preset=line.preset) if cfg.run.resume else cfg
+
+
+def help_text(argv: Sequence[str]) -> str:
+    """``--help``: the presets and every key, with the defaults of the preset ``argv`` names."""
+    from stemvla.policy import model_config
+
+    words = [a for a in argv if a not in cli.HELP_WORDS]
+    preset = cli.parse_command_line(words, RLConfig(), presets=RL_PRESETS).preset or "toy"
+    cfg = RL_PRESETS[preset]()
+    return cli.format_help(
+        usage=cli.usage(
+            "online_finetune", "stemvla-finetune", "[preset] [config=FILE.json|.toml] [key=value ...]"
+        ),
+        description=cli.description(__doc__),
+        keys=cli.config_keys(cfg),
+        presets=RL_PRESETS,
+        preset=preset,
+        default="toy",
+        sections=[
+            (
+                f"model.overrides.<field> entries (a fresh policy's fields, model preset {cfg.model.preset!r})",
+                cli.config_keys(model_config(cfg.model.preset), "model.overrides."),
+            )
+        ],
+    )
 
 
 def resumed_config(cfg: RLConfig, overrides: dict[str, Any], *, preset: str | None = None) -> RLConfig:
@@ -885,11 +892,21 @@ def resumed_config(cfg: RLConfig, overrides: dict[str, Any], *, preset: str | No
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    cfg = parse_args(sys.argv[1:] if argv is None else argv)
+    argv = sys.argv[1:] if argv is None else argv
+    if cli.wants_help(argv):
+        with cli.prefixed("online_finetune"):
+            print(help_text(argv))
+        return 0
+    cfg = parse_args(argv)
     summary = train(cfg, log_fn=lambda row: print(json.dumps(row), flush=True))
     print(json.dumps({k: summary[k] for k in ("run_dir", "before", "after")}, indent=2), flush=True)
     return 0
 
 
-if __name__ == "__main__":
+def console_main() -> None:
+    """The ``stemvla-finetune`` console script."""
     common.run_cli(main)
+
+
+if __name__ == "__main__":
+    console_main()

@@ -1,8 +1,8 @@
 """Lay evaluation results out as the paper's tables: suites (Table 2), ablation (Table 3),
 instruction following and LIBERO-PRO robustness.
 
-``python -m stemvla.recipes.report <run dir or results.json> ... [out=docs/results/tables.md]``
-reads every ``results.json`` that ``evaluate`` / ``offline_bc`` wrote under the given paths (not the
+``python -m stemvla.recipes.report <run dir or results.json> ... [out=docs/results/tables.md]`` (or
+``stemvla-report``) reads every ``results.json`` that ``evaluate`` / ``offline_bc`` wrote under the given paths (not the
 periodic evaluations) and prints four markdown tables. A results file says which suite, policy
 variant (actor, 4D history, FSGWP), training seed and protocol (instruction mode, perturbation) it
 measured; runs of the same cell (seeds) are pooled: their successes and episodes add up, and the
@@ -26,7 +26,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from stemvla.configs.train import parse_overrides
+from stemvla.configs import cli
+from stemvla.configs.cli import ConfigError
 from stemvla.recipes.common import RecipeError, atomic_write_text, run_cli
 from stemvla.recipes.evaluate import PERTURBATIONS, wilson_interval
 
@@ -262,25 +263,47 @@ def report(results: list[Result]) -> str:
     return "".join(parts)
 
 
-USAGE = "usage: python -m stemvla.recipes.report <run dir or results.json> ... [out=tables.md]"
+@dataclass
+class ReportOptions:
+    """The keys of ``report``'s command line."""
+
+    out: str = ""
+    """Also write the tables to this markdown file."""
+
+
+ARGS = "<run dir or results.json> ... [out=FILE.md]"
+
+
+def help_text() -> str:
+    """``--help``: usage and the keys."""
+    return cli.format_help(
+        usage=cli.usage("report", "stemvla-report", ARGS),
+        description=cli.description(__doc__),
+        keys=cli.config_keys(ReportOptions()),
+    )
 
 
 def main(argv: list[str]) -> int:
-    if not argv or argv[0] in ("-h", "--help"):
-        print(USAGE)
-        return 0 if argv else 2
-    paths = [a for a in argv if "=" not in a]
-    options = parse_overrides([a for a in argv if "=" in a])
-    unknown = set(options) - {"out"}
-    if unknown:
-        raise RecipeError(f"report: unknown option(s) {sorted(unknown)}; the only option is out=<file.md>")
-    text = report(find_results(paths))
+    if cli.wants_help(argv):
+        print(help_text())
+        return 0
+    with cli.prefixed("report"):
+        line = cli.parse_command_line(argv, ReportOptions(), max_positionals=len(argv))
+        options = cli.apply_overrides(ReportOptions(), line.overrides)
+        if not line.positionals:
+            raise ConfigError(f"expected run dirs or results.json files: {ARGS}")
+    text = report(find_results(line.positionals))
     print(text)
-    if "out" in options:
-        atomic_write_text(Path(options["out"]), text)
-        print(f"wrote {options['out']}")
+    if options.out:
+        atomic_write_text(Path(options.out), text)
+        print(f"wrote {options.out}")
     return 0
 
 
-if __name__ == "__main__":
+def console_main() -> None:
+    """The ``stemvla-report`` console script."""
     run_cli(main)
+
+
+if __name__ == "__main__":
+    console_main()
