@@ -8,25 +8,16 @@ key, what was expected and what came. An unknown key names the closest valid one
 Every field's meaning is its attribute docstring (the string literal under it), shown by ``--help``.
 
 Example:
-    >>> from dataclasses import dataclass, field
-    >>> @dataclass
-    ... class Opt:
-    ...     lr: float = 1e-3
-    ...     '''Learning rate.'''
-    >>> @dataclass
-    ... class Cfg:
-    ...     steps: int = 10
-    ...     '''Optimizer steps.'''
-    ...     optim: Opt = field(default_factory=Opt)
-    ...     '''The optimizer.'''
-    >>> line = parse_command_line(["steps=3", "--optim.lr", "0.1"], Cfg())
-    >>> apply_overrides(Cfg(), line.overrides)
-    Cfg(steps=3, optim=Opt(lr=0.1))
-    >>> apply_overrides(Cfg(), {"steps": "ten"})
+    >>> from stemvla.configs.train import TrainConfig
+    >>> line = parse_command_line(["seed=3", "--optim.lr", "0.1"], TrainConfig())
+    >>> cfg = apply_overrides(TrainConfig(), line.overrides)
+    >>> cfg.seed, cfg.optim.lr
+    (3, 0.1)
+    >>> apply_overrides(TrainConfig(), {"seed": "ten"})
     Traceback (most recent call last):
     ...
-    stemvla.configs.cli.ConfigError: steps: expected an int, got 'ten'
-    >>> apply_overrides(Cfg(), {"optim.rl": "1"})
+    stemvla.configs.cli.ConfigError: seed: expected an int, got 'ten'
+    >>> apply_overrides(TrainConfig(), {"optim.rl": "1"})
     Traceback (most recent call last):
     ...
     stemvla.configs.cli.ConfigError: unknown config key 'optim.rl'; the closest valid key is 'optim.lr' (--help lists them)

@@ -511,7 +511,7 @@ def check_values(cfg: Any, ranges: dict[str, tuple[Any, str]], prefix: str = "")
         >>> check_eval_config(EvalConfig(num_envs=0))
         Traceback (most recent call last):
         ...
-        stemvla.configs.train.ConfigError: config key 'eval.num_envs': expected an integer >= 1, got 0
+        stemvla.configs.cli.ConfigError: config key 'eval.num_envs': expected an integer >= 1, got 0
     """
     for key, (ok, expected) in ranges.items():
         value: Any = cfg
@@ -540,7 +540,7 @@ def check_train_config(cfg: TrainConfig) -> TrainConfig:
         >>> check_train_config(train_config("quick", **{"optim.batch_size": "-1"}))
         Traceback (most recent call last):
         ...
-        stemvla.configs.train.ConfigError: config key 'optim.batch_size': expected an integer >= 1, got -1
+        stemvla.configs.cli.ConfigError: config key 'optim.batch_size': expected an integer >= 1, got -1
     """
     check_values(cfg, _TRAIN_RANGES)
     if not cfg.data.tasks or any(

@@ -126,14 +126,14 @@ def test_a_stats_cache_of_other_data_is_recomputed_not_used(tmp_path) -> None:
     "arg, expected",
     [
         ("optim.batch_size=-1", "'optim.batch_size': expected an integer >= 1, got -1"),
-        ("optim.batch_size=abc", "cannot read 'abc' as int"),
+        ("optim.batch_size=abc", "offline_bc: optim.batch_size: expected an int, got 'abc'"),
         ("optim.lr=0", "'optim.lr': expected a number in (0, inf], got 0.0"),
         ("data.val_fraction=1.5", "'data.val_fraction': expected a number in [0, 1), got 1.5"),
         ("data.image_shift=-2", "'data.image_shift': expected an integer >= 0, got -2"),
         ("checkpoint_every=-1", "'checkpoint_every': expected an integer >= 0, got -1"),
         ("eval.num_episodes=0", "'eval.num_episodes': expected an integer in [1, 50]"),
         ("eval.tasks=(-1,)", "'eval.tasks': expected task ids >= 0, got (-1,)"),
-        ("select_by=best", "'select_by': expected one of ('success', 'val_loss', 'last'), got 'best'"),
+        ("select_by=best", "select_by: expected one of 'success', 'val_loss', 'last', got 'best'"),
     ],
 )
 def test_offline_bc_bad_values_are_one_line_and_create_no_run(tmp_path, capsys, arg, expected) -> None:
@@ -164,9 +164,9 @@ def test_offline_bc_unknown_suites_and_tasks_are_one_line(tmp_path, capsys, arg,
     [
         ("num_episodes=-1", "'num_episodes': expected an integer in [1, 50]"),
         ("num_envs=0", "'num_envs': expected an integer >= 1, got 0"),
-        ("replan_every=abc", "cannot read 'abc' as int"),
-        ("threads=two", "threads: expected an integer >= 0, got 'two'"),
-        ("episodes=3", "unknown eval key 'episodes'"),
+        ("replan_every=abc", "evaluate: replan_every: expected an int, got 'abc'"),
+        ("threads=two", "threads: expected an int, got 'two'"),
+        ("episodes=3", "unknown config key 'episodes'; the closest valid key is 'num_episodes'"),
     ],
 )
 def test_evaluate_bad_values_are_one_line(checkpoint, tmp_path, capsys, arg, expected) -> None:
@@ -196,7 +196,7 @@ def test_evaluate_unknown_suites_and_tasks_are_one_line(checkpoint, tmp_path, ca
         (["train.minibatch=0"], "train.minibatch must be >= 1, got 0"),
         (["eval.episodes=-2"], "eval.episodes must be >= 1, got -2"),
         (["env.num_workers=0"], "env.num_workers must be >= 1, got 0"),
-        (["env.kind=sim"], "env.kind must be 'toy' or 'libero', got 'sim'"),
+        (["env.kind=sim"], "env.kind: expected one of 'toy', 'libero', got 'sim'"),
         (["train.iterationz=2"], "iterationz"),
     ],
 )
@@ -217,16 +217,16 @@ def test_online_finetune_unknown_libero_task_is_one_line(tmp_path, capsys) -> No
 @pytest.mark.parametrize(
     "args, expected",
     [
-        (["--num-demos", "-1"], "--num-demos must be >= 1, got -1"),
-        (["--num-demos", "ten"], "argument --num-demos: invalid int value: 'ten'"),
-        (["--workers", "0"], "--workers must be >= 1, got 0"),
-        (["--suite", "libero_nope"], "argument --suite: invalid choice: 'libero_nope'"),
-        (["--tasks", "-3"], "--tasks must be task ids >= 0, got [-3]"),
+        (["--num-demos", "-1"], "generate_demos: num_demos: expected an integer >= 1, got -1"),
+        (["--num-demos", "ten"], "num_demos: expected an int, got 'ten'"),
+        (["--workers", "0"], "workers: expected an integer >= 1, got 0"),
+        (["--suite", "libero_nope"], "suite: expected one of libero_10, libero_90"),
+        (["--tasks", "-3"], "tasks: expected task ids >= 0, got [-3]"),
         (["--action-noise", "2"], "--action-noise must be in [0, 1]"),
     ],
 )
 def test_generate_demos_bad_values_are_one_error_line(tmp_path, capsys, args, expected) -> None:
-    """argparse's convention: the usage line, then one ``error:`` line; exit status 2."""
+    """One ``error:`` line naming the key; exit status 2."""
     out = tmp_path / "demos"
     with pytest.raises(SystemExit) as exc:
         common.run_cli(generate_demos.main, [*args, "--out", str(out)])

@@ -90,10 +90,12 @@ def test_no_pickle_eval_or_exec() -> None:
 def test_override_values_are_parsed_never_executed(tmp_path: Path) -> None:
     marker = tmp_path / "ran"
     payload = f"__import__('pathlib').Path({str(marker)!r}).touch()"
-    with pytest.raises(ConfigError, match="cannot read"):
+    with pytest.raises(ConfigError, match="seed: expected an int"):
         train_config("quick", seed=payload)
     assert train_config("quick", run_name=payload).run_name == payload  # a str field keeps the text
-    cfg = train_config("quick", **{"model.hidden_size": payload})
-    assert cfg.model_overrides["hidden_size"] == payload
-    assert online_finetune.parse_value(payload) == payload
+    with pytest.raises(ConfigError, match="model.hidden_size: expected an int"):
+        train_config("quick", **{"model.hidden_size": payload})
+    with pytest.raises(ConfigError, match="model.overrides.chunk_size: expected an int"):
+        online_finetune.parse_args(["quick", f"model.overrides.chunk_size={payload}"])
+    assert online_finetune.parse_args(["quick", f"run.run_name={payload}"]).run.run_name == payload
     assert not marker.exists()

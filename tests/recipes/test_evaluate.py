@@ -75,7 +75,7 @@ def test_eval_config_and_cli_errors(tmp_path: Path, capsys) -> None:
         5,
         300,
     )
-    with pytest.raises(ConfigError, match="unknown eval key 'episodes'"):
+    with pytest.raises(ConfigError, match="'episodes'; the closest valid key is 'num_episodes'"):
         evaluate.eval_config_from(None, {"episodes": "5"})
     with pytest.raises(SystemExit) as exc:
         run_cli(evaluate.main, [str(tmp_path / "missing")])

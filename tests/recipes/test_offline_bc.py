@@ -125,7 +125,8 @@ def test_loss_module_follows_optim() -> None:
     dit = train_config("quick", **{"optim.flow_time": "beta"})
     with pytest.raises(ConfigError, match="optim.flow_time='beta' applies to the flow actor only.*DiTActor"):
         offline_bc.make_loss_module(offline_bc.build_policy(dit), dit)
-    bad = train_config("quick", actor="flow", **{"optim.flow_time": "logit"})
+    bad = train_config("quick", actor="flow")
+    bad.optim.flow_time = "logit"  # the command line refuses it (a Literal field); code can still set it
     with pytest.raises(ConfigError, match="optim .*time_sampling must be one of.*got 'logit'"):
         offline_bc.make_loss_module(offline_bc.build_policy(bad), bad)
     zero = train_config("quick", **{"optim.noise_draws": "0"})
@@ -134,9 +135,9 @@ def test_loss_module_follows_optim() -> None:
 
 
 def test_unknown_key_and_bad_value_are_one_line(capsys) -> None:
-    with pytest.raises(ConfigError, match="valid keys in optim: optim.lr"):
+    with pytest.raises(ConfigError, match="'optim.lrr'; the closest valid key is 'optim.lr'"):
         train_config("quick", **{"optim.lrr": "1"})
-    with pytest.raises(ConfigError, match="cannot read 'abc' as int"):
+    with pytest.raises(ConfigError, match="seed: expected an int, got 'abc'"):
         train_config("quick", seed="abc")
     err = _cli_error(offline_bc.main, ["quick", "optimm.lr=1"], capsys)
     assert "unknown config key 'optimm.lr'" in err and "optim.lr" in err

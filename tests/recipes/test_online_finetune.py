@@ -12,6 +12,7 @@ import pytest
 import torch
 
 from stemvla import keys, make_stemvla
+from stemvla.configs.cli import ConfigError
 from stemvla.configs.rl import rl_config
 from stemvla.recipes import common
 from stemvla.recipes.online_finetune import (
@@ -62,20 +63,23 @@ class TestConfigAndCli:
             2,
             None,
         )
-        with pytest.raises(common.RecipeError, match="unknown config key"):
+        with pytest.raises(ConfigError, match="unknown config key 'train.iterationz'; the closest"):
             parse_args(["quick", "train.iterationz=3"])
-        with pytest.raises(common.RecipeError, match="key=value"):
+        with pytest.raises(ConfigError, match="key=value"):
             parse_args(["quick", "oops"])
-        with pytest.raises(common.RecipeError, match="unknown RL preset"):
+        with pytest.raises(ConfigError, match="unknown preset 'nope'; choose one of toy, quick, libero"):
             parse_args(["nope"])
+        with pytest.raises(ConfigError, match="^online_finetune: train.iterations: expected an int"):
+            parse_args(["quick", "train.iterations=ten"])
 
-    def test_parse_overrides_types_values_and_names_the_bad_argument(self):
+    def test_parse_overrides_keeps_text_and_names_the_bad_argument(self):
         assert parse_overrides(["--train.iterations=10", "model.rl_eta=none", "run.log=csv"]) == {
-            "train.iterations": 10,
-            "model.rl_eta": None,
+            "train.iterations": "10",
+            "model.rl_eta": "none",
             "run.log": "csv",
         }
-        with pytest.raises(common.RecipeError, match="'iterations'"):
+        assert rl_config("quick", **parse_overrides(["model.rl_eta=none"])).model.rl_eta is None
+        with pytest.raises(ConfigError, match="'iterations'"):
             parse_overrides(["iterations"])
 
     def test_configure_actor_applies_the_sampler_settings(self):
@@ -101,7 +105,7 @@ class TestConfigAndCli:
             common.run_cli(main, ["quick", "env.kind=mujoco", f"run.out_dir={tmp_path}"])
         assert exc.value.code == 2
         err = capsys.readouterr().err.strip().splitlines()
-        assert len(err) == 1 and err[0].startswith("error: env.kind")
+        assert len(err) == 1 and err[0].startswith("error: online_finetune: env.kind")
 
     def test_libero_splits_are_disjoint(self):
         cfg = rl_config("libero")

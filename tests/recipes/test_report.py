@@ -8,6 +8,7 @@ from pathlib import Path
 
 import pytest
 
+from stemvla.configs.cli import ConfigError
 from stemvla.configs.train import EvalConfig
 from stemvla.recipes import report
 from stemvla.recipes.common import RecipeError
@@ -86,7 +87,7 @@ def test_cli_writes_the_tables_and_names_bad_input(tmp_path: Path, capsys: pytes
     assert "96.0% [86.5, 98.9]" in out.read_text() and str(src) in out.read_text()
     with pytest.raises(RecipeError, match=r"report: .*nope does not exist"):
         report.main([str(tmp_path / "nope")])
-    with pytest.raises(RecipeError, match=r"unknown option\(s\) \['outt'\]"):
+    with pytest.raises(ConfigError, match=r"report: .* 'outt'; the closest valid key is 'out'"):
         report.main([str(tmp_path / "run"), "outt=x"])
     bad = tmp_path / "bad" / "results.json"
     bad.parent.mkdir()
