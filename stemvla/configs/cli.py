@@ -284,6 +284,8 @@ class Key:
     hint: Any
     default: Any
     help: str
+    owner: str = ""
+    """The dataclass that declares the field, ``module.Class`` (where an undocumented one is)."""
 
 
 @functools.cache
@@ -354,7 +356,8 @@ def config_keys(cfg: Any, prefix: str = "") -> list[Key]:
         if dataclasses.is_dataclass(value):
             out += config_keys(value, f"{prefix}{f.name}.")
         else:
-            out.append(Key(prefix + f.name, hints[f.name], value, docs.get(f.name, "")))
+            owner = f"{type(cfg).__module__}.{type(cfg).__qualname__}"
+            out.append(Key(prefix + f.name, hints[f.name], value, docs.get(f.name, ""), owner))
     return out
 
 
@@ -646,8 +649,8 @@ def format_help(
         out += ["", f"{title}:"]
         for key in group:
             out.append(f"  {key.name}: {type_name(key.hint)} = {_show(key.default)}")
-            if key.help:
-                out += textwrap.wrap(key.help, 100, initial_indent="      ", subsequent_indent="      ")
+            text = key.help or f"(no description; see {key.owner})"
+            out += textwrap.wrap(text, 100, initial_indent="      ", subsequent_indent="      ")
     return "\n".join(out)
 
 

@@ -35,11 +35,17 @@ class GeometryConfig:
     """The frozen per-frame VGGT feature encoder (history inputs and FSGWP targets)."""
 
     aggregator: VGGTAggregatorConfig = field(default_factory=VGGTAggregatorConfig.tiny)
-    pretrained: str | None = None  # a VGGT-1B model.pt / safetensors / dir / hub id
-    image_size: int = 28  # multiple of 14 (LIBERO frames are resized to it)
-    layers: tuple[int, ...] | None = None  # None: the DPT layers (4, 11, 17, 23) clipped to depth
-    reduce: str = "mean"  # how the requested layers are combined: concat | mean | last
-    pool: int = 1  # average-pool the patch grid by this factor (smaller caches)
+    """Sizes of the VGGT aggregator."""
+    pretrained: str | None = None
+    """A VGGT-1B model.pt / safetensors / dir / hub id (none: random init, frozen)."""
+    image_size: int = 28
+    """Frame size the aggregator sees, a multiple of 14 (LIBERO frames are resized to it)."""
+    layers: tuple[int, ...] | None = None
+    """Aggregator layers read (none: the DPT layers (4, 11, 17, 23) clipped to its depth)."""
+    reduce: str = "mean"
+    """How the requested layers are combined: concat | mean | last."""
+    pool: int = 1
+    """Average-pool the patch grid by this factor (smaller caches)."""
 
 
 @dataclass
@@ -47,19 +53,31 @@ class ActorConfig:
     """The action head: ``kind`` is ``"dit"`` (diffusion, DDIM) or ``"flow"`` (flow matching, Euler)."""
 
     kind: str = "dit"
+    """``dit`` (diffusion, DDIM) or ``flow`` (flow matching, Euler)."""
     hidden_dim: int = 64
+    """Width of the head's transformer."""
     depth: int = 2
+    """Transformer blocks of the head."""
     num_heads: int = 4
+    """Attention heads of the head."""
     num_train_steps: int = 100
+    """DiT: diffusion steps of the training schedule."""
     num_inference_steps: int = 10
+    """Denoising (DiT) or Euler (flow) steps per predicted chunk."""
     clip_sample: float | None = 1.5
+    """Clamp of the predicted clean action at each step (none: no clamp)."""
 
 
 @dataclass
 class PixelHeadConfig:
+    """The future-frame pixel head (training only)."""
+
     image_size: int = 32
+    """Size of the predicted future frame."""
     patch_size: int = 8
+    """Patch size of the predicted frame."""
     decoder: ForesightDecoderConfig = field(default_factory=ForesightDecoderConfig)
+    """Sizes of its decoder."""
 
 
 @dataclass
@@ -67,24 +85,43 @@ class StemVLAConfig:
     """Everything :func:`stemvla.policy.build_stemvla` needs to build a policy."""
 
     preset: str = "tiny"
+    """The preset this config started from."""
     hidden_size: int = 64
+    """Token width D of every block (resolve_config makes the blocks agree)."""
     action_dim: int = 7
+    """Action dimensions (LIBERO: 6 arm + gripper)."""
     state_dim: int = 8
+    """Robot state dimensions (eef pos, axis-angle, 2 gripper joints)."""
     chunk_size: int = 8
+    """Actions per predicted chunk (n)."""
     history_len: int = 4
-    camera_size: int = 128  # env / dataset frame size
+    """History frames T of the 4D history encoder."""
+    camera_size: int = 128
+    """Env / dataset frame size."""
     use_history: bool = True
+    """Ablation switch: the 4D history tokens."""
     use_fsgwp: bool = True
+    """Ablation switch: the FSGWP future-geometry head and loss."""
     use_pixel_head: bool = True
+    """The future-pixel head and loss."""
     image: ImageEncoderConfig = field(default_factory=ImageEncoderConfig)
+    """Image encoder (MAE ViT + resampler)."""
     text: TextEncoderConfig = field(default_factory=TextEncoderConfig)
+    """Instruction encoder (CLIP text)."""
     state: StateEncoderConfig = field(default_factory=StateEncoderConfig)
+    """Robot-state encoder."""
     geometry: GeometryConfig = field(default_factory=GeometryConfig)
+    """Frozen VGGT geometry features."""
     video_former: VideoFormerConfig = field(default_factory=VideoFormerConfig)
+    """VideoFormer over the history features."""
     backbone: StemBackboneConfig = field(default_factory=StemBackboneConfig)
+    """GPT-2 backbone and its queries."""
     fsgwp: ForesightDecoderConfig = field(default_factory=ForesightDecoderConfig)
+    """FSGWP decoder."""
     pixel_head: PixelHeadConfig = field(default_factory=PixelHeadConfig)
+    """Future-pixel head."""
     actor: ActorConfig = field(default_factory=ActorConfig)
+    """Action head."""
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
