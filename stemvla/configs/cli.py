@@ -441,17 +441,25 @@ def _unknown(cfg: Any, key: str, prefix: str = "") -> str:
     return f"unknown config key {prefix + key!r}{hint} (--help lists them)"
 
 
-def restore(cfg: Any, data: Mapping[str, Any]) -> Any:
-    """``cfg`` (modified) with a saved ``to_dict()`` put back (lists become tuples where typed so)."""
+def restore(cfg: Any, data: Mapping[str, Any], prefix: str = "") -> Any:
+    """``cfg`` (modified) with a saved ``to_dict()`` put back: typed values are checked (lists become
+    tuples where typed so), saved strings are kept as they were written.
+
+    Example:
+        >>> from stemvla.configs.train import TrainConfig
+        >>> restore(TrainConfig(), {"seed": 2, "data": {"tasks": [0, 1]}}).data.tasks
+        (0, 1)
+    """
     hints = typing.get_type_hints(type(cfg))
     for name, value in data.items():
         if name not in hints:
-            raise ConfigError(_unknown(cfg, name))
+            raise ConfigError(_unknown(cfg, name, prefix))
         current = getattr(cfg, name)
         if dataclasses.is_dataclass(current) and isinstance(value, Mapping):
-            restore(current, value)
+            restore(current, value, f"{prefix}{name}.")
         else:
-            setattr(cfg, name, coerce(name, value, hints[name]) if not isinstance(value, str) else value)
+            typed = value if isinstance(value, str) else coerce(prefix + name, value, hints[name])
+            setattr(cfg, name, typed)
     return cfg
 
 

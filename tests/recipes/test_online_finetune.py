@@ -256,8 +256,12 @@ class TestDecisions:
             rewards[mode] = roll["next", "reward"]
         assert set(rewards["success"].unique().tolist()) <= {0.0, 1.0}
         assert (rewards["env"] < 0).any()  # the toy env's dense reward: minus the tracking error
+        with pytest.raises(ConfigError, match="env.reward: expected one of 'success', 'env', got 'dense'"):
+            rl_config("quick", **{"env.reward": "dense"})
+        bad = rl_config("quick")
+        bad.env.reward = "dense"  # set in code, past the typed overrides: the env factory refuses it
         with pytest.raises(common.RecipeError, match="env.reward"):
-            make_env_factory(rl_config("quick", **{"env.reward": "dense"}), batch=2)()
+            make_env_factory(bad, batch=2)()
 
     def test_a_decision_runs_the_executed_prefix_and_the_limit_counts_decisions(self):
         from stemvla.modules.actors import ChainActor
