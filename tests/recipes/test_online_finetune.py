@@ -214,10 +214,13 @@ class TestToyRun:
             not (tmp_path / "off" / "wandb").exists()
             and not (tmp_path / "off" / common.WANDB_RUN_ID_FILE).exists()
         )
-        bad = {**over, "run.wandb_mode": "off", "run.run_name": "bad"}
-        with pytest.raises(common.RecipeError, match="run.wandb_mode must be one of auto, online, offline"):
-            train(_tiny_cfg(tmp_path, **bad))
-        assert not (tmp_path / "bad").exists()  # refused before the run directory was made
+        from stemvla.recipes.online_finetune import main
+
+        with pytest.raises(SystemExit) as exc:
+            common.run_cli(
+                main, ["quick", "run.wandb_mode=off", f"run.out_dir={tmp_path}", "run.run_name=bad"]
+            )
+        assert exc.value.code == 2 and not (tmp_path / "bad").exists()  # refused before the run dir is made
 
     def test_the_run_dir_has_curves_and_a_progress_bar(self, tmp_path, capsys, monkeypatch):
         import tqdm.auto
