@@ -64,6 +64,8 @@ FRAME_INDEX = "frame_index"  # int64: index of a frame within its episode (datas
 DONE = ("next", "done")  # bool [1]: True on the last frame of an episode (torchrl convention)
 STEP_COUNT = "step_count"  # int64 [1]: env steps since reset (torchrl StepCounter's default key)
 IS_INIT = "is_init"  # bool [1]: first step of an episode (torchrl InitTracker's default key)
+# uint8 [S, 2S, 3]: agentview | wrist at the recorder's size, only in envs built with record_size > 0
+VIDEO_FRAME = ("video", "frame")
 
 TORCHRL_SCHEMA = {  # our name -> torchrl.data.vla's constant of the same key
     "ACTION_CHUNK": "ACTION_CHUNK_KEY",

@@ -103,6 +103,8 @@ class EvalConfig:
     seed: int = 0
     num_videos: int = 3  # episodes per task saved as MP4
     video_fps: int = 20
+    video_size: int = 256  # pixels per camera in the videos (rendered apart from the policy's camera_size)
+    device: str = "auto"  # auto: the device the policy was trained on if this machine has it, else cpu
     amp: bool = False  # bf16 autocast for inference (slower than fp32 for small models on these CPUs)
     still_history: bool = False  # diagnostic: the policy sees every history frame as the current one
     # own: each task's instruction; swapped: task k's goal and instruction in the scene (init states)
@@ -495,6 +497,7 @@ _EVAL_RANGES: dict[str, tuple[Any, str]] = {
     "seed": _int_at_least(0),
     "num_videos": _int_at_least(0),
     "video_fps": _int_at_least(1),
+    "video_size": (lambda v: isinstance(v, int) and v >= 16 and v % 2 == 0, "an even integer >= 16"),
 }
 
 

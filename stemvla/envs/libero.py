@@ -44,9 +44,11 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 from tensordict import TensorDictBase  # noqa: E402
 from tensordict.nn import TensorDictModuleBase  # noqa: E402
+from torchrl.data import Unbounded  # noqa: E402
 from torchrl.envs import Compose, EnvBase, InitTracker, LiberoEnv, TransformedEnv  # noqa: E402
 from torchrl.envs.transforms import Transform  # noqa: E402
 
+from stemvla import keys  # noqa: E402
 from stemvla.envs.lowpoly import decimate_visual_meshes  # noqa: E402
 from stemvla.envs.parallel import YieldingParallelEnv  # noqa: E402
 from stemvla.envs.render_gate import RenderGate  # noqa: E402
@@ -57,6 +59,7 @@ from stemvla.envs.transforms import (  # noqa: E402
     feature_history,
     frame_history,
 )
+from stemvla.envs.video import side_by_side  # noqa: E402
 
 __all__ = [
     "AGENTVIEW_CAMERA",
@@ -171,17 +174,15 @@ def task_init_states(suite: str, task_id: int) -> np.ndarray:
     return np.asarray(_suite(suite).get_task_init_states(_check_task(suite, task_id)))
 
 
-def _worker_init_states(
-    states: np.ndarray, ids: Sequence[int], mode: InitStateMode, num_workers: int
-) -> list[np.ndarray]:
-    """Init states per worker: ``cycle`` deals the ids round-robin so workers do not repeat each other."""
+def _worker_ids(ids: Sequence[int], mode: InitStateMode, num_workers: int) -> list[list[int]]:
+    """Init state ids per worker: ``cycle`` deals them round-robin so workers do not repeat each other."""
     if mode == "cycle":
         if len(ids) < num_workers:
             raise ValueError(
                 f"init_state_ids has {len(ids)} states for {num_workers} workers in 'cycle' mode"
             )
-        return [states[list(ids[w::num_workers])] for w in range(num_workers)]
-    return [states[list(ids)] for _ in range(num_workers)]
+        return [list(ids[w::num_workers]) for w in range(num_workers)]
+    return [list(ids) for _ in range(num_workers)]
 
 
 def _resolve_ids(init_state_ids: Sequence[int] | None, mode: InitStateMode, n_states: int) -> list[int]:
@@ -292,13 +293,51 @@ class _LiberoEnv(LiberoEnv):
     """
 
     def __init__(
-        self, *args: Any, wrist_every: int | None = None, render_settle_steps: bool = False, **kwargs: Any
+        self,
+        *args: Any,
+        wrist_every: int | None = None,
+        render_settle_steps: bool = False,
+        record_size: int = 0,
+        record_states: Sequence[int] = (),
+        **kwargs: Any,
     ) -> None:
         if wrist_every is not None and int(wrist_every) < 1:
             raise ValueError(f"wrist_every must be None or >= 1, got {wrist_every}")
+        if int(record_size) < 0 or int(record_size) % 2:
+            raise ValueError(f"record_size must be 0 (off) or an even number of pixels, got {record_size}")
         self._wrist_every = None if wrist_every is None else int(wrist_every)
         self._render_settle_steps = bool(render_settle_steps)
+        self._record_size = int(record_size)
+        self._record_states = frozenset(int(i) for i in record_states)
         super().__init__(*args, **kwargs)
+
+    def _cameras(self) -> tuple[str, ...]:
+        return tuple(c for c in (self.camera, self.wrist_camera) if c is not None)
+
+    def _make_specs(self, env: Any) -> None:
+        super()._make_specs(env)
+        if self._record_size:
+            size = self._record_size
+            shape = (size, size * len(self._cameras()), 3)
+            self.observation_spec[keys.VIDEO_FRAME] = Unbounded(
+                shape=shape, dtype=torch.uint8, device=self.device
+            )
+
+    def _read_obs(self, obs: dict, *, success: bool) -> TensorDictBase:
+        out = super()._read_obs(obs, success=success)
+        if self._record_size:
+            out.set(keys.VIDEO_FRAME, self._video_frame())
+        return out
+
+    def _video_frame(self) -> torch.Tensor:
+        """The recorder's frame: the cameras rendered again at ``record_size`` for a recorded episode
+        (its init state is in ``record_states``), else zeros (an episode nobody watches renders nothing)."""
+        size, cameras = self._record_size, self._cameras()
+        if self._current_init_state_index not in self._record_states:
+            return torch.zeros(size, size * len(cameras), 3, dtype=torch.uint8)
+        gate = self._render_gate()
+        views = [gate.render_now(camera_name=c, width=size, height=size)[::-1, ::-1] for c in cameras]
+        return torch.from_numpy(side_by_side(*views))
 
     def _make_current(self) -> None:
         ctx = getattr(self._env.env.sim, "_render_context_offscreen", None)
@@ -391,6 +430,8 @@ def make_libero_env(
     render_settle_steps: bool = False,
     instruction: str | None = None,
     init_states_task: int | None = None,
+    record_size: int = 0,
+    record_init_state_ids: Sequence[int] = (),
     env_kwargs: dict[str, Any] | None = None,
     transforms: Sequence[Transform] = (),
 ) -> TransformedEnv:
@@ -418,6 +459,10 @@ def make_libero_env(
     ``init_states_task=j`` starts the episodes from task ``j``'s init states, which must be of the same
     scene (same BDDL fixtures and objects): task ``task_id``'s goal and instruction in another
     task's layouts, the instruction-following test of LIBERO-Goal.
+    ``record_size=S`` adds ``keys.VIDEO_FRAME`` (uint8 ``[S, 2S, 3]``: agentview | wrist, upright):
+    for episodes starting from an init state in ``record_init_state_ids`` the cameras are rendered a
+    second time at ``S x S`` (the policy's images keep ``image_size``), for the others it is zeros
+    (no render); :func:`stemvla.envs.video.write_episode_video` turns the frames into an MP4.
 
     Example:
         >>> env = make_libero_env("libero_object", 3, image_size=64, init_state_ids=range(40, 50))  # doctest: +SKIP
@@ -474,10 +519,20 @@ def make_libero_env(
         render_settle_steps=render_settle_steps,
         instruction=instruction,
     )
-    per_worker = _worker_init_states(states, ids, init_state_mode, num_workers)
+    recorded = {int(i) for i in record_init_state_ids}
+    if recorded - set(ids):
+        raise ValueError(
+            f"record_init_state_ids {sorted(recorded - set(ids))} are not among init_state_ids {ids}"
+        )
+    worker_ids = _worker_ids(ids, init_state_mode, num_workers)
+    per_worker = [
+        dict(init_states=states[w], record_states=[j for j, i in enumerate(w) if i in recorded])
+        for w in worker_ids
+    ]
+    common["record_size"] = int(record_size)
     stack: list[Transform] = []
     if num_workers == 1:
-        base: EnvBase = _make_worker(init_states=per_worker[0], **common)
+        base: EnvBase = _make_worker(**per_worker[0], **common)
         stack += _per_env_transforms(dataset_state, binarize_gripper)
     else:
         # The 9 -> 8 state transform rewrites a key in place with a new shape. Above a ParallelEnv that
@@ -489,12 +544,12 @@ def make_libero_env(
             [
                 functools.partial(
                     _make_worker,
-                    init_states=s,
                     dataset_state=dataset_state,
                     binarize_gripper=binarize_gripper,
+                    **w,
                     **common,
                 )
-                for s in per_worker
+                for w in per_worker
             ],
             metadata_from_workers=True,  # no LIBERO env built in the parent process
         )

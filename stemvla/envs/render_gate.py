@@ -43,6 +43,11 @@ class RenderGate:
         gate = sim.__dict__.get("render")
         return gate if isinstance(gate, cls) else cls(sim)
 
+    def render_now(self, *args: Any, **kwargs: Any) -> Any:
+        """Render with ``MjSim.render``'s arguments whatever ``skip`` says, outside the counts and the
+        reused frames (the evaluation videos' own larger frames)."""
+        return self._render(*args, **kwargs)
+
     def __call__(self, *args: Any, **kwargs: Any) -> Any:
         camera = kwargs.get("camera_name")
         key = (camera, *args, *sorted((k, v) for k, v in kwargs.items() if k != "camera_name"))

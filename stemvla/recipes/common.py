@@ -163,6 +163,53 @@ def resolve_device(name: str = "auto") -> torch.device:
     return torch.device(name)
 
 
+def resolve_eval_device(name: str, trained_on: str | None = None) -> torch.device:
+    """The evaluation device: ``"auto"`` -> ``trained_on`` (the device the policy was trained on) when
+    this machine has it, else the CPU; an explicit ``cpu`` / ``cuda`` / ``cuda:1`` as given.
+
+    A ``cuda:k`` this machine lacks (a run trained on another GPU) falls back to ``cuda:0``; a
+    ``trained_on`` of ``"auto"`` (a checkpoint that recorded only the setting) resolves as training
+    would here.
+
+    Example:
+        >>> resolve_eval_device("cpu", "cuda:0"), resolve_eval_device("auto", None)
+        (device(type='cpu'), device(type='cpu'))
+    """
+    try:
+        if name != "auto":
+            return torch.device(name)
+        if trained_on is None:
+            return torch.device("cpu")
+        if trained_on == "auto":
+            return resolve_device("auto")
+        dev = torch.device(trained_on)
+    except RuntimeError as exc:  # torch.device's own message is several lines long
+        bad = trained_on if name == "auto" else name
+        raise RecipeError(
+            f"eval.device={name!r}: expected 'auto', 'cpu', 'cuda' or 'cuda:<index>', cannot read {bad!r}"
+        ) from exc
+    if dev.type == "cuda":
+        if not torch.cuda.is_available():
+            return torch.device("cpu")
+        index = dev.index if dev.index is not None else 0
+        return torch.device("cuda", index if index < torch.cuda.device_count() else 0)
+    return dev if dev.type == "cpu" else torch.device("cpu")
+
+
+def trained_device(checkpoint: str | Path) -> str | None:
+    """The device a checkpoint was trained on: ``trainer_state.json``'s ``device`` (written by
+    offline_bc), else its train config's ``device`` setting, else ``None``."""
+    ckpt = resolve_checkpoint(checkpoint)
+    try:
+        recorded = json.loads((ckpt / TRAINER_FILE).read_text()).get("device")
+    except (OSError, ValueError, AttributeError):
+        recorded = None
+    if recorded:
+        return str(recorded)
+    train = read_checkpoint_config(ckpt).get("train") or {}
+    return str(train["device"]) if train.get("device") else None
+
+
 def autocast(device: torch.device, enabled: bool) -> Any:
     """bf16 autocast on CPU (AMX) or GPU when ``enabled``, else a no-op context."""
     if not enabled:

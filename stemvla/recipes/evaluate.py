@@ -52,7 +52,9 @@ from stemvla.recipes.common import (
     load_policy,
     read_checkpoint_config,
     resolve_checkpoint,
+    resolve_eval_device,
     run_cli,
+    trained_device,
 )
 
 
@@ -282,6 +284,7 @@ def rollout_task(
         replan_interval=cfg.replan_every,
         chunk_size=model_cfg.chunk_size,
     )
+    recorded = set(ids[: cfg.num_videos]) if video_dir is not None else set()
     bar = tqdm(total=len(ids), desc=f"eval {cfg.suite}/{task_id}", unit="ep", disable=not progress)
     results: list[EpisodeResult] = []
     pending, in_a_row = ids, 0
@@ -305,11 +308,23 @@ def rollout_task(
                 hard_reset=cfg.hard_reset,
                 render_mode=cfg.render_mode,
                 wrist_every=cfg.replan_every,  # the policy reads the wrist image only where it re-plans
+                # the videos' own frames, rendered again at video_size for the recorded episodes only
+                record_size=cfg.video_size if recorded & set(pending) else 0,
+                record_init_state_ids=[i for i in pending if i in recorded],
             )
             try:
                 with torch.no_grad():
                     results += run_episodes(
-                        env, actor, pending, num_envs, cfg, task_id, video_dir=video_dir, bar=bar
+                        env,
+                        actor,
+                        pending,
+                        num_envs,
+                        cfg,
+                        task_id,
+                        video_dir=video_dir,
+                        bar=bar,
+                        record=recorded,
+                        instruction=protocol.instruction,
                     )
                 pending = []
             except SimulatorFault as fault:
@@ -373,10 +388,17 @@ def run_episodes(
     *,
     video_dir: Path | None = None,
     bar: Any = None,
+    record: set[int] | None = None,
+    instruction: str = "",
 ) -> list[EpisodeResult]:
     """Step all workers of a LIBERO env built with ``init_state_mode="cycle"`` over ``ids`` until each
     has finished its own init states (``ids[w::num_envs]``); one :class:`EpisodeResult` per episode.
     :func:`rollout_task` builds the env and the receding-horizon actor and calls this.
+
+    With ``video_dir``, the episodes of the init states in ``record`` (default: the first
+    ``cfg.num_videos`` of ``ids``) are written there as MP4 (:func:`stemvla.envs.video.write_episode_video`,
+    ``instruction`` in the banner) from the env's ``keys.VIDEO_FRAME`` (``make_libero_env(record_size=...)``),
+    or from the policy's agentview image when the env records none.
 
     A worker whose episode ends is reset to its next init state at once (``step_and_maybe_reset``)
     instead of waiting for the other workers' episodes: a batch no longer lasts as long as its slowest
@@ -389,6 +411,8 @@ def run_episodes(
     told) is recorded as failed with the reason, the other running episodes start again on the next
     env. :func:`rollout_task` builds that env and goes on.
     """
+    from stemvla.envs.video import write_episode_video
+
     bar = bar if bar is not None else tqdm(disable=True)
     queues = [ids[w::num_envs] for w in range(num_envs)]
     position = {init_id: i for i, init_id in enumerate(ids)}
@@ -397,6 +421,7 @@ def run_episodes(
     checksum = [0.0] * num_envs
     success = [False] * num_envs
     frames: list[list[torch.Tensor]] = [[] for _ in range(num_envs)]
+    record = set(ids[: cfg.num_videos]) if record is None else set(record)
     results: list[EpisodeResult] = []
     torch.manual_seed(_episode_seed(cfg.seed, task_id, ids[0]))
 
@@ -418,6 +443,12 @@ def run_episodes(
         td = env.reset()
     except Exception as exc:  # the simulator, not the policy: the actor runs outside these blocks
         raise fault(exc) from exc
+    video_key = keys.VIDEO_FRAME if keys.VIDEO_FRAME in td.keys(include_nested=True) else keys.IMAGE
+
+    def video_frame(row: TensorDictBase, *prefix: str) -> torch.Tensor:
+        frame = row.get((*prefix, *video_key))
+        return frame if video_key == keys.VIDEO_FRAME else frame.permute(1, 2, 0)  # CHW image -> HWC
+
     while any(finished[w] < len(queues[w]) for w in range(num_envs)):
         td = actor(td)
         try:
@@ -436,9 +467,11 @@ def run_episodes(
             steps[w] += 1
             checksum[w] += float(action[w])
             success[w] |= bool(ok[w])
-            keep_video = video_dir is not None and position[init_id] < cfg.num_videos
+            keep_video = video_dir is not None and init_id in record
             if keep_video:
-                frames[w].append(batched[w].get(("next", *keys.IMAGE)))
+                if not frames[w]:  # the episode's first observation (after the settle steps)
+                    frames[w].append(video_frame(batched[w]))
+                frames[w].append(video_frame(batched[w], "next"))
             if not bool(done[w]):
                 continue
             results.append(
@@ -446,7 +479,13 @@ def run_episodes(
             )
             if keep_video:
                 name = f"{cfg.suite}_task{task_id}_init{init_id}_{'success' if success[w] else 'fail'}.mp4"
-                _write_video(video_dir / name, torch.stack(frames[w]), cfg.video_fps)
+                write_episode_video(
+                    video_dir / name,
+                    torch.stack(frames[w]),
+                    fps=cfg.video_fps,
+                    instruction=instruction,
+                    success=success[w],
+                )
             finished[w] += 1
             steps[w], checksum[w], success[w], frames[w] = 0, 0.0, False, []
             bar.update(1)
@@ -459,14 +498,6 @@ def run_episodes(
 
 def _episode_seed(seed: int, task_id: int, init_id: int) -> int:
     return (int(seed) * 1_000_003 + task_id * 1009 + init_id) % 2**31
-
-
-def _write_video(path: Path, frames: torch.Tensor, fps: int) -> None:
-    import imageio.v2 as imageio
-
-    path.parent.mkdir(parents=True, exist_ok=True)
-    array = frames.permute(0, 2, 3, 1).contiguous().numpy().astype(np.uint8)
-    imageio.mimwrite(path, list(array), fps=fps, macro_block_size=1)
 
 
 def summarize(
@@ -663,7 +694,7 @@ def eval_config_from(base: dict[str, Any] | None, overrides: dict[str, str]) -> 
         key = key.removeprefix("eval.")
         if key not in names:
             raise ConfigError(
-                f"unknown eval key {key!r}; valid keys: {', '.join(names)}, out_dir, device, actor.<setting>"
+                f"unknown eval key {key!r}; valid keys: {', '.join(names)}, out_dir, threads, actor.<setting>"
             )
         setattr(cfg, key, _coerce(key, value, hints[key]))
     return check_eval_config(cfg, prefix="")
@@ -681,7 +712,6 @@ def main(argv: list[str]) -> int:
         return 0 if argv and argv[0] in ("-h", "--help") else 2
     target, overrides = argv[0], parse_overrides(argv[1:])
     out_dir = overrides.pop("out_dir", None)
-    device = overrides.pop("device", "cpu")
     threads = overrides.pop("threads", "0")
     if not str(threads).isdigit():
         raise ConfigError(f"threads: expected an integer >= 0, got {threads!r}")
@@ -690,6 +720,8 @@ def main(argv: list[str]) -> int:
     ckpt = resolve_checkpoint(target)
     saved = read_checkpoint_config(ckpt)
     cfg = eval_config_from((saved.get("train") or {}).get("eval"), overrides)
+    device = resolve_eval_device(cfg.device, trained_device(ckpt))
+    print(f"[evaluate] policy on {device} (eval.device={cfg.device})", flush=True)
     policy = with_actor_settings(load_policy(ckpt, device=device), actor)
     run_dir = ckpt.parent.parent if ckpt.parent.name == "checkpoints" else ckpt
     out = Path(out_dir) if out_dir else run_dir / "eval"

@@ -515,6 +515,7 @@ def train(cfg: TrainConfig, info: DistInfo) -> dict[str, Any]:
             "val": val,
             "best": best,
             "world_size": info.world_size,
+            "device": str(device),  # what eval.device=auto evaluates on (common.trained_device)
         }
         extra = None
         if ema is not None:
@@ -766,12 +767,14 @@ def _periodic_eval(policy: nn.Module, cfg: TrainConfig, run_dir: Path, step: int
 
 def final_eval(cfg: TrainConfig, run_dir: Path, ckpt: Path, step: int, logger: Any) -> dict[str, Any]:
     """Evaluate the selected checkpoint with ``cfg.eval``; prints and writes the success table."""
-    from stemvla.recipes.common import load_policy
+    from stemvla.recipes.common import load_policy, resolve_eval_device, trained_device
     from stemvla.recipes.evaluate import evaluate_policy, markdown_table
 
-    policy = load_policy(ckpt)
+    device = resolve_eval_device(cfg.eval.device, trained_device(ckpt))
+    policy = load_policy(ckpt, device=device)
     print(
-        f"[offline_bc] evaluating {ckpt.name} in LIBERO ({cfg.eval.num_episodes} episodes per task)",
+        f"[offline_bc] evaluating {ckpt.name} in LIBERO ({cfg.eval.num_episodes} episodes per task, "
+        f"policy on {device})",
         flush=True,
     )
     summary = evaluate_policy(

@@ -17,7 +17,7 @@ from stemvla.envs.chunking import receding_horizon
 from stemvla.envs.libero import (
     SUITE_MAX_STEPS,
     _resolve_ids,
-    _worker_init_states,
+    _worker_ids,
     make_libero_env,
     num_tasks,
     task_bddl_instruction,
@@ -52,14 +52,13 @@ class CountingConv(torch.nn.Module):
 
 
 def test_init_state_ids_are_dealt_over_workers():
-    states = np.arange(50)[:, None] * np.ones((1, 3))
-    parts = _worker_init_states(states, list(range(50)), "cycle", 2)
-    assert [p[:3, 0].tolist() for p in parts] == [[0, 2, 4], [1, 3, 5]]
-    assert sorted(np.concatenate(parts)[:, 0].tolist()) == list(range(50))
-    held_out = _worker_init_states(states, [40, 41, 42], "random", 2)
-    assert all(p[:, 0].tolist() == [40, 41, 42] for p in held_out)
+    parts = _worker_ids(list(range(50)), "cycle", 2)
+    assert [p[:3] for p in parts] == [[0, 2, 4], [1, 3, 5]]
+    assert sorted(parts[0] + parts[1]) == list(range(50))
+    held_out = _worker_ids([40, 41, 42], "random", 2)
+    assert held_out == [[40, 41, 42], [40, 41, 42]]
     with pytest.raises(ValueError, match="3 workers"):
-        _worker_init_states(states, [0, 1], "cycle", 3)
+        _worker_ids([0, 1], "cycle", 3)
 
 
 def test_init_state_ids_validation():

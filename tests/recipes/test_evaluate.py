@@ -202,3 +202,49 @@ def test_swapped_instructions_and_a_libero_pro_suite_run_in_libero(tmp_path: Pat
     assert summary["protocol"]["perturbation"] == "task"
     assert summary["tasks"]["1"]["instruction"] == "put the plate on the stove"
     assert "LIBERO-PRO perturbation: task." in (out / "results.md").read_text()
+
+
+@pytest.mark.libero
+def test_videos_show_both_cameras_larger_than_the_policy_sees(tmp_path: Path, tiny_checkpoint: Path) -> None:
+    import imageio.v3 as iio
+
+    from stemvla.recipes.common import load_policy
+
+    size = load_policy(tiny_checkpoint).config.camera_size
+    args = ["num_episodes=2", "max_steps=4", "replan_every=2", "num_videos=1", "video_size=256", "settle_steps=1"]
+    out = tmp_path / "v"
+    assert evaluate.main([str(tiny_checkpoint), *args, "render_mode=lowpoly", f"out_dir={out}"]) == 0
+    videos = list((out / "videos").glob("*.mp4"))
+    assert [p.name for p in videos] == ["libero_object_task0_init0_fail.mp4"]  # recorded episodes only
+    frames = iio.imread(videos[0])
+    assert frames.shape[2] >= 512 and frames.shape[1] >= 256  # agentview | wrist, 256 px each
+    assert len(frames) == 1 + 4 + 20 - 1  # reset frame + 4 steps, the last held 1 s at 20 fps
+    assert size < 256 and load_policy(tiny_checkpoint).config.camera_size == size  # the policy's own size
+
+
+def test_eval_device_defaults_to_the_training_device_when_available(monkeypatch, tmp_path: Path) -> None:
+    import torch
+
+    from stemvla import make_stemvla
+    from stemvla.recipes.common import RecipeError, resolve_eval_device, save_checkpoint, trained_device
+
+    assert EvalConfig().device == "auto"
+    cpu = torch.device("cpu")
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    assert resolve_eval_device("auto", "cuda:0") == cpu  # trained on a GPU, evaluated where there is none
+    assert resolve_eval_device("auto", None) == cpu and resolve_eval_device("auto", "auto") == cpu
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    monkeypatch.setattr(torch.cuda, "device_count", lambda: 2)
+    assert resolve_eval_device("auto", "cuda:1") == torch.device("cuda", 1)
+    assert resolve_eval_device("auto", "cuda:5") == torch.device("cuda", 0)  # that GPU is not here
+    assert resolve_eval_device("auto", "cpu") == cpu  # trained on the CPU: stays there
+    assert resolve_eval_device("cpu", "cuda:0") == cpu  # explicit wins
+    assert resolve_eval_device("cuda:1") == torch.device("cuda", 1)
+    with pytest.raises(RecipeError, match=r"eval.device='gpu': expected 'auto', 'cpu', 'cuda'"):
+        resolve_eval_device("gpu")
+    # what the checkpoint recorded: trainer_state.json's device, else the train config's setting
+    recorded = save_checkpoint(tmp_path / "a", make_stemvla("tiny"), trainer_state={"device": "cuda:0"})
+    assert trained_device(recorded) == "cuda:0"
+    setting = save_checkpoint(tmp_path / "b", make_stemvla("tiny"), train_config={"device": "cpu"})
+    assert trained_device(setting) == "cpu"
+    assert trained_device(save_checkpoint(tmp_path / "c", make_stemvla("tiny"))) is None
