@@ -45,7 +45,8 @@ class DataConfig:
     """Where the demonstrations come from and how they are windowed.
 
     ``source``: ``"generated"`` (scripted demos of ``suite``/``tasks``, made once into ``cache_dir``),
-    a file or directory of LIBERO HDF5 files (the released datasets), or ``"lerobot:<root-or-repo>"``.
+    a file or directory of LIBERO HDF5 files (the released datasets), or ``"lerobot:<root-or-repo>"``
+    (a LeRobot v3 dataset directory, or torchrl's LeRobot cache; ``lerobot_key_map`` renames columns).
     """
 
     source: str = "generated"
@@ -62,6 +63,8 @@ class DataConfig:
     action_noise: float = 0.0  # generated demos: DART noise on the executed arm command (labels stay clean)
     # generated demos: release this high (m) above the basket's rim (0: at its floor; docs/expert.md)
     drop_height: float = 0.0
+    # lerobot: sources: "column=key,..." changes to stemvla.data.lerobot.LEROBOT_KEY_MAP (key '/'-nested)
+    lerobot_key_map: str = ""
 
 
 @dataclass

@@ -8,7 +8,14 @@ from stemvla.data.feature_cache import (
     precompute_text_embeddings,
 )
 from stemvla.data.frames import Episode, FrameTable
-from stemvla.data.lerobot import LEROBOT_KEY_MAP, frame_table_from_lerobot, lerobot_from_columns, load_lerobot
+from stemvla.data.lerobot import (
+    LEROBOT_KEY_MAP,
+    LeRobotV3Dataset,
+    frame_table_from_lerobot,
+    lerobot_from_columns,
+    load_lerobot,
+    parse_key_map,
+)
 from stemvla.data.libero_hdf5 import LiberoHDF5Dataset, instruction_from_filename, read_libero_hdf5
 from stemvla.data.replay_buffer import TrainValBuffers, make_replay_buffer, make_train_val_buffers
 from stemvla.data.sampler import FrameSampler
@@ -29,6 +36,7 @@ __all__ = [
     "FrameStorage",
     "FrameStore",
     "FrameTable",
+    "LeRobotV3Dataset",
     "LiberoHDF5Dataset",
     "Normalizer",
     "StemVLADataError",
@@ -45,6 +53,7 @@ __all__ = [
     "load_or_compute_stats",
     "make_replay_buffer",
     "make_train_val_buffers",
+    "parse_key_map",
     "precompute_frame_features",
     "precompute_text_embeddings",
     "read_libero_hdf5",

@@ -146,7 +146,8 @@ def build_frame_store(
     """Write ``source`` into a :class:`FrameStorage` under ``scratch_dir`` (a temp dir when ``None``).
 
     ``source`` is a :class:`LiberoHDF5Dataset`, a path (file or directory of LIBERO HDF5), a
-    :class:`FrameTable`, or a torchrl ``LeRobotExperienceReplay`` (see :mod:`stemvla.data.lerobot`).
+    :class:`FrameTable`, a :class:`~stemvla.data.lerobot.LeRobotV3Dataset` or a torchrl
+    ``LeRobotExperienceReplay`` (see :mod:`stemvla.data.lerobot`).
     Files under ``<scratch_dir>/frames`` are overwritten.
     """
     num_frames, episodes, label = _episode_stream(source, flip=flip)
@@ -203,10 +204,12 @@ def _episode_stream(source: Any, *, flip: bool | None) -> tuple[int, Iterator[Ep
     if isinstance(source, LiberoHDF5Dataset):
         label = str(source.files[0].parent if len(source.files) > 1 else source.files[0])
         return source.num_frames, source.iter_episodes(), label
+    from stemvla.data.lerobot import LeRobotV3Dataset, frame_table_from_lerobot
+
+    if isinstance(source, LeRobotV3Dataset):  # streamed: one decoded episode in memory at a time
+        return source.num_frames, source.iter_episodes(), str(source.root)
     if isinstance(source, FrameTable):
         return source.num_frames, source.iter_episodes(), "<frame table>"
-    from stemvla.data.lerobot import frame_table_from_lerobot
-
     if hasattr(source, "storage") or is_tensor_collection(source):
         table = frame_table_from_lerobot(source)
         return table.num_frames, table.iter_episodes(), "<lerobot>"

@@ -185,18 +185,22 @@ def resolve_source(cfg: TrainConfig, info: DistInfo, image_size: int) -> Any:
     if source == "synthetic":
         return synthetic_source(cfg, image_size)
     if source.startswith("lerobot:"):
-        from stemvla.data.lerobot import load_lerobot
+        from stemvla.data.lerobot import LeRobotV3Dataset, is_lerobot_v3, load_lerobot, parse_key_map
 
         target = source.removeprefix("lerobot:")
         path = Path(target).expanduser()
         if target.startswith(("/", ".", "~")) and not path.exists():
             raise RecipeError(
-                f"data.source={source!r}: {path} does not exist (a torchrl LeRobot memmap dataset)"
+                f"data.source={source!r}: {path} does not exist (a LeRobot v3 dataset directory or a "
+                f"torchrl LeRobot memmap dataset)"
             )
+        key_map = parse_key_map(cfg.data.lerobot_key_map)
+        if is_lerobot_v3(path):  # the released layout: parquet + MP4, decoded here
+            return LeRobotV3Dataset(path, key_map=key_map)
         try:
             if path.exists():  # <root>/<repo_id with '/' -> '_'>, torchrl's LeRobot cache layout
-                return load_lerobot(path.name, root=path.parent)
-            return load_lerobot(target)  # a repo id already in torchrl's cache (no download)
+                return load_lerobot(path.name, root=path.parent, key_map=key_map)
+            return load_lerobot(target, key_map=key_map)  # a repo id already in torchrl's cache (no download)
         except Exception as exc:  # torchrl raises many types for a bad dataset
             first = " ".join(str(exc).split())[:300]
             raise RecipeError(f"data.source={source!r}: cannot open the LeRobot dataset: {first}") from exc
