@@ -12,20 +12,30 @@ Usage:
     python bench/policy_latency.py                       # tiny + small on CPU, fp32 and bf16
     python bench/policy_latency.py --presets small --repeats 20
     python bench/policy_latency.py --presets paper --device cuda   # needs a GPU (random weights)
+    python bench/policy_latency.py --presets paper --history 4 --dtypes bf16 --json lat.json
+
+The ``paper`` preset's pretrained parts are built at their sizes with random init (no download:
+``bench/paper_train.py``'s ``random_init_overrides``); the latency is the same as with the weights.
 """
 
 from __future__ import annotations
 
 import argparse
 import contextlib
+import json
 import statistics
+import sys
 import time
+from pathlib import Path
 
 import torch
 
 from stemvla import keys
 from stemvla.policy import make_stemvla
 from stemvla.synthetic import synthetic_batch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # bench/ is not a package: its sibling script
+from paper_train import random_init_overrides  # noqa: E402
 
 
 def _autocast(device: str, dtype: str) -> contextlib.AbstractContextManager:
@@ -66,6 +76,7 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=10)
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     parser.add_argument("--threads", type=int, default=None)
+    parser.add_argument("--json", default="", help="also write the rows to this JSON file")
     args = parser.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -78,7 +89,8 @@ def main() -> None:
             print("paper preset: skipped on CPU (use --device cuda on a GPU machine)")
             continue
         torch.manual_seed(0)
-        policy = make_stemvla(preset, history_len=max(args.history)).to(args.device).eval()
+        overrides = random_init_overrides(preset)
+        policy = make_stemvla(preset, history_len=max(args.history), **overrides).to(args.device).eval()
         for dtype in args.dtypes:
             per_t = {}
             for t in args.history:
@@ -94,6 +106,10 @@ def main() -> None:
             lo, hi = min(args.history), max(args.history)
             ratios.append((preset, dtype, lo, hi, per_t[hi] / per_t[lo]))
 
+    if args.json:
+        fields = ("preset", "dtype", "history", "recomputed_ms", "cached_ms")
+        with open(args.json, "w") as f:
+            json.dump({"device": args.device, "rows": [dict(zip(fields, r)) for r in rows]}, f, indent=1)
     print(f"\ndevice: {args.device}, threads: {torch.get_num_threads()}, batch 1, median of {args.repeats}\n")
     print("| preset | dtype | T | recomputed (ms) | cached (ms) | speed-up |")
     print("|---|---|---|---|---|---|")
