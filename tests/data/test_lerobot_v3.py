@@ -166,3 +166,17 @@ def test_a_column_missing_from_the_parquet_or_a_missing_video_is_one_line(tmp_pa
     next(episodes), next(episodes)  # file-000 holds episodes 0 and 1
     with pytest.raises(StemVLADataError, match=rf"^{video}: {WRIST}: missing video file$"):
         next(episodes)
+
+
+def test_offline_bc_reads_a_v3_directory_with_the_configured_key_map(tmp_path: Path) -> None:
+    from stemvla.configs.train import train_config
+    from stemvla.recipes.offline_bc import resolve_source
+
+    root = write_v3(tmp_path / "ds", image="observation.images.agentview")
+    overrides = {
+        "data.source": f"lerobot:{root}",
+        "data.lerobot_key_map": "observation.images.agentview=observation/image",
+    }
+    source = resolve_source(train_config("quick", **overrides), None, SIZE)
+    assert isinstance(source, LeRobotV3Dataset)
+    assert source.columns[keys.IMAGE] == "observation.images.agentview" and source.num_frames == 12
