@@ -211,7 +211,8 @@ def test_videos_show_both_cameras_larger_than_the_policy_sees(tmp_path: Path, ti
     from stemvla.recipes.common import load_policy
 
     size = load_policy(tiny_checkpoint).config.camera_size
-    args = ["num_episodes=2", "max_steps=4", "replan_every=2", "num_videos=1", "video_size=256", "settle_steps=1"]
+    args = ["num_episodes=2", "max_steps=4", "replan_every=2", "num_videos=1", "video_size=256"]
+    args.append("settle_steps=1")
     out = tmp_path / "v"
     assert evaluate.main([str(tiny_checkpoint), *args, "render_mode=lowpoly", f"out_dir={out}"]) == 0
     videos = list((out / "videos").glob("*.mp4"))
