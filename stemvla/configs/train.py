@@ -85,6 +85,8 @@ class DataConfig:
     """Generated demos: DART noise std on the executed arm command (the labels stay clean)."""
     drop_height: float = 0.0
     """Generated demos: release this high (m) above the basket's rim (0: at its floor; docs/expert.md)."""
+    lerobot_key_map: str = ""
+    """``lerobot:`` sources: ``column=key,...`` changes to ``stemvla.data.lerobot.LEROBOT_KEY_MAP`` (keys ``/``-nested)."""
 
 
 @dataclass
@@ -155,6 +157,10 @@ class EvalConfig:
     """Episodes per task saved as MP4."""
     video_fps: int = 20
     """Frame rate of the videos."""
+    video_size: int = 256
+    """Pixels per camera in the videos (rendered apart from the policy's ``camera_size``)."""
+    device: str = "auto"
+    """Device of the policy: ``auto`` (the device it was trained on if this machine has it, else cpu), ``cpu``, ``cuda``, ``cuda:k``."""
     amp: bool = False
     """bf16 autocast for inference (slower than fp32 for small models on these CPUs)."""
     still_history: bool = False
@@ -501,6 +507,7 @@ _EVAL_RANGES: dict[str, tuple[Any, str]] = {
     "seed": _int_at_least(0),
     "num_videos": _int_at_least(0),
     "video_fps": _int_at_least(1),
+    "video_size": (lambda v: isinstance(v, int) and v >= 16 and v % 2 == 0, "an even integer >= 16"),
 }
 
 
