@@ -16,8 +16,27 @@ from stemvla.recipes import evaluate, generate_demos, offline_bc, online_finetun
 BEFORE = json.loads((Path(__file__).parent / "documented_commands.json").read_text())
 
 
+# fields added after the snapshot, with their defaults: a documented command must give exactly these
+ADDED_SINCE = {
+    "offline_bc": {("data", "lerobot_key_map"): "", ("eval", "video_size"): 256, ("eval", "device"): "auto"},
+    "online_finetune": {},
+    "evaluate": {("video_size",): 256, ("device",): "auto"},
+    "generate_demos": {},
+}
+
+
 def _json(cfg) -> dict:
     return json.loads(json.dumps(cfg, sort_keys=True))
+
+
+def _without_added(recipe: str, cfg: dict) -> dict:
+    for path, default in ADDED_SINCE[recipe].items():
+        *parents, name = path
+        section = cfg
+        for p in parents:
+            section = section[p]
+        assert section.pop(name) == default, f"{recipe}: {'.'.join(path)} is not its default"
+    return cfg
 
 
 def _after(recipe: str, argv: list[str]) -> dict:
@@ -38,7 +57,7 @@ CASES = [(recipe, argv, cfg) for recipe, pairs in BEFORE.items() for argv, cfg i
     "recipe, argv, before", CASES, ids=[f"{r}:{' '.join(a) or '<none>'}"[:80] for r, a, _ in CASES]
 )
 def test_documented_command_parses_as_before(recipe: str, argv: list[str], before: dict) -> None:
-    assert _json(_after(recipe, argv)) == before
+    assert _without_added(recipe, _json(_after(recipe, argv))) == before
 
 
 def test_the_fixture_covers_every_preset_and_recipe() -> None:
