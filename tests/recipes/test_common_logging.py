@@ -5,8 +5,9 @@ from __future__ import annotations
 
 import json
 
+import imageio.v2 as imageio
+import numpy as np
 import pytest
-import torch
 
 from stemvla.configs.train import EvalConfig, LogConfig
 from stemvla.recipes import common, evaluate
@@ -38,7 +39,9 @@ def test_an_evaluation_sends_its_success_table_and_videos_to_wandb(tmp_path, mon
     summary = evaluate.summarize(results, cfg)
     videos = tmp_path / "videos"
     videos.mkdir()
-    evaluate._write_video(videos / "task0_init0.mp4", torch.zeros(4, 3, 16, 16, dtype=torch.uint8), fps=4)
+    imageio.mimwrite(
+        videos / "task0_init0.mp4", list(np.zeros((4, 16, 16, 3), np.uint8)), fps=4, macro_block_size=1
+    )
     logger = common.make_logger(
         LogConfig(backend="wandb", wandb_mode="offline"), tmp_path / "run", config=cfg
     )
