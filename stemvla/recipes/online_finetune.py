@@ -11,7 +11,9 @@ Loop, per iteration: the torchrl ``Collector`` (``direct``, ``process`` or ``ray
 sparse success reward via ``SuccessReward``); latents and critic values are computed once
 (:func:`~stemvla.objectives.rl.add_values`), then GAE over decisions (or GRPO group advantages),
 ``epochs`` passes of :class:`~stemvla.objectives.rl.DenoisingPPOLoss` (critic only for the first
-``critic_warmup`` iterations), and the new weights are pushed to the collector workers. Greedy
+``critic_warmup`` iterations), and the new weights are pushed to the collector workers. Each batch
+starts from envs reset and seeded from ``(seed, iteration)`` and a collection that raises is redone
+on a rebuilt collector (:class:`~stemvla.recipes.collection.SeededCollection`). Greedy
 success is measured on held-out init states (LIBERO: the first ``eval_init_states`` of the task's
 list, never used for training; toy: a disjoint seed stream) before, during and after training.
 
@@ -510,14 +512,13 @@ def _rollout_stats(batch: TensorDictBase) -> dict[str, float]:
     done = batch.get(("next", "done")).reshape(-1)
     succ = batch.get(("next", keys.SUCCESS)).reshape(-1) & done
     episodes = int(done.sum())
+    reward = batch.get(("next", "reward")).float()
     return {
         "rollout/episodes": float(episodes),
         "rollout/success": float(succ.sum()) / episodes if episodes else float("nan"),
-        "rollout/reward": float(batch.get(("next", "reward")).float().mean()),
+        "rollout/reward": float(reward.mean()),
         # reward per finished episode (sparse success: the success rate; a cut-off episode's part counts)
-        "rollout/return": float(batch.get(("next", "reward")).float().sum()) / episodes
-        if episodes
-        else float("nan"),
+        "rollout/return": float(reward.sum()) / episodes if episodes else float("nan"),
     }
 
 
