@@ -153,9 +153,13 @@ def _rl_cfg(out: Path, name: str, **kw):
     return rl_config("quick", **{**over, **kw})
 
 
-def test_online_finetune_stops_between_iterations_with_a_consistent_checkpoint(tmp_path, monkeypatch) -> None:
-    """SIGTERM during iteration 2: the iteration finishes, the checkpoint holds 2 updates (equal to an
-    uninterrupted run's weights, critic and optimizer after its second), and the run says how to go on."""
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
+def test_online_finetune_stops_between_iterations_with_a_consistent_checkpoint(
+    tmp_path, monkeypatch, sig
+) -> None:
+    """SIGTERM / Ctrl-C during iteration 2: the iteration finishes, the checkpoint holds 2 updates (equal
+    to an uninterrupted run's weights, critic and optimizer after its second), the run says how to go on
+    in one line, and the resumed run ends bitwise where the uninterrupted one does."""
     from stemvla.recipes import online_finetune
 
     monkeypatch.setattr(common, "prune_checkpoints", lambda *a, **k: None)
@@ -163,12 +167,12 @@ def test_online_finetune_stops_between_iterations_with_a_consistent_checkpoint(t
 
     def signal_in_iteration_2(row):
         if row["iteration"] == 2:
-            os.kill(os.getpid(), signal.SIGTERM)
+            os.kill(os.getpid(), sig)
 
     with pytest.raises(common.StopRequested) as exc:
         online_finetune.train(_rl_cfg(tmp_path, "s"), log_fn=signal_in_iteration_2)
-    assert exc.value.exit_code == 143 and "\n" not in str(exc.value)
-    assert "stopped by SIGTERM at iteration 2/4" in str(exc.value)
+    assert exc.value.exit_code == 128 + sig and "\n" not in str(exc.value)
+    assert f"stopped by {signal.Signals(sig).name} at iteration 2/4" in str(exc.value)
     assert "run.resume=true run.run_name=s" in str(exc.value)
     ckpt = common.resolve_checkpoint(tmp_path / "s", prefer=LATEST)
     assert json.loads((ckpt / TRAINER_FILE).read_text())["iteration"] == 2
@@ -183,6 +187,9 @@ def test_online_finetune_stops_between_iterations_with_a_consistent_checkpoint(t
         assert torch.equal(rl_a["opt_actor"]["state"][k]["exp_avg"], s["exp_avg"])
     out = online_finetune.train(_rl_cfg(tmp_path, "s", **{"run.resume": True}))
     assert out["iterations"] == 4
+    got = _rl_weights(common.resolve_checkpoint(tmp_path / "s", prefer=LATEST))
+    want = _rl_weights(tmp_path / "ref" / "checkpoints" / "step_000004")
+    assert all(torch.equal(got[k], want[k]) for k in want)
 
 
 # Runs online_finetune's CLI; SIGKILLs itself inside the $KILL_AT-th PPO update (1-based).
