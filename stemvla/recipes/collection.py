@@ -26,7 +26,14 @@ from tensordict import TensorDictBase
 
 from stemvla.recipes.common import RecipeError
 
-__all__ = ["MAX_FAULTS_IN_A_ROW", "CollectionFault", "SeededCollection", "iteration_seed"]
+__all__ = [
+    "MAX_FAULTS_IN_A_ROW",
+    "CollectionFault",
+    "SeededCollection",
+    "dead_workers",
+    "fault_reason",
+    "iteration_seed",
+]
 
 # A rebuilt collector that fails again this many times in a row is a broken setup, not a passing
 # fault (as evaluate.MAX_FAULTS_IN_A_ROW): the run stops in one line instead of retrying for ever.
@@ -65,6 +72,22 @@ def fault_reason(exc: BaseException) -> str:
     """
     first = (str(exc).strip().splitlines() or [""])[0][:200]
     return f"{type(exc).__name__}: {first}" if first else type(exc).__name__
+
+
+def dead_workers(collector: Any) -> list[str]:
+    """``"worker <i> (exit code <c>)"`` for each process worker of ``collector`` that has died.
+
+    torchrl names the dead worker in its error, unless closing the others raced with their exit
+    (then it raises ``ValueError: Cannot close a process while it is still running``).
+    """
+    found = []
+    for i, proc in enumerate(getattr(collector, "procs", None) or []):
+        try:
+            if not proc.is_alive():
+                found.append(f"worker {i} (exit code {proc.exitcode})")
+        except ValueError:  # a process object torchrl already closed
+            continue
+    return found
 
 
 class SeededCollection:
@@ -127,6 +150,9 @@ class SeededCollection:
                 raise
             except Exception as exc:  # a simulator (or its worker) failed inside the collector
                 reason = fault_reason(exc)
+                dead = dead_workers(self.collector)
+                if dead and not all(d in reason for d in dead):
+                    reason = f"{', '.join(dead)} dead; {reason}"
                 if fault is None:
                     fault = CollectionFault(iteration, reason, 0)
                 fault.attempts.append(reason)
