@@ -214,6 +214,11 @@ class RunConfig:
     """Seed of the weights, envs and sampling."""
     log: Literal["csv", "wandb", ""] = "csv"
     """``csv``, ``wandb`` or empty (metrics.jsonl only)."""
+    wandb_project: str = "stemvla"
+    """W&B project (``log=wandb``)."""
+    wandb_mode: Literal["auto", "online", "offline", "disabled"] = "auto"
+    """W&B: ``auto`` (``$WANDB_MODE``, else online when logged in, else offline), ``online``, ``offline``
+    or ``disabled`` (the CSV logger only)."""
     threads: int | None = None
     """Torch threads (none: torch's default)."""
     device: str = "cpu"

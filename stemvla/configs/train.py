@@ -180,8 +180,9 @@ class LogConfig:
     """``csv`` (default) or ``wandb`` (plus a CSV copy)."""
     wandb_project: str = "stemvla"
     """wandb project name."""
-    wandb_mode: Literal["auto", "online", "offline"] = "auto"
-    """``auto``: online if the user is logged in (WANDB_API_KEY / netrc), else offline."""
+    wandb_mode: Literal["auto", "online", "offline", "disabled"] = "auto"
+    """``auto``: ``$WANDB_MODE`` when set, else online if the user is logged in (WANDB_API_KEY / netrc),
+    else offline; ``disabled``: the CSV logger only."""
     log_every: int = 10
     """Steps between logged training metrics."""
     progress: bool = True

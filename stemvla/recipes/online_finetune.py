@@ -11,7 +11,9 @@ Loop, per iteration: the torchrl ``Collector`` (``direct``, ``process`` or ``ray
 sparse success reward via ``SuccessReward``); latents and critic values are computed once
 (:func:`~stemvla.objectives.rl.add_values`), then GAE over decisions (or GRPO group advantages),
 ``epochs`` passes of :class:`~stemvla.objectives.rl.DenoisingPPOLoss` (critic only for the first
-``critic_warmup`` iterations), and the new weights are pushed to the collector workers. Greedy
+``critic_warmup`` iterations), and the new weights are pushed to the collector workers. Each batch
+starts from envs reset and seeded from ``(seed, iteration)`` and a collection that raises is redone
+on a rebuilt collector (:class:`~stemvla.recipes.collection.SeededCollection`). Greedy
 success is measured on held-out init states (LIBERO: the first ``eval_init_states`` of the task's
 list, never used for training; toy: a disjoint seed stream) before, during and after training.
 
@@ -23,6 +25,7 @@ Example:
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import importlib.util
 import json
@@ -39,6 +42,7 @@ from tensordict import TensorDictBase
 from torch import nn
 from torchrl.envs import Compose, SerialEnv, StepCounter, SuccessReward, ToyVLAEnv, TransformedEnv
 from torchrl.objectives.value import GAE
+from tqdm.auto import tqdm
 
 from stemvla import keys, make_stemvla
 from stemvla.configs import cli
@@ -48,6 +52,7 @@ from stemvla.modules.critic import ValueHead
 from stemvla.objectives.rl import DenoisingPPOLoss, add_values, group_advantage
 from stemvla.policy import StemVLAConfig
 from stemvla.recipes import common
+from stemvla.recipes.collection import SeededCollection
 from stemvla.recipes.evaluate import wilson_interval
 
 __all__ = [
@@ -507,10 +512,13 @@ def _rollout_stats(batch: TensorDictBase) -> dict[str, float]:
     done = batch.get(("next", "done")).reshape(-1)
     succ = batch.get(("next", keys.SUCCESS)).reshape(-1) & done
     episodes = int(done.sum())
+    reward = batch.get(("next", "reward")).float()
     return {
         "rollout/episodes": float(episodes),
         "rollout/success": float(succ.sum()) / episodes if episodes else float("nan"),
-        "rollout/reward": float(batch.get(("next", "reward")).float().mean()),
+        "rollout/reward": float(reward.mean()),
+        # reward per finished episode (sparse success: the success rate; a cut-off episode's part counts)
+        "rollout/return": float(reward.sum()) / episodes if episodes else float("nan"),
     }
 
 
@@ -560,14 +568,16 @@ def _update(
 
 
 class _Metrics:
-    """Scalars to the shared recipe logger (torchrl CSV/wandb, :func:`stemvla.recipes.common.make_logger`)
-    plus a ``metrics.jsonl`` copy in the run dir."""
+    """Scalars to the shared recipe logger (torchrl CSV/wandb, :func:`stemvla.recipes.common.make_logger`,
+    which also logs the full config to W&B) plus a ``metrics.jsonl`` copy in the run dir."""
 
-    def __init__(self, run_dir: Path, backend: str) -> None:
+    def __init__(self, run_dir: Path, cfg: RLConfig) -> None:
         from stemvla.configs.train import LogConfig
 
+        r = cfg.run
         self.path = run_dir / "metrics.jsonl"
-        self.logger = common.make_logger(LogConfig(backend=backend), run_dir) if backend else None
+        log_cfg = LogConfig(backend=r.log, wandb_project=r.wandb_project, wandb_mode=r.wandb_mode)
+        self.logger = common.make_logger(log_cfg, run_dir, config=cfg) if r.log else None
 
     def log(self, metrics: dict[str, Any], step: int) -> None:
         row = {k: v for k, v in metrics.items() if isinstance(v, int | float) and not isinstance(v, bool)}
@@ -577,6 +587,39 @@ class _Metrics:
             for k, v in row.items():
                 if math.isfinite(v):
                     self.logger.log_scalar(k.replace("/", "_"), float(v), step=step)
+
+    def close(self) -> None:
+        if self.logger is not None:
+            common.close_logger(self.logger)
+
+
+# The PNG curves of a run: file -> (title, y label, the metrics.jsonl keys drawn)
+CURVES = {
+    "success.png": ("greedy and rollout success", "success rate", ("eval/success", "rollout/success")),
+    "return.png": ("return per finished episode", "return", ("rollout/return",)),
+    "ratio.png": ("PPO ratio", "ratio", ("train/ratio", "train/clip_fraction")),
+    "kl.png": ("approximate KL", "approx KL", ("train/approx_kl",)),
+    "value_loss.png": ("critic", "loss", ("train/loss_critic",)),
+}
+
+
+def plot_metrics(run_dir: Path) -> list[Path]:
+    r"""Write the :data:`CURVES` PNGs from ``metrics.jsonl`` (whatever the logger backend); returns them.
+
+    Example:
+        >>> import tempfile
+        >>> d = Path(tempfile.mkdtemp()); _ = (d / "metrics.jsonl").write_text('{"step": 1, "train/ratio": 1.0}\n')
+        >>> [p.name for p in plot_metrics(d)]
+        ['ratio.png']
+    """
+    series = common.read_jsonl_scalars(run_dir / "metrics.jsonl")
+    written = []
+    for name, (title, ylabel, names) in CURVES.items():
+        path = common.plot_curves(
+            {k: series.get(k, []) for k in names}, run_dir / name, title=title, ylabel=ylabel
+        )
+        written += [path] if path is not None else []
+    return written
 
 
 def resolve_run_dir(cfg: RLConfig) -> Path:
@@ -591,7 +634,9 @@ def resolve_run_dir(cfg: RLConfig) -> Path:
 
 RL_STATE_FILE = "rl_state.pt"
 # Keys that name or steer the run rather than what it trains; resume does not report them as changed.
-_RUN_KEYS = ("run.resume", "run.run_name", "run.out_dir", "run.threads", "run.device", "run.log")
+_RUN_KEYS = (
+    "run.resume", "run.run_name", "run.out_dir", "run.threads", "run.device", "run.log", "run.wandb_mode",
+)  # fmt: skip
 
 
 def _checkpoint(run_dir: Path, it: int, parts: dict[str, Any], cfg: RLConfig, history: dict) -> Path:
@@ -659,6 +704,11 @@ def _check_config(cfg: RLConfig) -> None:
         (cfg.train.minibatch >= 1, f"train.minibatch must be >= 1, got {cfg.train.minibatch}"),
         (cfg.eval.episodes >= 1, f"eval.episodes must be >= 1, got {cfg.eval.episodes}"),
         (cfg.eval.num_envs >= 1, f"eval.num_envs must be >= 1, got {cfg.eval.num_envs}"),
+        (cfg.run.log in ("csv", "wandb", ""), f"run.log must be csv, wandb or '', got {cfg.run.log!r}"),
+        (
+            cfg.run.wandb_mode in common.WANDB_MODES,
+            f"run.wandb_mode must be one of {', '.join(common.WANDB_MODES)}, got {cfg.run.wandb_mode!r}",
+        ),
     ]
     for ok, msg in checks:
         if not ok:
@@ -683,7 +733,7 @@ def train(cfg: RLConfig, *, log_fn: Callable[[dict], None] | None = None) -> dic
     common.seed_everything(cfg.run.seed)
     run_dir = resolve_run_dir(cfg)
     common.atomic_write_text(run_dir / "rl_config.json", json.dumps(cfg.to_dict(), indent=2, default=str))
-    metrics = _Metrics(run_dir, cfg.run.log)
+    metrics = _Metrics(run_dir, cfg)
     a, t = cfg.algo, cfg.train
 
     device = common.resolve_device(cfg.run.device)
@@ -749,13 +799,31 @@ def train(cfg: RLConfig, *, log_fn: Callable[[dict], None] | None = None) -> dic
 
         mc = MCAdvantage(a.grpo_size, prompt_key="group_id", trajectory_return="sum")
     t0 = time.time()
-    collector = make_collector(cfg, rollout_policy) if it < t.iterations else None
+    collection = None
+    if it < t.iterations:
+        e = cfg.env
+        collection = SeededCollection(
+            functools.partial(make_collector, cfg, rollout_policy),
+            cfg.run.seed,
+            running_episodes=e.num_workers * (e.toy_envs if e.kind == "toy" else 1),
+            # GRPO's groups span batches, so their episodes keep running; RayCollector has no reset
+            seeded=a.advantage == "gae" and e.backend != "ray",
+        )
+    history.setdefault("faulted_episodes", 0)
+    bar = tqdm(
+        total=t.iterations, initial=it, desc="online_finetune", unit="it", disable=None
+    )  # None: off without a TTY
     stopped_by = None
     try:
         with common.stop_on_signal("online_finetune") as stop:
-            for batch in collector if collector is not None else ():
+            while collection is not None and it < t.iterations:
+                batch, fault = collection.collect(it)
                 batch = batch.to(device)
                 stats = _rollout_stats(batch)
+                stats["rollout/faulted_episodes"] = float(fault.episodes if fault else 0)
+                if fault is not None:
+                    history["faulted_episodes"] += fault.episodes
+                    history.setdefault("faults", []).append(dataclasses.asdict(fault))
                 add_values(batch, policy, critic)
                 if not a.bootstrap_truncated:  # a time-out is a failure of the success-within-budget task
                     batch.set(("next", "terminated"), batch.get(("next", "done")).clone())
@@ -773,28 +841,31 @@ def train(cfg: RLConfig, *, log_fn: Callable[[dict], None] | None = None) -> dic
                     stats.update(
                         _update(loss, data, opt_actor, opt_critic, cfg, actor_step=not warm, generator=gen)
                     )
-                collector.update_policy_weights_()  # push the new weights to the rollout workers
+                collection.update_policy_weights_()  # push the new weights to the rollout workers
                 it += 1
                 stats["time/elapsed_s"] = time.time() - t0
                 if cfg.eval.every and it % cfg.eval.every == 0 and it < t.iterations:
                     stats.update({f"eval/{k}": v for k, v in evaluate(cfg, greedy_policy).items()})
                 metrics.log(stats, it)
+                bar.update(1)
+                bar.set_postfix(success=f"{stats['rollout/success']:.2f}")
                 if log_fn is not None:
                     log_fn({"iteration": it, **stats})
                 if t.save_every and it % t.save_every == 0 and it < t.iterations:
                     _checkpoint(run_dir, it, parts, cfg, history)
-                if it >= t.iterations:
-                    break
-                if stop.requested:  # between two iterations: weights, optimizers and counter agree
-                    stopped_by = stop.signal_name
+                if it < t.iterations and stop.requested:  # between two iterations: weights, optimizers
+                    stopped_by = stop.signal_name  # and counter agree
                     break
             if stopped_by is None and stop.requested:  # during the last iteration
                 stopped_by = stop.signal_name
     finally:
-        if collector is not None:
-            collector.shutdown()
+        bar.close()
+        if collection is not None:
+            collection.shutdown()
     if stopped_by is not None:
         path = _checkpoint(run_dir, it, parts, cfg, history)
+        plot_metrics(run_dir)
+        metrics.close()
         raise common.StopRequested(
             f"[online_finetune] stopped by {stopped_by} at iteration {it}/{t.iterations}; saved {path}; "
             f"resume with: python -m stemvla.recipes.online_finetune run.resume=true "
@@ -814,6 +885,8 @@ def train(cfg: RLConfig, *, log_fn: Callable[[dict], None] | None = None) -> dic
     }
     summary.update(history)
     common.atomic_write_text(run_dir / "summary.json", json.dumps(summary, indent=2))
+    plot_metrics(run_dir)
+    metrics.close()  # an error instead ends the process, and wandb finishes its run at exit
     return summary
 
 

@@ -153,9 +153,13 @@ def _rl_cfg(out: Path, name: str, **kw):
     return rl_config("quick", **{**over, **kw})
 
 
-def test_online_finetune_stops_between_iterations_with_a_consistent_checkpoint(tmp_path, monkeypatch) -> None:
-    """SIGTERM during iteration 2: the iteration finishes, the checkpoint holds 2 updates (equal to an
-    uninterrupted run's weights, critic and optimizer after its second), and the run says how to go on."""
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
+def test_online_finetune_stops_between_iterations_with_a_consistent_checkpoint(
+    tmp_path, monkeypatch, sig
+) -> None:
+    """SIGTERM / Ctrl-C during iteration 2: the iteration finishes, the checkpoint holds 2 updates (equal
+    to an uninterrupted run's weights, critic and optimizer after its second), the run says how to go on
+    in one line, and the resumed run ends bitwise where the uninterrupted one does."""
     from stemvla.recipes import online_finetune
 
     monkeypatch.setattr(common, "prune_checkpoints", lambda *a, **k: None)
@@ -163,12 +167,12 @@ def test_online_finetune_stops_between_iterations_with_a_consistent_checkpoint(t
 
     def signal_in_iteration_2(row):
         if row["iteration"] == 2:
-            os.kill(os.getpid(), signal.SIGTERM)
+            os.kill(os.getpid(), sig)
 
     with pytest.raises(common.StopRequested) as exc:
         online_finetune.train(_rl_cfg(tmp_path, "s"), log_fn=signal_in_iteration_2)
-    assert exc.value.exit_code == 143 and "\n" not in str(exc.value)
-    assert "stopped by SIGTERM at iteration 2/4" in str(exc.value)
+    assert exc.value.exit_code == 128 + sig and "\n" not in str(exc.value)
+    assert f"stopped by {signal.Signals(sig).name} at iteration 2/4" in str(exc.value)
     assert "run.resume=true run.run_name=s" in str(exc.value)
     ckpt = common.resolve_checkpoint(tmp_path / "s", prefer=LATEST)
     assert json.loads((ckpt / TRAINER_FILE).read_text())["iteration"] == 2
@@ -183,3 +187,138 @@ def test_online_finetune_stops_between_iterations_with_a_consistent_checkpoint(t
         assert torch.equal(rl_a["opt_actor"]["state"][k]["exp_avg"], s["exp_avg"])
     out = online_finetune.train(_rl_cfg(tmp_path, "s", **{"run.resume": True}))
     assert out["iterations"] == 4
+    got = _rl_weights(common.resolve_checkpoint(tmp_path / "s", prefer=LATEST))
+    want = _rl_weights(tmp_path / "ref" / "checkpoints" / "step_000004")
+    assert all(torch.equal(got[k], want[k]) for k in want)
+
+
+# Runs online_finetune's CLI; SIGKILLs itself inside the $KILL_AT-th PPO update (1-based).
+RL_WRAPPER = """
+import os, signal, sys
+from stemvla.recipes import common, online_finetune
+count, kill_at, update = [0], int(os.environ["KILL_AT"]), online_finetune._update
+def counted(*a, **k):
+    count[0] += 1
+    if count[0] == kill_at:
+        os.kill(os.getpid(), signal.SIGKILL)
+    return update(*a, **k)
+online_finetune._update = counted
+common.run_cli(online_finetune.main, sys.argv[1:])
+"""
+
+
+def _rl_argv(cfg) -> list[str]:
+    """The command line of an :func:`_rl_cfg` config (the keys it sets, as ``key=value``)."""
+    keys = [
+        "env.toy_envs", "env.max_decisions", "train.iterations", "train.epochs", "train.minibatch",
+        "train.critic_warmup", "train.save_every", "eval.episodes", "eval.every", "run.out_dir",
+        "run.run_name", "run.log",
+    ]  # fmt: skip
+    flat = {f"{s}.{k}": v for s, d in cfg.to_dict().items() if isinstance(d, dict) for k, v in d.items()}
+    return ["quick", *(f"{k}={flat[k]}" for k in keys), "run.threads=1"]
+
+
+def _rl_weights(ckpt: Path) -> dict[str, torch.Tensor]:
+    from stemvla.recipes import online_finetune
+
+    rl = torch.load(ckpt / online_finetune.RL_STATE_FILE, weights_only=True)
+    out = {f"policy.{k}": v for k, v in load_file(str(ckpt / MODEL_FILE)).items()}
+    out.update({f"critic.{k}": v for k, v in rl["critic"].items()})
+    for name in ("opt_actor", "opt_critic"):
+        for i, s in rl[name]["state"].items():
+            out.update({f"{name}.{i}.{k}": v for k, v in s.items() if torch.is_tensor(v)})
+    return out
+
+
+def test_online_finetune_kill_9_then_resume_ends_bitwise_equal_to_an_uninterrupted_run(tmp_path) -> None:
+    """SIGKILL inside the 4th iteration's update (checkpoints every 2): the run resumes from iteration 2
+    and its final policy, critic and optimizer states equal an uninterrupted run's bit for bit, because
+    each iteration's collection is seeded from (seed, iteration) on freshly reset envs."""
+    from stemvla.recipes import online_finetune
+
+    iterations, every, kill_at = 5, 2, 4
+    ref_cfg = _rl_cfg(tmp_path, "ref", **{"train.iterations": iterations, "train.save_every": every})
+    online_finetune.train(ref_cfg)
+    cfg = _rl_cfg(tmp_path, "k", **{"train.iterations": iterations, "train.save_every": every})
+    root = str(Path(__file__).resolve().parents[2])  # this checkout, whatever the venv installed
+    env = {**os.environ, "KILL_AT": str(kill_at), "PYTHONPATH": root}
+    proc = subprocess.run(
+        [sys.executable, "-c", RL_WRAPPER, *_rl_argv(cfg)],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert proc.returncode == -signal.SIGKILL, proc.stderr[-2000:]
+    latest = json.loads((tmp_path / "k" / "checkpoints" / LATEST).read_text())
+    assert kill_at - every <= latest["step"] < kill_at  # at most one checkpoint interval lost
+    summary = online_finetune.train(
+        _rl_cfg(tmp_path, "k", **{"train.iterations": iterations, "run.resume": True})
+    )
+    assert summary["iterations"] == iterations
+    got = _rl_weights(common.resolve_checkpoint(tmp_path / "k", prefer=LATEST))
+    want = _rl_weights(common.resolve_checkpoint(tmp_path / "ref", prefer=LATEST))
+    assert got.keys() == want.keys()
+    differ = [k for k in want if not torch.equal(got[k], want[k])]
+    assert not differ, f"{len(differ)} of {len(want)} tensors differ, e.g. {differ[:3]}"
+    assert summary["after"] == json.loads((tmp_path / "ref" / "summary.json").read_text())["after"]
+
+
+# One torchrun rank of offline_bc: writes its pid at start, its optimizer steps and exit status at exit.
+DDP_WRAPPER = """
+import os, sys, time, torch
+from stemvla.recipes import common, offline_bc
+out, rank, count = sys.argv[1], os.environ["RANK"], [0]
+step = torch.optim.AdamW.step
+def counted(self, *a, **k):
+    result = step(self, *a, **k)
+    count[0] += 1
+    time.sleep(0.2)  # time to send the signal while both ranks train
+    return result
+torch.optim.AdamW.step = counted
+open(f"{out}/pid{rank}", "w").write(str(os.getpid()))
+try:
+    common.run_cli(offline_bc.main, sys.argv[2:])
+except SystemExit as exc:
+    open(f"{out}/exit{rank}", "w").write(f"{exc.code} {count[0]}")
+    raise
+"""
+
+
+def test_sigterm_to_both_torchrun_ranks_stops_them_at_one_step_with_one_checkpoint(tmp_path) -> None:
+    """offline_bc under ``torchrun --nproc-per-node 2`` (gloo, CPU): SIGTERM to each rank; both exit 143
+    after the same number of optimizer steps, and rank 0's checkpoint holds exactly that step."""
+    script = tmp_path / "rank.py"
+    script.write_text(DDP_WRAPPER)
+    argv = [
+        "quick", "data.source=synthetic", "final_eval=false", "log.progress=false", "data.cache_features=false",
+        "optim.max_steps=500", "optim.batch_size=4", "checkpoint_every=3", "val_every=1000", "device=cpu",
+        "threads=1", f"out_dir={tmp_path}", "run_name=ddp",
+    ]  # fmt: skip
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2"]
+    root = str(Path(__file__).resolve().parents[2])
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONWARNINGS": "ignore", "PYTHONPATH": root}
+    proc = subprocess.Popen(
+        [*cmd, str(script), str(tmp_path), *argv], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+        text=True, start_new_session=True,
+    )  # fmt: skip
+    latest = tmp_path / "ddp" / "checkpoints" / LATEST
+    try:
+        deadline = time.time() + 240
+        while not latest.exists() and proc.poll() is None and time.time() < deadline:
+            time.sleep(0.1)
+        assert latest.exists(), proc.communicate(timeout=60)[1][-3000:]
+        for rank in (0, 1):
+            os.kill(int((tmp_path / f"pid{rank}").read_text()), signal.SIGTERM)
+        _, err = proc.communicate(timeout=180)
+    except BaseException:
+        os.killpg(proc.pid, signal.SIGKILL)  # torchrun and both ranks: no orphans left behind
+        proc.communicate()
+        raise
+    codes = [(tmp_path / f"exit{rank}").read_text().split() for rank in (0, 1)]
+    assert [c[0] for c in codes] == ["143", "143"], err[-3000:]
+    assert codes[0][1] == codes[1][1], codes  # the stop request is all-reduced: the same last step
+    assert proc.returncode != 0
+    ckpt = common.resolve_checkpoint(tmp_path / "ddp", prefer=LATEST)
+    assert json.loads((ckpt / TRAINER_FILE).read_text())["step"] == int(codes[0][1])
+    assert json.loads(latest.read_text())["step"] == int(codes[0][1])
