@@ -67,6 +67,7 @@ __all__ = [
     "SUITE_MAX_STEPS",
     "WRIST_CAMERA",
     "apply_render_mode",
+    "reset_gripper_commands",
     "check_render_mode",
     "fast_render",
     "has_libero",
@@ -282,6 +283,29 @@ def render_mode_at_compile(env: Any, mode: RenderMode) -> None:
     base._initialize_sim = initialize_sim
 
 
+def reset_gripper_commands(env: Any) -> None:
+    """Zero each robosuite gripper's command ramp, as a hard reset (a new gripper model) does.
+
+    robosuite grippers integrate their command (``PandaGripper.current_action`` moves 0.01 per
+    simulation substep toward the action's sign) in the gripper *model*, which a soft reset keeps. An
+    episode that ended with the hand closed (LIBERO declares success while the object is still held)
+    then starts the next episode, settle steps included, with a closing command: the fingers are
+    2.8 mm less open at its first observation and still opening in its first frames, which no
+    demonstration shows. Episodes must not depend on the one before, so every reset starts from zero.
+    ``env`` is a LIBERO ``OffScreenRenderEnv`` or the robosuite env inside it.
+
+    Example:
+        >>> env = make_expert_env("libero_object", 0)  # doctest: +SKIP
+        >>> reset_gripper_commands(env); env.reset()  # doctest: +SKIP
+    """
+    base = getattr(env, "env", env)
+    for robot in getattr(base, "robots", ()):
+        grippers = getattr(robot, "gripper", None)
+        for gripper in grippers.values() if isinstance(grippers, dict) else [grippers]:
+            if gripper is not None and hasattr(gripper, "current_action"):
+                gripper.current_action = np.zeros_like(gripper.current_action)
+
+
 class _LiberoEnv(LiberoEnv):
     """torchrl's ``LiberoEnv`` that makes its own EGL context current before simulating.
 
@@ -349,6 +373,7 @@ class _LiberoEnv(LiberoEnv):
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs: Any) -> TensorDictBase:
         self._make_current()  # a hard reset makes a new context current itself; a soft one does not
+        reset_gripper_commands(self._env)
         if self.settle_steps < 1 or self._render_settle_steps:
             self._render_gate().skip = frozenset()
             return super()._reset(tensordict, **kwargs)
