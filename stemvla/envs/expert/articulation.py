@@ -1,0 +1,276 @@
+"""Skills on articulated objects: turning a knob, opening a drawer by its handle, closing it by its front.
+
+Example:
+    >>> from stemvla.envs.expert import ScriptedExpert
+    >>> expert = ScriptedExpert(env); expert.reset()  # doctest: +SKIP
+    >>> expert._qpos(expert._joint_of("wooden_cabinet_1_middle_region"))  # doctest: +SKIP
+    0.0
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from stemvla.envs.expert.config import GRIPPER_CLOSE, GRIPPER_OPEN, Phase
+from stemvla.envs.expert.geometry import (
+    _FINGER_BELOW_EEF,
+    _FINGER_REACH,
+    _collision_geoms,
+    _geom_corners,
+    _mat_to_axis_angle,
+    _yaw_for_closing_axis,
+)
+from stemvla.envs.expert.goals import JointGoal, PlaceGoal
+
+
+@dataclass
+class _PushPlan:
+    start: np.ndarray  # eef position where the push starts
+    target: Callable[[], np.ndarray]  # live eef target while pushing
+    done: Callable[[], bool]
+    yaw: float  # hand yaw on the way to the start
+    push_yaw: Callable[[], float]  # live hand yaw while pushing (a twist changes it)
+    grasp: bool = False  # grasp at the start, push (twist) holding, then release
+    rot: np.ndarray | None = None  # hand orientation throughout, instead of top-down at `yaw` (a handle)
+    reach: np.ndarray | None = None  # where the hand moves in from `start` before it grasps (a handle)
+    back_off: np.ndarray | None = None  # retreat displacement after the push (default: 8 cm up)
+    holds: Callable[[], bool] | None = None  # the goal already holds: skip it (default: `done`)
+
+
+class _ArticulationMixin:
+    """Moves joints (knobs, drawers) through the push phases; mixed into :class:`ScriptedExpert`."""
+
+    # ---- pushes: turning a knob, closing a drawer ----
+    def _joint_of(self, target: str) -> int:
+        """MuJoCo joint id of an articulated object or of the drawer behind a region site."""
+        base = self._base
+        obj = base.object_sites_dict.get(target) or base.get_object(target)
+        names = list(getattr(obj, "joints", None) or [])
+        if not names:
+            raise NotImplementedError(f"scripted expert: {target!r} has no joint to move")
+        return int(self._model.joint(names[0]).id)
+
+    def _qpos(self, joint: int) -> float:
+        return float(self._data.qpos[self._model.jnt_qposadr[joint]])
+
+    def _body_corners(self, body: int) -> np.ndarray:
+        geoms = _collision_geoms(self._model, {body})
+        return _geom_corners(self._model, self._data, geoms)
+
+    def _plan_knob(self, goal: JointGoal) -> _PushPlan:
+        """Turn a knob (a hinge about the vertical) past its "on" angle: grasp its grip bar at the hinge
+        and twist the hand."""
+        model, data = self._model, self._data
+        j = self._joint_of(goal.target)
+        obj = self._base.get_object(goal.target)
+        on_at = min(obj.object_properties["articulation"]["default_turnon_ranges"])
+        hi = float(model.jnt_range[j][1]) if model.jnt_limited[j] else on_at + 1.0
+        goal_q = min(on_at + 0.3, hi - 0.05)
+        anchor, axis = data.xanchor[j].copy(), data.xaxis[j].copy()
+        if abs(axis[2]) < 0.9:
+            raise NotImplementedError(f"scripted expert: {goal.target!r} does not turn about the vertical")
+        corners = self._body_corners(int(model.jnt_bodyid[j]))
+        tops = corners[..., 2].max(1)
+        bar = corners[tops >= tops.max() - 0.02].reshape(-1, 3)
+        rel = bar[:, :2] - anchor[:2]
+        u = np.linalg.svd(rel - rel.mean(0), full_matrices=False)[2][0]  # the bar's direction in xy
+        z = max(float(bar[:, 2].max()) - 0.015, float(tops.min()) + _FINGER_BELOW_EEF + 0.004)
+        start = np.array([anchor[0], anchor[1], z])
+        yaw0 = _yaw_for_closing_axis(np.array([-u[1], u[0]]), self._eef_yaw())
+        q0, turn = self._qpos(j), float(np.sign(axis[2]))
+
+        def yaw() -> float:
+            return yaw0 + turn * (self._qpos(j) - q0 + 0.35)
+
+        return _PushPlan(start, lambda: start, lambda: self._qpos(j) >= goal_q, yaw0, yaw, grasp=True)
+
+    def _plan_close(self, goal: JointGoal) -> _PushPlan:
+        """Close a drawer (slide joint) by pushing its front face until the joint passes 0."""
+        model, data = self._model, self._data
+        j = self._joint_of(goal.target)
+        if model.jnt_type[j] != 2:  # mjJNT_SLIDE
+            raise NotImplementedError(f"scripted expert: closing {goal.target!r} (not a drawer) is not done")
+        q0 = self._qpos(j)
+        push = data.xaxis[j].copy() * (1.0 if q0 < 0 else -1.0)
+        push[2] = 0.0
+        push /= np.linalg.norm(push)
+        corners = self._body_corners(int(model.jnt_bodyid[j])).reshape(-1, 3)
+        along = corners @ push
+        front = corners[along < along.min() + 0.01]
+        center = 0.5 * (corners.max(0) + corners.min(0))
+        face = center + push * (along.min() - center @ push)
+        z = float(0.5 * (front[:, 2].max() + front[:, 2].min()))
+        start = np.array([face[0], face[1], z]) - push * 0.045
+        done_at = 0.002 if q0 < 0 else -0.002
+
+        def target() -> np.ndarray:
+            pos, _ = self._eef()
+            return start + push * (float((pos - start) @ push) + 0.05)
+
+        def closed() -> bool:
+            q = self._qpos(j)
+            return q > done_at if q0 < 0 else q < done_at
+
+        # fingers side by side across the push: the hand's long side would hit the drawer's top edge
+        yaw = _yaw_for_closing_axis(np.array([-push[1], push[0]]), self._eef_yaw())
+        return _PushPlan(start, target, closed, yaw, lambda: yaw)
+
+    def _plan_open(self, goal: JointGoal) -> _PushPlan:
+        """Open a drawer (slide joint): grasp its handle bar from the front, the hand level and pointing
+        into the drawer, the fingers closing across the bar, and pull along the slide axis until the joint
+        is past LIBERO's "open" threshold."""
+        model = self._model
+        j = self._joint_of(goal.target)
+        if model.jnt_type[j] != 2:  # mjJNT_SLIDE
+            raise NotImplementedError(f"scripted expert: opening {goal.target!r} (not a drawer) is not done")
+        sign, threshold = self._open_threshold(goal.target)
+        lo, hi = model.jnt_range[j] if model.jnt_limited[j] else (-np.inf, np.inf)
+        goal_q = threshold + 0.01 * sign if goal.room <= 0 else sign * goal.room  # closed at q = 0
+        goal_q = float(np.clip(goal_q, lo + 0.004, hi - 0.004))
+        threshold = threshold if goal.room <= 0 else goal_q
+        out = self._drawer_out(goal.target)
+        corners = self._body_corners(int(model.jnt_bodyid[j]))
+        front = (corners @ out).max(1)
+        bar = corners[front > front.max() - 0.004].reshape(-1, 3)  # the handle's front-most geoms
+        grip = 0.5 * (bar.max(0) + bar.min(0))
+        side = np.array([-out[1], out[0], 0.0])
+        across = np.array([0.0, 0.0, 1.0]) if np.ptp(bar[:, 2]) < np.ptp(bar @ side) else side
+        rot = self._hand_rot(-out, across)
+        start = grip + out * 0.08  # in front of the handle, at its height
+
+        def target() -> np.ndarray:
+            pos, _ = self._eef()
+            return grip + out * (max(float((pos - grip) @ out), 0.0) + 0.05)
+
+        def past(q_at: float) -> Callable[[], bool]:
+            return lambda: (self._qpos(j) - q_at) * sign > 0
+
+        # back off out of the handle, and toward the robot: turning the hand down again where the handle
+        # was can stretch the arm straight (the elbow at its limit, OSC then stalls)
+        home = self._data.xpos[self._robot_root][:2] - grip[:2]
+        home = np.array([*(home / np.linalg.norm(home)), 0.0])
+        back_off = out * 0.07 + home * 0.1 + np.array([0.0, 0.0, 0.03])
+        yaw = self._eef_yaw()
+        return _PushPlan(
+            start, target, past(goal_q), yaw, lambda: yaw, grasp=True, rot=rot, reach=grip,
+            back_off=back_off, holds=past(threshold),
+        )  # fmt: skip
+
+    def _drawer_out(self, target: str) -> np.ndarray:
+        """Unit horizontal direction in which the drawer of region ``target`` opens."""
+        j = self._joint_of(target)
+        out = self._data.xaxis[j].copy() * self._open_threshold(target)[0]
+        out[2] = 0.0
+        return out / np.linalg.norm(out)
+
+    def _drawer_window_xy(self, goal: PlaceGoal) -> np.ndarray:
+        """Where an object goes in an open drawer: the region's centre moved along the slide to the middle
+        of the part that sticks out of the cabinet (between the cabinet's front, where the drawer front
+        is when closed, and the inside of the drawer front); the region's centre is under the cabinet."""
+        model = self._model
+        j = self._joint_of(goal.target)
+        sign, _ = self._open_threshold(goal.target)
+        out = self._drawer_out(goal.target)
+        corners = self._body_corners(int(model.jnt_bodyid[j]))
+        tall = np.ptp(corners[..., 2], axis=1) > 0.03  # the front panel and walls, not the handle
+        front = float((corners[tall] @ out).max())
+        cabinet_front = front - self._qpos(j) * sign  # closed at q = 0
+        middle = 0.5 * (cabinet_front + front - 0.015)  # the front panel and its inner wall: 1.5 cm
+        site = self._base.sim.data.get_site_xpos(goal.target)
+        return (site + out * (middle - float(site @ out)))[:2]
+
+    def _open_threshold(self, target: str) -> tuple[float, float]:
+        """``(sign, q)``: the joint value past which LIBERO calls ``target`` open, and the direction (+1:
+        opening raises the joint value), from the object's ``default_open_ranges``."""
+        base = self._base
+        site = base.object_sites_dict.get(target)
+        obj = base.get_object(site.parent_name if site is not None else target)
+        art = obj.object_properties["articulation"]
+        opened, closed = art["default_open_ranges"], art["default_close_ranges"]
+        sign = 1.0 if np.mean(opened) > np.mean(closed) else -1.0
+        return sign, float(min(opened) if sign > 0 else max(opened))
+
+    def _hand_rot(self, approach: np.ndarray, closing: np.ndarray) -> np.ndarray:
+        """Grip-site orientation whose z axis (the fingers' direction) is ``approach`` and whose x axis (the
+        closing axis) is ``closing`` up to sign: the sign that turns the hand least from where it is."""
+        _, now = self._eef()
+        best = None
+        for x in (closing, -closing):
+            rot = np.stack([x, np.cross(approach, x), approach], axis=1)
+            turn = float(np.linalg.norm(_mat_to_axis_angle(rot @ now.T)))
+            if best is None or turn < best[0]:
+                best = (turn, rot)
+        return best[1]
+
+    def _push_aligned(self, target: np.ndarray) -> bool:
+        """Whether the eef is at ``target`` with the orientation the push starts with."""
+        p = self._push
+        if p.rot is None:
+            return self._reached(target, p.yaw, tol=0.015)
+        turn = float(np.linalg.norm(_mat_to_axis_angle(p.rot @ self._eef()[1].T)))
+        return self._reached(target, tol=0.015) and turn < 2.0 * self.config.yaw_tol
+
+    def _push_gripper(self) -> float:
+        return GRIPPER_OPEN if self._push.grasp else GRIPPER_CLOSE
+
+    def _act_push_approach(self, goal: JointGoal) -> np.ndarray:
+        cfg, p = self.config, self._push
+        pos, _ = self._eef()
+        top = self._obstacle_top("", pos[:2], p.start[:2], _FINGER_REACH)
+        safe_z = max(p.start[2] + cfg.hover, top + _FINGER_BELOW_EEF + 0.03)
+        above = np.array([p.start[0], p.start[1], safe_z])
+        target = above
+        if np.linalg.norm(above[:2] - pos[:2]) > 0.03 and pos[2] < safe_z - 0.02:
+            target = np.array([pos[0], pos[1], safe_z])
+        if self._push_aligned(above) or self._timed_out():
+            self._set_phase(Phase.PUSH_DESCEND)
+        return self._servo(target, p.yaw, self._push_gripper(), cfg.max_speed, p.rot)
+
+    def _act_push_descend(self, goal: JointGoal) -> np.ndarray:
+        cfg, p = self.config, self._push
+        pos, _ = self._eef()
+        speed = cfg.fine_speed if pos[2] - p.start[2] < 0.03 else cfg.max_speed
+        stuck = self._z_stalled(pos[2]) and pos[2] - p.start[2] < 0.02
+        if self._reached(p.start, tol=0.006) or stuck or self._timed_out():
+            nxt = Phase.PUSH_REACH if p.reach is not None else Phase.PUSH_GRASP if p.grasp else Phase.PUSH
+            self._set_phase(nxt)
+        return self._servo(p.start, p.yaw, self._push_gripper(), speed, p.rot)
+
+    def _act_push_reach(self, goal: JointGoal) -> np.ndarray:
+        """Move in from the start to the handle (the fingers open around it)."""
+        p = self._push
+        if self._reached(p.reach, tol=0.006) or self._phase_steps > self.config.phase_timeout // 2:
+            self._set_phase(Phase.PUSH_GRASP)
+        return self._servo(p.reach, p.yaw, GRIPPER_OPEN, self.config.fine_speed, p.rot)
+
+    def _act_push_grasp(self, goal: JointGoal) -> np.ndarray:
+        p = self._push
+        if self._phase_steps >= self.config.grasp_max_steps // 2:
+            self._set_phase(Phase.PUSH)
+        hold = p.start if p.reach is None else p.reach
+        return self._servo(hold, p.yaw, GRIPPER_CLOSE, self.config.fine_speed, p.rot)
+
+    def _act_push(self, goal: JointGoal) -> np.ndarray:
+        p = self._push
+        if p.done() or self._timed_out():
+            self._set_phase(Phase.PUSH_RELEASE if p.grasp else Phase.PUSH_RETREAT)
+            back_off = np.array([0.0, 0.0, 0.08]) if p.back_off is None else p.back_off
+            self._retreat = self._eef()[0] + back_off
+        return self._servo(p.target(), p.push_yaw(), GRIPPER_CLOSE, self.config.push_speed, p.rot)
+
+    def _act_push_release(self, goal: JointGoal) -> np.ndarray:
+        pos, _ = self._eef()
+        if self._phase_steps >= self.config.release_steps:
+            self._set_phase(Phase.PUSH_RETREAT)
+        return self._servo(pos, self._eef_yaw(), GRIPPER_OPEN, 0.0, self._push.rot)
+
+    def _act_push_retreat(self, goal: JointGoal) -> np.ndarray:
+        if self._reached(self._retreat, tol=0.02) or self._timed_out():
+            self._tilted = self._push.rot is not None
+            self._goal_idx += 1
+            self._start_goal()
+        p = self._push
+        return self._servo(self._retreat, self._eef_yaw(), self._push_gripper(), self.config.max_speed, p.rot)

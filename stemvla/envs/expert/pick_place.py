@@ -1,0 +1,303 @@
+"""The pick-and-place skill: grasp planning (across an object, by a rim, by a top part) and the phases
+approach, descend, grasp, lift, transport, lower, release and retreat.
+
+Example:
+    >>> from stemvla.envs.expert import ScriptedExpert
+    >>> expert = ScriptedExpert(env); expert.reset()  # doctest: +SKIP
+    >>> expert._plan_grasp("cream_cheese_1").pos.shape  # doctest: +SKIP
+    (3,)
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from stemvla.envs.expert.config import GRIPPER_CLOSE, GRIPPER_OPEN, SETTLE_ACTION, Phase
+from stemvla.envs.expert.geometry import (
+    _FINGER_BELOW_EEF,
+    _FINGER_REACH,
+    _GRASP_DEPTH,
+    _MAX_OPEN_WIDTH,
+    _MIN_CLEARANCE,
+    _PALM_ABOVE_EEF,
+    _RIM_DEPTH,
+    _clearance,
+    _yaw_for_closing_axis,
+)
+from stemvla.envs.expert.goals import PlaceGoal
+
+
+@dataclass
+class _Grasp:
+    pos: np.ndarray  # eef target position
+    yaw: float
+
+
+class _PickPlaceMixin:
+    """Picks an object and places it on / in a target; mixed into :class:`ScriptedExpert`."""
+
+    def _plan_grasp(self, obj: str) -> _Grasp:
+        """Grasp pose for ``obj`` from its current collision geometry."""
+        corners = self._points(obj)
+        pts = corners.reshape(-1, 3)
+        top, bottom = pts[:, 2].max(), pts[:, 2].min()
+        eef_pos, _ = self._eef()
+        z = max(bottom + _FINGER_BELOW_EEF + 0.003, top - _GRASP_DEPTH)
+        band = corners[(corners[..., 2].max(1) > z - 0.005) & (corners[..., 2].min(1) < z + 0.012)]
+        band_pts = band.reshape(-1, 3)[:, :2] if band.size else pts[:, :2]
+        angles = np.linspace(0.0, np.pi, 36, endpoint=False)
+        dirs = np.stack([np.cos(angles), np.sin(angles)], 1)
+        proj = band_pts @ dirs.T  # (N, A)
+        widths = proj.max(0) - proj.min(0)
+        k = int(np.argmin(widths))
+        if widths[k] > _MAX_OPEN_WIDTH:
+            return self._plan_rim_grasp(corners, top, eef_pos, obj)
+        # the narrowest direction first, then ever more turned ones that still fit the open fingers: the
+        # first whose hand and fingers touch no other object (the palm spans 21 cm along the closing axis)
+        best: tuple[int, _Grasp] | None = None
+        for off in (0, 1, -1, 2, -2, 3, -3, 4, -4, 5, -5, 6, -6):
+            i = (k + off) % len(angles)
+            if widths[i] > _MAX_OPEN_WIDTH:
+                continue
+            axis, perp = dirs[i], np.array([-dirs[i][1], dirs[i][0]])
+            pp = band_pts @ perp
+            xy = axis * 0.5 * (proj[:, i].max() + proj[:, i].min()) + perp * 0.5 * (pp.max() + pp.min())
+            grasp = _Grasp(np.array([xy[0], xy[1], z]), _yaw_for_closing_axis(axis, self._eef_yaw()))
+            hits = self._hand_hits(grasp, obj)
+            if best is None or hits < best[0]:
+                best = (hits, grasp)
+            if hits == 0:
+                break
+        assert best is not None
+        return best[1]
+
+    def _hand_hits(self, grasp: _Grasp, obj: str) -> int:
+        """How many sample points of the open hand at ``grasp`` fall inside other objects' geoms."""
+        close = np.array([-np.sin(grasp.yaw), np.cos(grasp.yaw)])  # the fingers' closing axis in xy
+        side = np.array([close[1], -close[0]])
+        xy, z = grasp.pos[:2], grasp.pos[2]
+        hits = 0
+        for along, across, z_low in (
+            (np.linspace(-0.105, 0.105, 15), np.linspace(-0.04, 0.04, 5), z + _PALM_ABOVE_EEF),  # the palm
+            (np.array([-0.053, -0.045, -0.037, 0.037, 0.045, 0.053]), np.linspace(-0.009, 0.009, 3),
+             z - _FINGER_BELOW_EEF),  # the open fingers
+        ):  # fmt: skip
+            boxes = self._obstacle_boxes(obj, z_low)
+            if not len(boxes):
+                continue
+            pts = xy + along[:, None, None] * close + across[None, :, None] * side
+            pts = pts.reshape(-1, 2)
+            inside = (pts[:, None, 0] > boxes[None, :, 0] - 0.004) & (
+                pts[:, None, 0] < boxes[None, :, 2] + 0.004
+            )
+            inside &= (pts[:, None, 1] > boxes[None, :, 1] - 0.004) & (
+                pts[:, None, 1] < boxes[None, :, 3] + 0.004
+            )
+            hits += int(inside.any(1).sum())
+        return hits
+
+    def _plan_rim_grasp(self, corners: np.ndarray, top: float, eef_pos: np.ndarray, obj: str) -> _Grasp:
+        """Grasp a wide object by a rim geom, fingers closing radially: the nearest one to the hand whose
+        outer finger stays clear of other objects (else the clearest)."""
+        pts = corners.reshape(-1, 3)
+        center = 0.5 * (pts[:, :2].max(0) + pts[:, :2].min(0))
+        geom_xy = corners[..., :2].mean(1)
+        geom_top = corners[..., 2].max(1)
+        radius = np.linalg.norm(geom_xy - center, axis=1)
+        rim = (geom_top > top - 0.01) & (radius > 0.6 * radius.max())
+        if not rim.any():  # the top is a knob or a lid handle near the middle (a moka pot): grasp that
+            return self._plan_part_grasp(corners, top, obj)
+        idx = np.flatnonzero(rim)
+        z = max(top - _RIM_DEPTH, pts[:, 2].min() + _FINGER_BELOW_EEF + 0.003)
+        radial = geom_xy[idx] - center
+        radial /= np.maximum(np.linalg.norm(radial, axis=1, keepdims=True), 1e-9)
+        boxes = self._obstacle_boxes(obj, z - _FINGER_BELOW_EEF)
+        outer = geom_xy[idx] + radial * _FINGER_REACH
+        clearance = np.array([_clearance(p, boxes) for p in outer])
+        dist = np.linalg.norm(geom_xy[idx] - eef_pos[:2], axis=1)
+        grasps = [
+            _Grasp(np.array([*geom_xy[i], z]), _yaw_for_closing_axis(radial[n], self._eef_yaw()))
+            for n, i in enumerate(idx)
+        ]
+        palm = np.array([self._hand_hits(g, obj) > 0 for g in grasps])
+        tried = np.array(
+            [any(np.linalg.norm(g.pos[:2] - b) < 0.015 for b in self._bad_grasps) for g in grasps]
+        )
+        if tried.all():
+            tried[:] = False
+        free = (clearance >= _MIN_CLEARANCE) & ~palm & ~tried
+        if not free.any():
+            free = (clearance >= _MIN_CLEARANCE) & ~tried
+        if free.any():
+            return grasps[int(np.argmin(np.where(free, dist, np.inf)))]
+        return grasps[int(np.argmax(np.where(tried, -np.inf, clearance)))]
+
+    def _plan_part_grasp(self, corners: np.ndarray, top: float, obj: str) -> _Grasp:
+        """Grasp the topmost part of an object (e.g. a lid knob) across its narrowest axis, as low as the
+        fingertips stay above the object's other geoms."""
+        geom_top = corners[..., 2].max(1)
+        part = corners[geom_top > top - 0.01].reshape(-1, 3)
+        others = corners[geom_top <= top - 0.01]
+        angles = np.linspace(0.0, np.pi, 36, endpoint=False)
+        dirs = np.stack([np.cos(angles), np.sin(angles)], 1)
+        proj = part[:, :2] @ dirs.T
+        k = int(np.argmin(proj.max(0) - proj.min(0)))
+        axis, perp = dirs[k], np.array([-dirs[k][1], dirs[k][0]])
+        pp = part[:, :2] @ perp
+        xy = axis * 0.5 * (proj[:, k].max() + proj[:, k].min()) + perp * 0.5 * (pp.max() + pp.min())
+        near = np.linalg.norm(others[..., :2].mean(1) - xy, axis=1) < 0.06 if len(others) else []
+        below = float(others[near][..., 2].max()) if np.any(near) else -np.inf
+        z = max(top - 0.012, below + _FINGER_BELOW_EEF + 0.003)
+        return _Grasp(np.array([xy[0], xy[1], z]), _yaw_for_closing_axis(axis, self._eef_yaw()))
+
+    def _target_xy(self, goal: PlaceGoal) -> np.ndarray:
+        """Where the carried object's centre must go."""
+        base = self._base
+        if goal in self._drawer_goals:
+            return self._drawer_window_xy(goal)
+        if goal.target in base.object_sites_dict:
+            return base.sim.data.get_site_xpos(goal.target)[:2] + self._offsets.get(goal, 0.0)
+        return self._body_pos(goal.target)[:2]
+
+    def _act_approach(self, goal: PlaceGoal) -> np.ndarray:
+        cfg, g = self.config, self._grasp
+        pos, _ = self._eef()
+        top = self._obstacle_top(goal.obj, pos[:2], g.pos[:2], _FINGER_REACH + 0.015)
+        safe_z = max(g.pos[2] + cfg.hover, top + _FINGER_BELOW_EEF + 0.02)
+        target = np.array([g.pos[0], g.pos[1], safe_z])
+        if np.linalg.norm(target[:2] - pos[:2]) > 0.03 and pos[2] < safe_z - 0.02:
+            target = np.array([pos[0], pos[1], safe_z])  # rise first, then move over
+        reached = self._reached(np.array([g.pos[0], g.pos[1], safe_z]), g.yaw, tol=0.015)
+        if self._tilted and reached:  # the hand comes from a sideways push (a handle): level it first
+            reached = self._tilt() < self.config.yaw_tol
+        if reached or self._timed_out():
+            self._tilted = False
+            self._set_phase(Phase.DESCEND)
+        return self._servo(target, g.yaw, GRIPPER_OPEN, cfg.max_speed)
+
+    def _act_descend(self, goal: PlaceGoal) -> np.ndarray:
+        cfg, g = self.config, self._grasp
+        pos, _ = self._eef()
+        speed = cfg.fine_speed if pos[2] - g.pos[2] < 0.03 else cfg.max_speed
+        stalled = self._z_stalled(pos[2])
+        if stalled and pos[2] - g.pos[2] >= 0.02:  # blocked high above the grasp: try another one
+            return self._regrasp(goal)
+        stuck = stalled and pos[2] - g.pos[2] < 0.02  # close enough: grasp a bit higher
+        if self._reached(g.pos, tol=0.006) or stuck or self._timed_out():
+            self._set_phase(Phase.GRASP)
+        return self._servo(g.pos, g.yaw, GRIPPER_OPEN, speed)
+
+    def _act_grasp(self, goal: PlaceGoal) -> np.ndarray:
+        g, cfg = self._grasp, self.config
+        width = self._gripper_width()
+        stalled = abs(width - getattr(self, "_last_width", width + 1.0)) < 3e-4
+        self._last_width = width
+        if (self._phase_steps >= cfg.grasp_steps and stalled) or self._phase_steps >= cfg.grasp_max_steps:
+            self._obj_z0 = self._body_pos(goal.obj)[2]
+            self._eef_z0 = self._eef()[0][2]
+            self._set_phase(Phase.LIFT)
+        return self._servo(g.pos, g.yaw, GRIPPER_CLOSE, self.config.fine_speed)
+
+    def _carry_z(self, goal: PlaceGoal) -> float:
+        """Eef height that keeps the carried object's bottom above every obstacle."""
+        pos, _ = self._eef()
+        corners = self._points(goal.obj)
+        hang = pos[2] - corners[..., 2].min()
+        obj_xy = self._body_pos(goal.obj)[:2]
+        radius = float(np.linalg.norm(corners[..., :2].reshape(-1, 2) - obj_xy, axis=1).max())
+        top = self._obstacle_top(goal.obj, obj_xy, self._target_xy(goal), radius + 0.02)
+        z = max(top + hang + self.config.clearance, self._grasp.pos[2] + self.config.min_lift)
+        return min(z, self._grasp.pos[2] + self.config.max_lift)  # something lifted along must not run away
+
+    def _act_lift(self, goal: PlaceGoal) -> np.ndarray:
+        cfg, g = self.config, self._grasp
+        pos, _ = self._eef()
+        target = np.array([g.pos[0], g.pos[1], self._carry_z(goal)])
+        lifted = pos[2] - self._eef_z0
+        if lifted > 0.03:
+            obj_rise = self._body_pos(goal.obj)[2] - self._obj_z0
+            if obj_rise < 0.5 * lifted or self._gripper_width() < 0.002:
+                return self._regrasp(goal)
+        if self._reached(target, tol=0.02) or self._timed_out():
+            self._set_phase(Phase.TRANSPORT)
+        return self._servo(target, g.yaw, GRIPPER_CLOSE, cfg.carry_speed)
+
+    def _regrasp(self, goal: PlaceGoal) -> np.ndarray:
+        """Give up the current grasp (it is not planned again) and plan another, up to ``max_retries``."""
+        self._bad_grasps.append(self._grasp.pos[:2].copy())
+        self._retries += 1
+        if self._retries > self.config.max_retries:
+            self._set_phase(Phase.DONE)
+            return SETTLE_ACTION.copy()
+        self._set_phase(Phase.APPROACH)
+        self._grasp = self._plan_grasp(goal.obj)
+        pos, _ = self._eef()
+        return self._servo(pos + np.array([0, 0, 0.02]), self._grasp.yaw, GRIPPER_OPEN, self.config.max_speed)
+
+    def _carry_target(self, goal: PlaceGoal, obj_z_target: float | None) -> np.ndarray:
+        """Eef target that puts the carried object's centre over the goal target."""
+        pos, _ = self._eef()
+        offset = pos[:2] - self._body_pos(goal.obj)[:2]
+        xy = self._target_xy(goal) + offset
+        z = self._carry_z(goal) if obj_z_target is None else obj_z_target
+        return np.array([xy[0], xy[1], z])
+
+    def _act_transport(self, goal: PlaceGoal) -> np.ndarray:
+        cfg, g = self.config, self._grasp
+        target = self._carry_target(goal, None)
+        pos, _ = self._eef()
+        if pos[2] < target[2] - 0.03:  # still too low: finish lifting before moving sideways
+            target = np.array([pos[0], pos[1], target[2]])
+        elif self._reached(target, tol=0.01) or self._timed_out():
+            self._place_z = self._plan_place_z(goal)
+            self._set_phase(Phase.LOWER)
+        return self._servo(target, g.yaw, GRIPPER_CLOSE, cfg.carry_speed)
+
+    def _plan_place_z(self, goal: PlaceGoal) -> float:
+        """Eef height at which the carried object's bottom is ``place_clearance`` above the surface
+        (or ``drop_height`` above the container's rim, see :class:`ExpertConfig`)."""
+        pos, _ = self._eef()
+        hang = pos[2] - self._points(goal.obj)[..., 2].min()
+        exclude = self._robot_bodies | self._body_sets[goal.obj]
+        floor = self._surface_z(self._target_xy(goal), exclude) + self.config.place_clearance
+        rim = self._container_rim(goal) if self.config.drop_height > 0 else None
+        if rim is not None:
+            floor = max(floor, rim + self.config.drop_height)
+        return floor + hang
+
+    def _container_rim(self, goal: PlaceGoal) -> float | None:
+        """Top of the movable object that holds ``goal.target`` (an ``in`` region site); ``None`` when the
+        goal is not ``in``, or the container is a fixture (a drawer: dropping from its top is wrong)."""
+        if goal.predicate != "in" or goal.target not in self._base.object_sites_dict:
+            return None
+        body = int(self._model.site_bodyid[self._model.site(goal.target).id])
+        for name in self._base.objects_dict:
+            if name != goal.obj and body in self._body_sets[name] and len(self._geoms[name]):
+                return float(self._points(name)[..., 2].max())
+        return None
+
+    def _act_lower(self, goal: PlaceGoal) -> np.ndarray:
+        cfg, g = self.config, self._grasp
+        target = self._carry_target(goal, self._place_z)
+        pos, _ = self._eef()
+        speed = cfg.fine_speed if pos[2] - self._place_z < 0.04 else cfg.carry_speed
+        touching = self._phase_steps > 3 and self._held_contacts_other(goal.obj)
+        stalled = self._z_stalled(pos[2])  # blocked, e.g. the fingers on a basket rim
+        if self._reached(target, tol=0.008) or touching or stalled or self._timed_out():
+            self._set_phase(Phase.RELEASE)
+        return self._servo(target, g.yaw, GRIPPER_CLOSE, speed)
+
+    def _act_release(self, goal: PlaceGoal) -> np.ndarray:
+        pos, _ = self._eef()
+        if self._phase_steps >= self.config.release_steps:
+            self._set_phase(Phase.RETREAT)
+            self._retreat = pos + np.array([0.0, 0.0, 0.08])
+        return self._servo(pos, self._grasp.yaw, GRIPPER_OPEN, 0.0)
+
+    def _act_retreat(self, goal: PlaceGoal) -> np.ndarray:
+        if self._reached(self._retreat, tol=0.02) or self._timed_out():
+            self._goal_idx += 1
+            self._start_goal()
+        return self._servo(self._retreat, self._grasp.yaw, GRIPPER_OPEN, self.config.max_speed)
