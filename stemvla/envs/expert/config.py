@@ -26,6 +26,7 @@ class Phase(enum.Enum):
     APPROACH = "approach"
     DESCEND = "descend"
     GRASP = "grasp"
+    SLIDE = "slide"
     LIFT = "lift"
     TRANSPORT = "transport"
     LOWER = "lower"

@@ -51,6 +51,7 @@ class ScriptedExpert(_PickPlaceMixin, _ArticulationMixin, _SceneMixin):
         self._bad_grasps: list[np.ndarray] = []
         self._tilted = False  # the hand was turned sideways (a handle) and must be top-down again
         self._drawer_goals: set[PlaceGoal] = set()  # `in` an open drawer: placed where it sticks out
+        self._clear_shift: dict[PlaceGoal, np.ndarray] = {}  # `clear`: the object's slide (xy) on the table
 
     @property
     def gave_up(self) -> bool:
@@ -94,8 +95,9 @@ class ScriptedExpert(_PickPlaceMixin, _ArticulationMixin, _SceneMixin):
         first (LIBERO-Goal "open the top drawer and put the bowl inside" only states the ``In``; an open
         drawer is skipped when its turn comes). An ``on`` goal whose object is a plate (too wide to grasp
         across, too flat for a rim grasp) going to a table region needs a push: not done, it raises."""
-        out, opens = [], []
+        out, opens, clears = [], [], []
         self._drawer_goals = set()
+        self._clear_shift = {}
         for g in goals:
             if not isinstance(g, PlaceGoal):
                 out.append(g)
@@ -105,6 +107,11 @@ class ScriptedExpert(_PickPlaceMixin, _ArticulationMixin, _SceneMixin):
                 )
                 opens.append(JointGoal("open", g.target, room=depth + 0.035))
                 self._drawer_goals.add(g)
+                shift = self._plan_clearance(g.obj, g.target, depth + 0.035)
+                if shift is not None:  # the open drawer would stand over the object: move it first
+                    clear = PlaceGoal("clear", g.obj, g.target)
+                    self._clear_shift[clear] = shift
+                    clears.append(clear)
                 out.append(g)
             elif g.predicate == "on" and self._is_pushed(g):
                 raise NotImplementedError(
@@ -114,7 +121,7 @@ class ScriptedExpert(_PickPlaceMixin, _ArticulationMixin, _SceneMixin):
                 out.append(g)
         opens = [g for g in dict.fromkeys(opens) if g not in out]
         first = [g for g in out if isinstance(g, JointGoal) and g.predicate in _FIRST]
-        return first + opens + out[len(first) :]
+        return first + clears + opens + out[len(first) :]
 
     def _is_drawer(self, target: str) -> bool:
         """Whether ``target`` is a region site that moves with a slide joint (a drawer's inside)."""
@@ -138,7 +145,7 @@ class ScriptedExpert(_PickPlaceMixin, _ArticulationMixin, _SceneMixin):
         base, out = self._base, {}
         groups: dict[str, list[PlaceGoal]] = {}
         for g in self.goals:
-            if isinstance(g, PlaceGoal) and g.target in base.object_sites_dict:
+            if isinstance(g, PlaceGoal) and g.predicate != "clear" and g.target in base.object_sites_dict:
                 groups.setdefault(g.target, []).append(g)
         for region, goals in groups.items():
             if len(goals) < 2:

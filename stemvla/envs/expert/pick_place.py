@@ -197,8 +197,82 @@ class _PickPlaceMixin:
         if (self._phase_steps >= cfg.grasp_steps and stalled) or self._phase_steps >= cfg.grasp_max_steps:
             self._obj_z0 = self._body_pos(goal.obj)[2]
             self._eef_z0 = self._eef()[0][2]
-            self._set_phase(Phase.LIFT)
+            self._lift_xy = g.pos[:2].copy()
+            self._slide = self._plan_slide(goal)
+            self._set_phase(Phase.LIFT if self._slide is None else Phase.SLIDE)
         return self._servo(g.pos, g.yaw, GRIPPER_CLOSE, self.config.fine_speed)
+
+    def _plan_slide(self, goal: PlaceGoal) -> np.ndarray | None:
+        """Where the eef drags the grasped object along the table before it lifts: out from under an
+        overhang (an open drawer stands over a bowl in front of its cabinet, and the hand's top would hit
+        the drawer's bottom). ``None`` when nothing overhangs the hand or the object."""
+        if goal.predicate == "clear":
+            pos, _ = self._eef()
+            return np.array([*(pos[:2] + self._clear_shift[goal]), pos[2] + 0.005])
+        if goal not in self._drawer_goals:
+            return None
+        pos, rot = self._eef()
+        out = self._drawer_out(goal.target)[:2]
+        side = np.array([-out[1], out[0]])
+        close = rot[:2, 0] / max(float(np.linalg.norm(rot[:2, 0])), 1e-9)
+        across = np.array([close[1], -close[0]])
+        palm = [pos[:2] + a * close + b * across for a in (-0.105, 0.105) for b in (-0.04, 0.04)]
+        foot = np.concatenate([np.asarray(palm), self._points(goal.obj).reshape(-1, 3)[:, :2]])
+        f_out, f_side = foot @ out, foot @ side
+        front = -np.inf
+        for name in self._base.fixtures_dict:
+            if not len(self._geoms.get(name, ())):
+                continue
+            c = self._points(name)
+            bottom = c[..., 2].min(1)
+            keep = (bottom > pos[2]) & (bottom < pos[2] + 0.15)  # above the grasp, below the lifted hand
+            for g in c[keep]:
+                g_out, g_side = g[:, :2] @ out, g[:, :2] @ side
+                if g_side.max() > f_side.min() and g_side.min() < f_side.max() and g_out.max() > f_out.min():
+                    front = max(front, float(g_out.max()))
+        if front == -np.inf:
+            return None
+        dist = min(front - float(f_out.min()) + 0.02, 0.2)
+        return np.array([pos[0] + out[0] * dist, pos[1] + out[1] * dist, pos[2] + 0.005])
+
+    def _act_slide(self, goal: PlaceGoal) -> np.ndarray:
+        g = self._grasp
+        if self._reached(self._slide, tol=0.01) or self._timed_out():
+            self._lift_xy = self._slide[:2].copy()
+            self._obj_z0 = self._body_pos(goal.obj)[2]
+            self._eef_z0 = self._eef()[0][2]
+            self._set_phase(Phase.RELEASE if goal.predicate == "clear" else Phase.LIFT)
+        return self._servo(self._slide, g.yaw, GRIPPER_CLOSE, self.config.max_speed)
+
+    def _plan_clearance(self, obj: str, target: str, room: float) -> np.ndarray | None:
+        """How far (xy) to slide ``obj`` over the table so that drawer ``target``, opened by ``room``,
+        does not stand over it; ``None`` when the hand can still grasp it by the rim outside the drawer.
+        The shortest slide (1 cm steps, 16 directions, those nearest the drawer's opening direction
+        first) whose object footprint stays 2 cm from the open drawer and 1 cm from everything else."""
+        out = self._drawer_out(target)[:2]
+        j = self._joint_of(target)
+        sign, _ = self._open_threshold(target)
+        opening = max(room - self._qpos(j) * sign, 0.0)
+        drawer = self._body_corners(int(self._model.jnt_bodyid[j])).reshape(-1, 3)[:, :2] + out * opening
+        pts = self._points(obj).reshape(-1, 3)
+        if float((pts[:, :2] @ out).max() - (drawer @ out).max()) >= _FINGER_REACH + 0.005:
+            return None
+        d_lo, d_hi = drawer.min(0) - 0.02, drawer.max(0) + 0.02
+        lo, hi = pts[:, :2].min(0), pts[:, :2].max(0)
+        others = self._obstacle_boxes(obj, float(pts[:, 2].min()) + 0.005)
+        angles = np.linspace(-np.pi, np.pi, 16, endpoint=False)
+        angles = angles[np.argsort(np.abs(angles))]
+        dirs = [np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]]) @ out for a in angles]
+        for dist in np.arange(0.01, 0.161, 0.01):
+            for u in dirs:
+                a, b = lo + u * dist, hi + u * dist
+                if np.all(b > d_lo) and np.all(a < d_hi):
+                    continue  # still under the open drawer
+                hit = (others[:, 0] < b[0] + 0.01) & (others[:, 2] > a[0] - 0.01)
+                hit &= (others[:, 1] < b[1] + 0.01) & (others[:, 3] > a[1] - 0.01)
+                if not hit.any():
+                    return u * dist
+        return None
 
     def _carry_z(self, goal: PlaceGoal) -> float:
         """Eef height that keeps the carried object's bottom above every obstacle."""
@@ -214,7 +288,7 @@ class _PickPlaceMixin:
     def _act_lift(self, goal: PlaceGoal) -> np.ndarray:
         cfg, g = self.config, self._grasp
         pos, _ = self._eef()
-        target = np.array([g.pos[0], g.pos[1], self._carry_z(goal)])
+        target = np.array([self._lift_xy[0], self._lift_xy[1], self._carry_z(goal)])
         lifted = pos[2] - self._eef_z0
         if lifted > 0.03:
             obj_rise = self._body_pos(goal.obj)[2] - self._obj_z0
@@ -291,7 +365,10 @@ class _PickPlaceMixin:
 
     def _act_release(self, goal: PlaceGoal) -> np.ndarray:
         pos, _ = self._eef()
-        if self._phase_steps >= self.config.release_steps:
+        if self._phase_steps >= self.config.release_steps and goal.predicate == "clear":
+            self._goal_idx += 1  # the next goal's approach rises first: no retreat (it costs ~15 steps)
+            self._start_goal()
+        elif self._phase_steps >= self.config.release_steps:
             self._set_phase(Phase.RETREAT)
             self._retreat = pos + np.array([0.0, 0.0, 0.08])
         return self._servo(pos, self._grasp.yaw, GRIPPER_OPEN, 0.0)
