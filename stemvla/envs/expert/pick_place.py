@@ -219,20 +219,16 @@ class _PickPlaceMixin:
         palm = [pos[:2] + a * close + b * across for a in (-0.105, 0.105) for b in (-0.04, 0.04)]
         foot = np.concatenate([np.asarray(palm), self._points(goal.obj).reshape(-1, 3)[:, :2]])
         f_out, f_side = foot @ out, foot @ side
+        drawer = self._body_corners(int(self._model.jnt_bodyid[self._joint_of(goal.target)]))
+        bottom = drawer[..., 2].min(1)
         front = -np.inf
-        for name in self._base.fixtures_dict:
-            if not len(self._geoms.get(name, ())):
-                continue
-            c = self._points(name)
-            bottom = c[..., 2].min(1)
-            keep = (bottom > pos[2]) & (bottom < pos[2] + 0.15)  # above the grasp, below the lifted hand
-            for g in c[keep]:
-                g_out, g_side = g[:, :2] @ out, g[:, :2] @ side
-                if g_side.max() > f_side.min() and g_side.min() < f_side.max() and g_out.max() > f_out.min():
-                    front = max(front, float(g_out.max()))
-        if front == -np.inf:
+        for g in drawer[(bottom > pos[2]) & (bottom < pos[2] + 0.15)]:  # above the grasp, below the lift
+            g_out, g_side = g[:, :2] @ out, g[:, :2] @ side
+            if g_side.max() > f_side.min() and g_side.min() < f_side.max() and g_out.max() > f_out.min():
+                front = max(front, float(g_out.max()))
+        if front == -np.inf or front - float(f_out.min()) + 0.02 > 0.12:  # nothing over it / too far to drag
             return None
-        dist = min(front - float(f_out.min()) + 0.02, 0.2)
+        dist = front - float(f_out.min()) + 0.02
         return np.array([pos[0] + out[0] * dist, pos[1] + out[1] * dist, pos[2] + 0.005])
 
     def _act_slide(self, goal: PlaceGoal) -> np.ndarray:
