@@ -223,6 +223,42 @@ def test_in_goal_into_a_closed_drawer_opens_it_first():
 
 
 @pytest.mark.libero
+def test_object_under_the_drawer_to_open_is_slid_out_of_its_way_first():
+    """LIBERO-Goal task 3, init state 4: the bowl stands 7 cm in front of the cabinet, where the open top
+    drawer would stand over it. The expert first drags it out of the way on the table (``clear``), then
+    opens the drawer and puts the bowl in, within the step limit."""
+    from stemvla.envs.expert import ScriptedExpert, load_init_states, make_expert_env, settle
+
+    env = make_expert_env("libero_goal", 3)
+    try:
+        np.random.seed(4)
+        settle(env, load_init_states("libero_goal", 3)[4])
+        expert = ScriptedExpert(env)
+        expert.reset()
+        assert [g.predicate for g in expert.goals] == ["clear", "open", "in"]
+        bowl = expert.goals[0].obj
+        start = expert._body_pos(bowl)
+        shift = expert._clear_shift[expert.goals[0]]
+        assert 0.01 <= np.linalg.norm(shift) <= 0.16
+        phases, moved, success = [], None, False
+        for _ in range(SUITE_MAX_STEPS["libero_goal"]):
+            phases.append(expert.phase.value)
+            env.step(expert.act())
+            if moved is None and expert.goals[expert._goal_idx].predicate == "open":
+                moved = expert._body_pos(bowl) - start  # the clear is done
+            if env.check_success():
+                success = True
+                break
+    finally:
+        env.close()
+    assert moved is not None and abs(moved[2]) < 0.01, "the bowl was lifted, not slid"
+    # the bowl followed the planned slide (within 2 cm), on the table
+    assert np.linalg.norm(moved[:2] - shift) < 0.02, f"bowl moved {moved[:2]}, planned {shift}"
+    assert success, f"not solved; phases {sorted(set(phases))}"
+    assert "slide" in phases and "push" in phases
+
+
+@pytest.mark.libero
 def test_unsupported_push_goal_raises_naming_it():
     """LIBERO-Goal task 5 (push the plate to the front of the stove) needs a push, which is not done."""
     from stemvla.envs.expert import ScriptedExpert, load_init_states, make_expert_env, settle
