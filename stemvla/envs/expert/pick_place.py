@@ -340,12 +340,17 @@ class _PickPlaceMixin:
     def _container_rim(self, goal: PlaceGoal) -> float | None:
         """Top of the movable object that holds ``goal.target`` (an ``in`` region site); ``None`` when the
         goal is not ``in``, or the container is a fixture (a drawer: dropping from its top is wrong)."""
+        name = self._container_of(goal)
+        return None if name is None else float(self._points(name)[..., 2].max())
+
+    def _container_of(self, goal: PlaceGoal) -> str | None:
+        """The movable object (a basket) whose region ``goal.target`` is, or ``None``."""
         if goal.predicate != "in" or goal.target not in self._base.object_sites_dict:
             return None
         body = int(self._model.site_bodyid[self._model.site(goal.target).id])
         for name in self._base.objects_dict:
             if name != goal.obj and body in self._body_sets[name] and len(self._geoms[name]):
-                return float(self._points(name)[..., 2].max())
+                return name
         return None
 
     def _act_lower(self, goal: PlaceGoal) -> np.ndarray:
@@ -367,9 +372,28 @@ class _PickPlaceMixin:
         elif self._phase_steps >= self.config.release_steps:
             self._set_phase(Phase.RETREAT)
             self._retreat = pos + np.array([0.0, 0.0, 0.08])
+            self._container = self._container_of(goal)
+            self._container_z0 = self._body_pos(self._container)[2] if self._container else 0.0
+            self._unhooked = False
         return self._servo(pos, self._grasp.yaw, GRIPPER_OPEN, 0.0)
 
     def _act_retreat(self, goal: PlaceGoal) -> np.ndarray:
+        pos, _ = self._eef()
+        if self._container and not self._unhooked:
+            center = self._body_pos(self._container)
+            if center[2] - self._container_z0 > 0.01:
+                # the palm (21 cm) is wedged between the basket's walls and lifts it (an object placed
+                # off the basket's centre, LIBERO-10 task 1): put it down, centre the hand over it, rise
+                self._unhooked = True
+                low = pos[2] - (center[2] - self._container_z0) - 0.01
+                self._unhook = [np.array([pos[0], pos[1], low]), np.array([center[0], center[1], low])]
+                self._retreat = np.array([center[0], center[1], low + 0.1])
+        if self._container and self._unhooked and self._unhook:
+            if self._reached(self._unhook[0], tol=0.01) or self._phase_steps > self.config.phase_timeout // 2:
+                self._unhook.pop(0)
+                self._phase_steps = 0
+            if self._unhook:
+                return self._servo(self._unhook[0], self._grasp.yaw, GRIPPER_OPEN, self.config.fine_speed)
         if self._reached(self._retreat, tol=0.02) or self._timed_out():
             self._goal_idx += 1
             self._start_goal()
