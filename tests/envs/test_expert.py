@@ -259,6 +259,34 @@ def test_object_under_the_drawer_to_open_is_slid_out_of_its_way_first():
 
 
 @pytest.mark.libero
+def test_basket_lifted_by_the_retreating_hand_is_put_down_and_left():
+    """LIBERO-10 task 1, init state 9: the cream cheese goes to a spot off the basket's centre, the palm
+    (21 cm, wider than the 17 cm basket) wedges between its walls and the retreat lifts the basket. The
+    expert puts it down, centres the hand and rises; both objects end in the basket."""
+    from stemvla.envs.expert import ScriptedExpert, load_init_states, make_expert_env, settle
+
+    env = make_expert_env("libero_10", 1)
+    try:
+        np.random.seed(9)
+        settle(env, load_init_states("libero_10", 1)[9])
+        expert = ScriptedExpert(env)
+        expert.reset()
+        floor = expert._body_pos("basket_1")[2]
+        unhooked, success = False, False
+        for _ in range(SUITE_MAX_STEPS["libero_10"]):
+            env.step(expert.act())
+            unhooked = unhooked or bool(getattr(expert, "_unhooked", False))
+            if env.check_success():
+                success = True
+                break
+        basket_z = expert._body_pos("basket_1")[2]
+    finally:
+        env.close()
+    assert unhooked, "the basket never rose with the hand: this init state no longer tests the unhook"
+    assert success and abs(basket_z - floor) < 0.01, f"success {success}, basket at {basket_z - floor:+.3f}"
+
+
+@pytest.mark.libero
 def test_unsupported_push_goal_raises_naming_it():
     """LIBERO-Goal task 5 (push the plate to the front of the stove) needs a push, which is not done."""
     from stemvla.envs.expert import ScriptedExpert, load_init_states, make_expert_env, settle
