@@ -93,8 +93,10 @@ class ScriptedExpert(_PickPlaceMixin, _ArticulationMixin, _SceneMixin):
     def _expand_goals(self, goals: list[Goal]) -> list[Goal]:
         """The goals the scene needs beyond the parsed ones: a drawer that something goes ``in`` is opened
         first (LIBERO-Goal "open the top drawer and put the bowl inside" only states the ``In``; an open
-        drawer is skipped when its turn comes). An ``on`` goal whose object is a plate (too wide to grasp
-        across, too flat for a rim grasp) going to a table region needs a push: not done, it raises."""
+        drawer is skipped when its turn comes). If that drawer, once open, would stand over the object, a
+        ``clear`` goal first slides the object out of its way (:meth:`_plan_clearance`). An ``on`` goal
+        whose object is a plate (too wide to grasp across, too flat for a rim grasp) going to a table
+        region needs a push: not done, it raises."""
         out, opens, clears = [], [], []
         self._drawer_goals = set()
         self._clear_shift = {}

@@ -13,7 +13,8 @@ from dataclasses import dataclass, field
 
 @dataclass(frozen=True)
 class PlaceGoal:
-    """One pick-and-place sub-goal parsed from the BDDL goal: put ``obj`` on / in ``target``.
+    """One pick-and-place sub-goal parsed from the BDDL goal: put ``obj`` on / in ``target``. The expert
+    adds ``clear`` goals of its own: slide ``obj`` over the table out of the way of drawer ``target``.
 
     Example:
         >>> PlaceGoal("on", "akita_black_bowl_1", "plate_1")
