@@ -223,6 +223,70 @@ def test_in_goal_into_a_closed_drawer_opens_it_first():
 
 
 @pytest.mark.libero
+def test_object_under_the_drawer_to_open_is_slid_out_of_its_way_first():
+    """LIBERO-Goal task 3, init state 4: the bowl stands 7 cm in front of the cabinet, where the open top
+    drawer would stand over it. The expert first drags it out of the way on the table (``clear``), then
+    opens the drawer and puts the bowl in, within the step limit."""
+    from stemvla.envs.expert import ScriptedExpert, load_init_states, make_expert_env, settle
+
+    env = make_expert_env("libero_goal", 3)
+    try:
+        np.random.seed(4)
+        settle(env, load_init_states("libero_goal", 3)[4])
+        expert = ScriptedExpert(env)
+        expert.reset()
+        assert [g.predicate for g in expert.goals] == ["clear", "open", "in"]
+        bowl = expert.goals[0].obj
+        start = expert._body_pos(bowl)
+        shift = expert._clear_shift[expert.goals[0]]
+        assert 0.01 <= np.linalg.norm(shift) <= 0.16
+        phases, moved, success = [], None, False
+        for _ in range(SUITE_MAX_STEPS["libero_goal"]):
+            phases.append(expert.phase.value)
+            env.step(expert.act())
+            if moved is None and expert.goals[expert._goal_idx].predicate == "open":
+                moved = expert._body_pos(bowl) - start  # the clear is done
+            if env.check_success():
+                success = True
+                break
+    finally:
+        env.close()
+    assert moved is not None and abs(moved[2]) < 0.01, "the bowl was lifted, not slid"
+    # the bowl followed the planned slide (within 2 cm), on the table
+    assert np.linalg.norm(moved[:2] - shift) < 0.02, f"bowl moved {moved[:2]}, planned {shift}"
+    assert success, f"not solved; phases {sorted(set(phases))}"
+    assert "slide" in phases and "push" in phases
+
+
+@pytest.mark.libero
+def test_basket_lifted_by_the_retreating_hand_is_put_down_and_left():
+    """LIBERO-10 task 1, init state 9: the cream cheese goes to a spot off the basket's centre, the palm
+    (21 cm, wider than the 17 cm basket) wedges between its walls and the retreat lifts the basket. The
+    expert puts it down, centres the hand and rises; both objects end in the basket."""
+    from stemvla.envs.expert import ScriptedExpert, load_init_states, make_expert_env, settle
+
+    env = make_expert_env("libero_10", 1)
+    try:
+        np.random.seed(9)
+        settle(env, load_init_states("libero_10", 1)[9])
+        expert = ScriptedExpert(env)
+        expert.reset()
+        floor = expert._body_pos("basket_1")[2]
+        unhooked, success = False, False
+        for _ in range(SUITE_MAX_STEPS["libero_10"]):
+            env.step(expert.act())
+            unhooked = unhooked or bool(getattr(expert, "_unhooked", False))
+            if env.check_success():
+                success = True
+                break
+        basket_z = expert._body_pos("basket_1")[2]
+    finally:
+        env.close()
+    assert unhooked, "the basket never rose with the hand: this init state no longer tests the unhook"
+    assert success and abs(basket_z - floor) < 0.01, f"success {success}, basket at {basket_z - floor:+.3f}"
+
+
+@pytest.mark.libero
 def test_unsupported_push_goal_raises_naming_it():
     """LIBERO-Goal task 5 (push the plate to the front of the stove) needs a push, which is not done."""
     from stemvla.envs.expert import ScriptedExpert, load_init_states, make_expert_env, settle
