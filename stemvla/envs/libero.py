@@ -52,6 +52,7 @@ from stemvla import keys  # noqa: E402
 from stemvla.envs.lowpoly import decimate_visual_meshes  # noqa: E402
 from stemvla.envs.parallel import YieldingParallelEnv  # noqa: E402
 from stemvla.envs.render_gate import RenderGate  # noqa: E402
+from stemvla.envs.soft_reset import reset_gripper_commands  # noqa: E402
 from stemvla.envs.suites import SUITE_MAX_STEPS  # noqa: E402
 from stemvla.envs.transforms import (  # noqa: E402
     DatasetStateTransform,
@@ -281,29 +282,6 @@ def render_mode_at_compile(env: Any, mode: RenderMode) -> None:
         model.vis.quality.offsamples = 0
 
     base._initialize_sim = initialize_sim
-
-
-def reset_gripper_commands(env: Any) -> None:
-    """Zero each robosuite gripper's command ramp, as a hard reset (a new gripper model) does.
-
-    robosuite grippers integrate their command (``PandaGripper.current_action`` moves 0.01 per
-    simulation substep toward the action's sign) in the gripper *model*, which a soft reset keeps. An
-    episode that ended with the hand closed (LIBERO declares success while the object is still held)
-    then starts the next episode, settle steps included, with a closing command: the fingers are
-    2.8 mm less open at its first observation and still opening in its first frames, which no
-    demonstration shows. Episodes must not depend on the one before, so every reset starts from zero.
-    ``env`` is a LIBERO ``OffScreenRenderEnv`` or the robosuite env inside it.
-
-    Example:
-        >>> env = make_expert_env("libero_object", 0)  # doctest: +SKIP
-        >>> reset_gripper_commands(env); env.reset()  # doctest: +SKIP
-    """
-    base = getattr(env, "env", env)
-    for robot in getattr(base, "robots", ()):
-        grippers = getattr(robot, "gripper", None)
-        for gripper in grippers.values() if isinstance(grippers, dict) else [grippers]:
-            if gripper is not None and hasattr(gripper, "current_action"):
-                gripper.current_action = np.zeros_like(gripper.current_action)
 
 
 class _LiberoEnv(LiberoEnv):

@@ -200,6 +200,7 @@ def test_in_goal_into_a_closed_drawer_opens_it_first():
 
     env = make_expert_env("libero_goal", 3)
     try:
+        np.random.seed(0)  # reset() re-places the cabinet from np.random: some poses need a `clear` first
         settle(env, load_init_states("libero_goal", 3)[0])
         expert = ScriptedExpert(env)
         expert.reset()

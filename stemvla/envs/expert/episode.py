@@ -18,6 +18,7 @@ import numpy as np
 
 from stemvla.envs.expert.config import SETTLE_ACTION, ExpertConfig, Phase
 from stemvla.envs.expert.controller import ScriptedExpert
+from stemvla.envs.soft_reset import reset_gripper_commands
 from stemvla.envs.suites import SETTLE_STEPS as NUM_SETTLE_STEPS
 
 _DONE_PATIENCE = 15  # steps an episode waits for success once every sub-goal is carried out
@@ -108,6 +109,7 @@ def settle(
             "settle: init_state=None needs an env built with hard_reset=True: a soft reset places objects "
             "that stand on others (e.g. a bowl on a cabinet) from stale positions"
         )
+    reset_gripper_commands(env)  # a soft reset keeps the last episode's gripper command
     env.reset()
     if on_reset is not None:
         on_reset(env)
