@@ -34,7 +34,9 @@ import torch
 from stemvla import keys
 from stemvla.configs.train import TrainConfig
 from stemvla.data.replay_buffer import make_train_val_buffers
-from stemvla.recipes.common import (
+from stemvla.recipes.evaluate import actor_settings, still_history, with_actor_settings
+from stemvla.recipes.offline_bc import frame_features, make_validation_buffer, resolve_source
+from stemvla.training import (
     RecipeError,
     configure_threads,
     init_distributed,
@@ -42,8 +44,6 @@ from stemvla.recipes.common import (
     read_checkpoint_config,
     resolve_checkpoint,
 )
-from stemvla.recipes.evaluate import actor_settings, still_history, with_actor_settings
-from stemvla.recipes.offline_bc import frame_features, make_validation_buffer, resolve_source
 
 
 def validation_batches(run: str | Path, *, num_batches: int, batch_size: int) -> tuple[Any, list, str]:

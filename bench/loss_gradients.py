@@ -31,8 +31,8 @@ import torch
 import torch.nn.functional as F
 
 from stemvla.configs.train import TrainConfig
-from stemvla.recipes.common import configure_threads, read_checkpoint_config
 from stemvla.recipes.offline_bc import make_loss_module
+from stemvla.training import configure_threads, read_checkpoint_config
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from action_error import validation_batches  # noqa: E402  (a sibling bench script)

@@ -82,11 +82,11 @@ def greedy_error_stats(policy: torch.nn.Module, cfg: RLConfig, *, states: int = 
 def diagnose(cfg: RLConfig, summary: dict) -> dict:
     """:func:`greedy_error_stats` of the starting policy (rebuilt with the run's seed, checked to give
     the run's "before" success) and of the fine-tuned one (its final checkpoint)."""
+    from stemvla import training
     from stemvla.modules.actors import ChainActor
-    from stemvla.recipes import common
     from stemvla.recipes.online_finetune import build_policy, configure_actor, evaluate
 
-    common.seed_everything(cfg.run.seed)
+    training.seed_everything(cfg.run.seed)
     before = build_policy(cfg)
     greedy = before.with_actor(ChainActor(before.actor, x0_clip=cfg.model.flow_x0_clip).greedy())
     again = evaluate(cfg, greedy)["success"]
@@ -94,7 +94,7 @@ def diagnose(cfg: RLConfig, summary: dict) -> dict:
         raise RuntimeError(
             f"rebuilt start policy gives {again}, the run started at {summary['before']['success']}"
         )
-    after = common.load_policy(summary["checkpoint"])
+    after = training.load_policy(summary["checkpoint"])
     configure_actor(after.actor, cfg)
     return {"before": greedy_error_stats(before, cfg), "after": greedy_error_stats(after, cfg)}
 

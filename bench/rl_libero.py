@@ -73,11 +73,11 @@ def _pooled(rows: list[tuple[int, float, float]]) -> str:
 
 
 def run(init_from: str, profile: str, out_dir: str, **overrides: Any) -> dict[str, Any]:
+    from stemvla import training
     from stemvla.configs.rl import rl_config
-    from stemvla.recipes import common
     from stemvla.recipes.online_finetune import train
 
-    bc = common.read_checkpoint_config(init_from)["train"]
+    bc = training.read_checkpoint_config(init_from)["train"]
     over = {
         "model.init_from": init_from,
         "env.task_suite": bc["eval"]["suite"],

@@ -36,19 +36,18 @@ from tensordict.nn import TensorDictModuleBase
 from tqdm.auto import tqdm
 
 from stemvla import keys
+from stemvla._io import atomic_write_text
 from stemvla.configs import cli
 from stemvla.configs.train import ConfigError, EvalConfig, check_eval_config
 from stemvla.envs.suites import SUITE_MAX_STEPS
-from stemvla.recipes.common import (
-    RecipeError,
-    atomic_write_text,
+from stemvla.recipes.common import RecipeError, run_cli
+from stemvla.training import (
     autocast,
     configure_threads,
     load_policy,
     read_checkpoint_config,
     resolve_checkpoint,
     resolve_eval_device,
-    run_cli,
     trained_device,
 )
 

@@ -8,7 +8,7 @@ cosine with 5% warm-up, fp32), then the standard evaluation on the task's 50 fix
 states. Presets and keys: :mod:`stemvla.configs.train` (``quick`` is a smoke run of minutes).
 
 The run directory ``<out_dir>/<run_name>/`` gets ``checkpoints/step_<n>/`` (see
-:mod:`stemvla.recipes.common` for the format; ``BEST``/``LATEST`` pointers), ``logs/scalars/*.csv``
+:mod:`stemvla.training` for the format; ``BEST``/``LATEST`` pointers), ``logs/scalars/*.csv``
 (torchrl ``CSVLogger``; ``log.backend=wandb`` for W&B, offline unless logged in), ``loss.png``,
 ``success.png``, ``eval/results.{json,md}`` and ``eval/videos/*.mp4``.
 
@@ -59,7 +59,8 @@ from stemvla.data.replay_buffer import make_replay_buffer, make_train_val_buffer
 from stemvla.data.stats import load_or_compute_stats
 from stemvla.modules.actors import FlowMatchingActor
 from stemvla.objectives import StemVLALoss, default_action_loss, total_loss
-from stemvla.recipes.common import (
+from stemvla.recipes.ema import WeightEMA
+from stemvla.training import (
     BEST,
     LATEST,
     RNG_FILE,
@@ -103,7 +104,6 @@ from stemvla.recipes.common import (
     stop_on_signal,
     stop_requested_anywhere,
 )
-from stemvla.recipes.ema import WeightEMA
 
 # Keys that name or steer the run rather than what it trains; resume does not report them as changed.
 _RUN_KEYS = ("resume", "run_name", "out_dir", "threads", "device", "log.progress")
@@ -775,8 +775,8 @@ def _periodic_eval(policy: nn.Module, cfg: TrainConfig, run_dir: Path, step: int
 
 def final_eval(cfg: TrainConfig, run_dir: Path, ckpt: Path, step: int, logger: Any) -> dict[str, Any]:
     """Evaluate the selected checkpoint with ``cfg.eval``; prints and writes the success table."""
-    from stemvla.recipes.common import load_policy, resolve_eval_device, trained_device
     from stemvla.recipes.evaluate import evaluate_policy, markdown_table
+    from stemvla.training import load_policy, resolve_eval_device, trained_device
 
     device = resolve_eval_device(cfg.eval.device, trained_device(ckpt))
     policy = load_policy(ckpt, device=device)

@@ -45,13 +45,13 @@ from torchrl.objectives.value import GAE
 from tqdm.auto import tqdm
 
 from stemvla import keys, make_stemvla
+from stemvla import training as common
 from stemvla.configs import cli
 from stemvla.configs.rl import RL_PRESETS, RLConfig, rl_config
 from stemvla.modules.actors import ChainActor, DiTActor, FlowMatchingActor
 from stemvla.modules.critic import ValueHead
 from stemvla.objectives.rl import DenoisingPPOLoss, add_values, group_advantage
 from stemvla.policy import StemVLAConfig
-from stemvla.recipes import common
 from stemvla.recipes.collection import SeededCollection
 from stemvla.recipes.evaluate import wilson_interval
 
@@ -568,7 +568,7 @@ def _update(
 
 
 class _Metrics:
-    """Scalars to the shared recipe logger (torchrl CSV/wandb, :func:`stemvla.recipes.common.make_logger`,
+    """Scalars to the shared recipe logger (torchrl CSV/wandb, :func:`stemvla.training.make_logger`,
     which also logs the full config to W&B) plus a ``metrics.jsonl`` copy in the run dir."""
 
     def __init__(self, run_dir: Path, cfg: RLConfig) -> None:

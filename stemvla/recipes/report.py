@@ -26,9 +26,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from stemvla._io import atomic_write_text
 from stemvla.configs import cli
 from stemvla.configs.cli import ConfigError
-from stemvla.recipes.common import RecipeError, atomic_write_text, run_cli
+from stemvla.recipes.common import RecipeError, run_cli
 from stemvla.recipes.evaluate import PERTURBATIONS, wilson_interval
 
 SUITE_COLUMNS = {

@@ -8,8 +8,8 @@ Example:
 from pathlib import Path
 
 from stemvla.configs.train import train_config
-from stemvla.recipes.common import init_distributed
 from stemvla.recipes.offline_bc import train
+from stemvla.training import init_distributed
 from tests.recipes.test_offline_bc import FAST, write_demo_file
 
 

@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from stemvla import keys
-from stemvla.recipes.common import RecipeError
+from stemvla.training import RecipeError
 from tests._actors import condition_sensitive
 from tests.bench._load import load_bench
 from tests.bench._runs import train_flow_run

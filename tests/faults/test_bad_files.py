@@ -12,12 +12,12 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from stemvla import make_stemvla
+from stemvla import make_stemvla, training
 from stemvla.data.errors import StemVLADataError
 from stemvla.data.lerobot import frame_table_from_lerobot
 from stemvla.data.stats import DatasetStats, FieldStats
-from stemvla.recipes import common, evaluate, generate_demos, offline_bc, online_finetune
-from stemvla.recipes.common import MODEL_FILE, OPTIMIZER_FILE, RNG_FILE, STATS_FILE, TRAINER_FILE
+from stemvla.recipes import evaluate, generate_demos, offline_bc, online_finetune
+from stemvla.training import MODEL_FILE, OPTIMIZER_FILE, RNG_FILE, STATS_FILE, TRAINER_FILE
 
 FAST = [
     "quick", "data.source=synthetic", "final_eval=false", "model.camera_size=32", "log.progress=false",
@@ -27,7 +27,7 @@ FAST = [
 
 def _one_line(main, argv, capsys, code: int = 2) -> str:
     with pytest.raises(SystemExit) as exc:
-        common.run_cli(main, argv)
+        training.run_cli(main, argv)
     assert exc.value.code == code
     err = capsys.readouterr().err.strip()
     assert err.startswith("error: ") and "\n" not in err and "Traceback" not in err, err
@@ -37,7 +37,7 @@ def _one_line(main, argv, capsys, code: int = 2) -> str:
 @pytest.fixture
 def checkpoint(tmp_path: Path) -> Path:
     torch.manual_seed(0)
-    return common.save_checkpoint(tmp_path / "ckpt", make_stemvla("tiny"))
+    return training.save_checkpoint(tmp_path / "ckpt", make_stemvla("tiny"))
 
 
 @pytest.fixture(scope="module")
@@ -50,7 +50,7 @@ def trained_run(tmp_path_factory) -> Path:
 
 def _copy(run: Path, tmp_path: Path) -> tuple[Path, Path]:
     shutil.copytree(run, tmp_path / "runs" / "r")
-    ckpt = common.resolve_checkpoint(tmp_path / "runs" / "r", prefer=common.LATEST)
+    ckpt = training.resolve_checkpoint(tmp_path / "runs" / "r", prefer=training.LATEST)
     return tmp_path / "runs", ckpt
 
 
@@ -229,7 +229,7 @@ def test_generate_demos_bad_values_are_one_error_line(tmp_path, capsys, args, ex
     """One ``error:`` line naming the key; exit status 2."""
     out = tmp_path / "demos"
     with pytest.raises(SystemExit) as exc:
-        common.run_cli(generate_demos.main, [*args, "--out", str(out)])
+        training.run_cli(generate_demos.main, [*args, "--out", str(out)])
     assert exc.value.code == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert "Traceback" not in "\n".join(err) and expected in err[-1] and "error:" in err[-1], err

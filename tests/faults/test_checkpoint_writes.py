@@ -14,9 +14,9 @@ import safetensors.torch
 import torch
 
 import stemvla._io
-from stemvla import make_stemvla
-from stemvla.recipes import common, offline_bc
-from stemvla.recipes.common import BEST, LATEST, MODEL_FILE, RecipeError, save_checkpoint, set_pointer
+from stemvla import make_stemvla, training
+from stemvla.recipes import offline_bc
+from stemvla.training import BEST, LATEST, MODEL_FILE, RecipeError, save_checkpoint, set_pointer
 
 FAST = [
     "quick", "data.source=synthetic", "final_eval=false", "model.camera_size=32", "log.progress=false",
@@ -45,9 +45,9 @@ def _run(tmp_path: Path) -> tuple[Path, Path, torch.nn.Module]:
 
 
 def _intact(run: Path, first: Path, policy: torch.nn.Module) -> None:
-    assert common.resolve_checkpoint(run, prefer=LATEST) == first
-    assert common.resolve_checkpoint(run, prefer=BEST) == first
-    loaded = common.load_policy(run)
+    assert training.resolve_checkpoint(run, prefer=LATEST) == first
+    assert training.resolve_checkpoint(run, prefer=BEST) == first
+    loaded = training.load_policy(run)
     for (name, a), b in zip(policy.state_dict().items(), loaded.state_dict().values()):
         assert torch.equal(a, b), name
     assert not [p.name for p in (run / "checkpoints").iterdir() if p.name.startswith(".")]
@@ -123,11 +123,11 @@ def test_a_run_whose_disk_fills_stops_in_one_line_with_its_last_checkpoint_valid
     monkeypatch.setattr(safetensors.torch, "save_model", fills_on_the_second)
     argv = [*FAST, f"out_dir={tmp_path}", "run_name=r", "optim.max_steps=6", "checkpoint_every=2"]
     with pytest.raises(SystemExit) as exc:
-        common.run_cli(offline_bc.main, argv)
+        training.run_cli(offline_bc.main, argv)
     assert exc.value.code == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("error: ") and "\n" not in err and "No space left on device" in err
     run = tmp_path / "r"
     assert [p.name for p in (run / "checkpoints").iterdir() if p.name.startswith("step")] == ["step_0000002"]
     assert json.loads((run / "checkpoints" / LATEST).read_text())["checkpoint"] == "step_0000002"
-    common.load_policy(run)
+    training.load_policy(run)

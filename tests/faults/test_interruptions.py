@@ -19,8 +19,9 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
-from stemvla.recipes import common, offline_bc
-from stemvla.recipes.common import LATEST, MODEL_FILE, TRAIN_WEIGHTS_FILE, TRAINER_FILE
+from stemvla import training
+from stemvla.recipes import offline_bc
+from stemvla.training import LATEST, MODEL_FILE, TRAIN_WEIGHTS_FILE, TRAINER_FILE
 
 STEPS = 8
 # augmentation, a validation split and EMA: every stream a resume has to put back
@@ -34,7 +35,8 @@ BASE = [
 # inside that optimizer step; with $SLOW, sleeps that long in each step (time to send a signal).
 WRAPPER = """
 import atexit, os, signal, sys, time, torch
-from stemvla.recipes import common, offline_bc
+from stemvla import training
+from stemvla.recipes import offline_bc
 count, kill_at, slow = [0], int(os.environ.get("KILL_AT", 0)), float(os.environ.get("SLOW", 0))
 step = torch.optim.AdamW.step
 def counted(self, *a, **k):
@@ -46,7 +48,7 @@ def counted(self, *a, **k):
     return out
 torch.optim.AdamW.step = counted
 atexit.register(lambda: open(os.environ["COUNT_FILE"], "w").write(str(count[0])))
-common.run_cli(offline_bc.main, sys.argv[1:])
+training.run_cli(offline_bc.main, sys.argv[1:])
 """
 
 
@@ -95,7 +97,7 @@ def test_kill_9_then_resume_ends_bitwise_equal_to_an_uninterrupted_run(tmp_path,
     latest = json.loads((tmp_path / "k" / "checkpoints" / LATEST).read_text())
     assert kill_at - every <= latest["step"] < kill_at  # at most one checkpoint interval lost
     offline_bc.main([f"out_dir={tmp_path}", "run_name=k", "resume=true"])
-    resumed = common.resolve_checkpoint(tmp_path / "k", prefer=LATEST)
+    resumed = training.resolve_checkpoint(tmp_path / "k", prefer=LATEST)
     assert json.loads((resumed / TRAINER_FILE).read_text())["step"] == STEPS
     _assert_bitwise(resumed, reference / f"step_{STEPS:07d}")
 
@@ -115,26 +117,28 @@ def test_a_signal_stops_at_a_step_boundary_with_a_consistent_checkpoint(tmp_path
     last = err.strip().splitlines()[-1]
     assert f"stopped by {signal.Signals(sig).name}" in last and "resume=true run_name=s" in last, last
     applied = int((tmp_path / "count").read_text())
-    ckpt = common.resolve_checkpoint(tmp_path / "s", prefer=LATEST)
+    ckpt = training.resolve_checkpoint(tmp_path / "s", prefer=LATEST)
     step = json.loads((ckpt / TRAINER_FILE).read_text())["step"]
     assert step == applied and 0 < step < STEPS
     _assert_bitwise(ckpt, reference / f"step_{step:07d}")
     offline_bc.main([f"out_dir={tmp_path}", "run_name=s", "resume=true"])
-    _assert_bitwise(common.resolve_checkpoint(tmp_path / "s", prefer=LATEST), reference / f"step_{STEPS:07d}")
+    _assert_bitwise(
+        training.resolve_checkpoint(tmp_path / "s", prefer=LATEST), reference / f"step_{STEPS:07d}"
+    )
 
 
 def test_stop_requested_exits_with_the_signal_code_and_one_line(capsys) -> None:
     def stopped(argv):
-        raise common.StopRequested("[x] stopped by SIGTERM at step 3/8; saved y; resume with: z", "SIGTERM")
+        raise training.StopRequested("[x] stopped by SIGTERM at step 3/8; saved y; resume with: z", "SIGTERM")
 
     with pytest.raises(SystemExit) as exc:
-        common.run_cli(stopped, [])
+        training.run_cli(stopped, [])
     assert exc.value.code == 143
     assert capsys.readouterr().err.strip().splitlines() == [
         "[x] stopped by SIGTERM at step 3/8; saved y; resume with: z"
     ]
     before = signal.getsignal(signal.SIGINT)  # Python's, or one a library installed earlier (torchrl)
-    with common.stop_on_signal("t") as stop:
+    with training.stop_on_signal("t") as stop:
         os.kill(os.getpid(), signal.SIGINT)  # handled: a request, not a KeyboardInterrupt
         assert stop.requested and stop.signal_name == "SIGINT"
         with pytest.raises(KeyboardInterrupt):
@@ -162,19 +166,19 @@ def test_online_finetune_stops_between_iterations_with_a_consistent_checkpoint(
     in one line, and the resumed run ends bitwise where the uninterrupted one does."""
     from stemvla.recipes import online_finetune
 
-    monkeypatch.setattr(common, "prune_checkpoints", lambda *a, **k: None)
+    monkeypatch.setattr(training, "prune_checkpoints", lambda *a, **k: None)
     online_finetune.train(_rl_cfg(tmp_path, "ref"))
 
     def signal_in_iteration_2(row):
         if row["iteration"] == 2:
             os.kill(os.getpid(), sig)
 
-    with pytest.raises(common.StopRequested) as exc:
+    with pytest.raises(training.StopRequested) as exc:
         online_finetune.train(_rl_cfg(tmp_path, "s"), log_fn=signal_in_iteration_2)
     assert exc.value.exit_code == 128 + sig and "\n" not in str(exc.value)
     assert f"stopped by {signal.Signals(sig).name} at iteration 2/4" in str(exc.value)
     assert "run.resume=true run.run_name=s" in str(exc.value)
-    ckpt = common.resolve_checkpoint(tmp_path / "s", prefer=LATEST)
+    ckpt = training.resolve_checkpoint(tmp_path / "s", prefer=LATEST)
     assert json.loads((ckpt / TRAINER_FILE).read_text())["iteration"] == 2
     ref = tmp_path / "ref" / "checkpoints" / "step_000002"
     a, b = load_file(str(ckpt / MODEL_FILE)), load_file(str(ref / MODEL_FILE))
@@ -187,7 +191,7 @@ def test_online_finetune_stops_between_iterations_with_a_consistent_checkpoint(
         assert torch.equal(rl_a["opt_actor"]["state"][k]["exp_avg"], s["exp_avg"])
     out = online_finetune.train(_rl_cfg(tmp_path, "s", **{"run.resume": True}))
     assert out["iterations"] == 4
-    got = _rl_weights(common.resolve_checkpoint(tmp_path / "s", prefer=LATEST))
+    got = _rl_weights(training.resolve_checkpoint(tmp_path / "s", prefer=LATEST))
     want = _rl_weights(tmp_path / "ref" / "checkpoints" / "step_000004")
     assert all(torch.equal(got[k], want[k]) for k in want)
 
@@ -195,7 +199,8 @@ def test_online_finetune_stops_between_iterations_with_a_consistent_checkpoint(
 # Runs online_finetune's CLI; SIGKILLs itself inside the $KILL_AT-th PPO update (1-based).
 RL_WRAPPER = """
 import os, signal, sys
-from stemvla.recipes import common, online_finetune
+from stemvla import training
+from stemvla.recipes import online_finetune
 count, kill_at, update = [0], int(os.environ["KILL_AT"]), online_finetune._update
 def counted(*a, **k):
     count[0] += 1
@@ -203,7 +208,7 @@ def counted(*a, **k):
         os.kill(os.getpid(), signal.SIGKILL)
     return update(*a, **k)
 online_finetune._update = counted
-common.run_cli(online_finetune.main, sys.argv[1:])
+training.run_cli(online_finetune.main, sys.argv[1:])
 """
 
 
@@ -256,8 +261,8 @@ def test_online_finetune_kill_9_then_resume_ends_bitwise_equal_to_an_uninterrupt
         _rl_cfg(tmp_path, "k", **{"train.iterations": iterations, "run.resume": True})
     )
     assert summary["iterations"] == iterations
-    got = _rl_weights(common.resolve_checkpoint(tmp_path / "k", prefer=LATEST))
-    want = _rl_weights(common.resolve_checkpoint(tmp_path / "ref", prefer=LATEST))
+    got = _rl_weights(training.resolve_checkpoint(tmp_path / "k", prefer=LATEST))
+    want = _rl_weights(training.resolve_checkpoint(tmp_path / "ref", prefer=LATEST))
     assert got.keys() == want.keys()
     differ = [k for k in want if not torch.equal(got[k], want[k])]
     assert not differ, f"{len(differ)} of {len(want)} tensors differ, e.g. {differ[:3]}"
@@ -267,7 +272,8 @@ def test_online_finetune_kill_9_then_resume_ends_bitwise_equal_to_an_uninterrupt
 # One torchrun rank of offline_bc: writes its pid at start, its optimizer steps and exit status at exit.
 DDP_WRAPPER = """
 import os, sys, time, torch
-from stemvla.recipes import common, offline_bc
+from stemvla import training
+from stemvla.recipes import offline_bc
 out, rank, count = sys.argv[1], os.environ["RANK"], [0]
 step = torch.optim.AdamW.step
 def counted(self, *a, **k):
@@ -278,7 +284,7 @@ def counted(self, *a, **k):
 torch.optim.AdamW.step = counted
 open(f"{out}/pid{rank}", "w").write(str(os.getpid()))
 try:
-    common.run_cli(offline_bc.main, sys.argv[2:])
+    training.run_cli(offline_bc.main, sys.argv[2:])
 except SystemExit as exc:
     open(f"{out}/exit{rank}", "w").write(f"{exc.code} {count[0]}")
     raise
@@ -319,6 +325,6 @@ def test_sigterm_to_both_torchrun_ranks_stops_them_at_one_step_with_one_checkpoi
     assert [c[0] for c in codes] == ["143", "143"], err[-3000:]
     assert codes[0][1] == codes[1][1], codes  # the stop request is all-reduced: the same last step
     assert proc.returncode != 0
-    ckpt = common.resolve_checkpoint(tmp_path / "ddp", prefer=LATEST)
+    ckpt = training.resolve_checkpoint(tmp_path / "ddp", prefer=LATEST)
     assert json.loads((ckpt / TRAINER_FILE).read_text())["step"] == int(codes[0][1])
     assert json.loads(latest.read_text())["step"] == int(codes[0][1])

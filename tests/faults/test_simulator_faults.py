@@ -21,7 +21,7 @@ import stemvla.envs.libero
 from stemvla import make_stemvla
 from stemvla.configs.train import EvalConfig
 from stemvla.recipes import evaluate
-from stemvla.recipes.common import RecipeError, save_checkpoint
+from stemvla.training import RecipeError, resolve_checkpoint, save_checkpoint
 
 ARGS = ["max_steps=5", "replan_every=2", "num_videos=0", "amp=false", "render_mode=lowpoly", "settle_steps=2"]
 UNSTABLE = "MuJoCo Warning: Nan, Inf or huge value in QACC at DOF 0. The simulation is unstable."
@@ -193,7 +193,7 @@ def test_a_collector_worker_killed_during_online_finetune_is_rebuilt_and_the_run
     assert (
         fault["iteration"] == 1 and fault["episodes"] == 8 and "worker 0 (exit code -9)" in fault["reason"]
     ), fault
-    ckpt = online_finetune.common.resolve_checkpoint(tmp_path / "w", prefer="LATEST")
+    ckpt = resolve_checkpoint(tmp_path / "w", prefer="LATEST")
     trainer = json.loads((ckpt / "trainer_state.json").read_text())
     assert trainer["history"]["faulted_episodes"] == 8
     assert rows[1]["train/ratio_dev"] < 1e-4  # the rebuilt workers collected with the current weights

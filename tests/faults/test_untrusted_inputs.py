@@ -48,7 +48,7 @@ def _where(path: Path, node: ast.AST) -> str:
 
 
 def test_the_scan_sees_the_package() -> None:
-    assert len(SOURCES) > 40 and ROOT / "stemvla" / "recipes" / "common.py" in SOURCES
+    assert len(SOURCES) > 40 and ROOT / "stemvla" / "training" / "checkpoint.py" in SOURCES
 
 
 def test_every_torch_load_is_weights_only() -> None:

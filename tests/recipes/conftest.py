@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from stemvla import make_stemvla
-from stemvla.recipes.common import save_checkpoint
+from stemvla.training import save_checkpoint
 
 
 @pytest.fixture

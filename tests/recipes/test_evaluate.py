@@ -147,7 +147,9 @@ def test_parallel_envs_run_each_worker_through_its_own_init_states(
 
 
 def test_instruction_modes_and_perturbations_are_checked_in_one_line() -> None:
-    with pytest.raises(ConfigError, match=r"instruction='swap'.*expected one of \('own', 'swapped', 'blank'\)"):
+    with pytest.raises(
+        ConfigError, match=r"instruction='swap'.*expected one of \('own', 'swapped', 'blank'\)"
+    ):
         evaluate.check_protocol(EvalConfig(instruction="swap"))
     with pytest.raises(ConfigError, match=r"perturbation='position'.*'swap', 'lan', 'object', 'task'"):
         evaluate.check_protocol(EvalConfig(perturbation="position"))
@@ -177,7 +179,11 @@ def test_task_protocol_swaps_cyclically_blanks_and_reads_libero_pro_instructions
     swapped = EvalConfig(suite="libero_goal", tasks=(1, 7, 8), instruction="swapped")
     got = [evaluate.task_protocol(swapped, t) for t in (1, 7, 8)]
     assert [p.init_states_task for p in got] == [7, 8, 1]
-    assert [p.instruction for p in got] == ["put the bowl on the stove", "turn on the stove", "put the bowl on the plate"]
+    assert [p.instruction for p in got] == [
+        "put the bowl on the stove",
+        "turn on the stove",
+        "put the bowl on the plate",
+    ]
     blank = evaluate.task_protocol(EvalConfig(suite="libero_goal", instruction="blank"), 1)
     assert blank.instruction == "" and blank.init_states_task == 1
     # LIBERO-PRO keeps a changed task's instruction in its BDDL only (the registry's is the old one)
@@ -188,8 +194,17 @@ def test_task_protocol_swaps_cyclically_blanks_and_reads_libero_pro_instructions
 
 
 @pytest.mark.libero
-def test_swapped_instructions_and_a_libero_pro_suite_run_in_libero(tmp_path: Path, tiny_checkpoint: Path) -> None:
-    args = ["suite=libero_goal", "tasks=(1,7)", "num_episodes=1", "max_steps=3", "replan_every=2", "num_videos=0"]
+def test_swapped_instructions_and_a_libero_pro_suite_run_in_libero(
+    tmp_path: Path, tiny_checkpoint: Path
+) -> None:
+    args = [
+        "suite=libero_goal",
+        "tasks=(1,7)",
+        "num_episodes=1",
+        "max_steps=3",
+        "replan_every=2",
+        "num_videos=0",
+    ]
     out = tmp_path / "swapped"
     assert evaluate.main([str(tiny_checkpoint), *args, "instruction=swapped", f"out_dir={out}"]) == 0
     summary = json.loads((out / "results.json").read_text())
@@ -208,7 +223,7 @@ def test_swapped_instructions_and_a_libero_pro_suite_run_in_libero(tmp_path: Pat
 def test_videos_show_both_cameras_larger_than_the_policy_sees(tmp_path: Path, tiny_checkpoint: Path) -> None:
     import imageio.v3 as iio
 
-    from stemvla.recipes.common import load_policy
+    from stemvla.training import load_policy
 
     size = load_policy(tiny_checkpoint).config.camera_size
     args = ["num_episodes=2", "max_steps=4", "replan_every=2", "num_videos=1", "video_size=256"]
@@ -221,31 +236,3 @@ def test_videos_show_both_cameras_larger_than_the_policy_sees(tmp_path: Path, ti
     assert frames.shape[2] >= 512 and frames.shape[1] >= 256  # agentview | wrist, 256 px each
     assert len(frames) == 1 + 4 + 20 - 1  # reset frame + 4 steps, the last held 1 s at 20 fps
     assert size < 256 and load_policy(tiny_checkpoint).config.camera_size == size  # the policy's own size
-
-
-def test_eval_device_defaults_to_the_training_device_when_available(monkeypatch, tmp_path: Path) -> None:
-    import torch
-
-    from stemvla import make_stemvla
-    from stemvla.recipes.common import RecipeError, resolve_eval_device, save_checkpoint, trained_device
-
-    assert EvalConfig().device == "auto"
-    cpu = torch.device("cpu")
-    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
-    assert resolve_eval_device("auto", "cuda:0") == cpu  # trained on a GPU, evaluated where there is none
-    assert resolve_eval_device("auto", None) == cpu and resolve_eval_device("auto", "auto") == cpu
-    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
-    monkeypatch.setattr(torch.cuda, "device_count", lambda: 2)
-    assert resolve_eval_device("auto", "cuda:1") == torch.device("cuda", 1)
-    assert resolve_eval_device("auto", "cuda:5") == torch.device("cuda", 0)  # that GPU is not here
-    assert resolve_eval_device("auto", "cpu") == cpu  # trained on the CPU: stays there
-    assert resolve_eval_device("cpu", "cuda:0") == cpu  # explicit wins
-    assert resolve_eval_device("cuda:1") == torch.device("cuda", 1)
-    with pytest.raises(RecipeError, match=r"eval.device='gpu': expected 'auto', 'cpu', 'cuda'"):
-        resolve_eval_device("gpu")
-    # what the checkpoint recorded: trainer_state.json's device, else the train config's setting
-    recorded = save_checkpoint(tmp_path / "a", make_stemvla("tiny"), trainer_state={"device": "cuda:0"})
-    assert trained_device(recorded) == "cuda:0"
-    setting = save_checkpoint(tmp_path / "b", make_stemvla("tiny"), train_config={"device": "cpu"})
-    assert trained_device(setting) == "cpu"
-    assert trained_device(save_checkpoint(tmp_path / "c", make_stemvla("tiny"))) is None

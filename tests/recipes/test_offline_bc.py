@@ -1,4 +1,4 @@
-"""Offline BC recipe: config CLI, checkpoint format and round trip, end-to-end training, resume, bad input."""
+"""Offline BC recipe: config CLI, end-to-end training and resume, bad input, suite presets."""
 
 from __future__ import annotations
 
@@ -11,27 +11,18 @@ import pytest
 import torch
 
 import stemvla
-from stemvla import keys, make_stemvla
+from stemvla import make_stemvla
 from stemvla.configs.train import ConfigError, TrainConfig, parse_overrides, train_config
-from stemvla.data.stats import DatasetStats, FieldStats
 from stemvla.recipes import offline_bc
-from stemvla.recipes.common import (
-    CONFIG_FILE,
+from stemvla.training import (
     MODEL_FILE,
-    OPTIMIZER_FILE,
     RNG_FILE,
-    STATS_FILE,
     TRAIN_WEIGHTS_FILE,
     TRAINER_FILE,
-    RecipeError,
-    fused_adamw_ok,
-    load_policy,
-    make_normalizers,
     run_cli,
     save_checkpoint,
     set_pointer,
 )
-from stemvla.synthetic import synthetic_batch
 
 FAST = ["final_eval=false", "model.camera_size=32", "log.progress=false", "data.cache_features=false"]
 
@@ -62,13 +53,6 @@ def write_demo_file(path: Path, lengths=(14, 12, 13, 12), size: int = 32) -> Pat
 def demo_dir(tmp_path: Path) -> Path:
     write_demo_file(tmp_path / "data" / "pick_up_the_bowl_demo.hdf5")
     return tmp_path / "data"
-
-
-def _stats() -> DatasetStats:
-    x = torch.linspace(-1, 1, 20)[:, None]
-    action = FieldStats.compute(torch.cat([x.repeat(1, 6) * 0.5, x.sign()], dim=1))
-    state = FieldStats.compute(torch.randn(20, 8, generator=torch.Generator().manual_seed(0)))
-    return DatasetStats(action=action, state=state, num_frames=20, data_fingerprint="test")
 
 
 def _cli_error(main, argv, capsys) -> str:
@@ -147,44 +131,6 @@ def test_unknown_key_and_bad_value_are_one_line(capsys) -> None:
     assert "nope" in err
 
 
-# ------------------------------------------------------------------------------------------------ checkpoints
-def test_checkpoint_round_trip_same_actions(tmp_path: Path) -> None:
-    torch.manual_seed(0)
-    policy = make_stemvla("tiny")
-    stats = _stats()
-    policy.set_normalizers(*make_normalizers(stats))
-    opt = torch.optim.AdamW(policy.parameters(), lr=1e-3)
-    ckpt = save_checkpoint(
-        tmp_path / "ckpt", policy, train_config=train_config("quick"), stats=stats, optimizer=opt,
-        trainer_state={"step": 3},
-    )  # fmt: skip
-    for name in (MODEL_FILE, CONFIG_FILE, STATS_FILE, OPTIMIZER_FILE, TRAINER_FILE):
-        assert (ckpt / name).is_file(), name
-    assert not list(tmp_path.glob(".tmp-*"))
-    assert set(torch.load(ckpt / OPTIMIZER_FILE, weights_only=True)) == {"optimizer", "scheduler"}
-    loaded = load_policy(ckpt)
-    td = synthetic_batch(policy.config, batch_size=2)
-    policy.eval()
-    a = policy(td.clone(), seed=7)[keys.ACTION_CHUNK]
-    b = loaded(td.clone(), seed=7)[keys.ACTION_CHUNK]
-    assert torch.equal(a, b)
-    assert torch.equal(loaded.action_normalizer.scale, policy.action_normalizer.scale)
-    # overwrite in place (atomic replace of an existing checkpoint)
-    save_checkpoint(ckpt, policy, trainer_state={"step": 4})
-    assert json.loads((ckpt / TRAINER_FILE).read_text())["step"] == 4
-
-
-def test_checkpoint_of_another_preset_is_one_line(tmp_path: Path) -> None:
-    ckpt = save_checkpoint(tmp_path / "tiny", make_stemvla("tiny"))
-    small = make_stemvla("small", device="meta").config.to_dict()
-    with pytest.raises(RecipeError) as exc:
-        load_policy(ckpt, expect_model=small)
-    text = str(exc.value)
-    assert "'tiny'" in text and "'small'" in text and "hidden_size: 32 vs 128" in text and "\n" not in text
-    with pytest.raises(RecipeError, match="checkpoint not found"):
-        load_policy(tmp_path / "nothing")
-
-
 # ------------------------------------------------------------------------------------------------ end to end
 def test_end_to_end_writes_run_dir_then_resumes(demo_dir: Path, tmp_path: Path, capsys) -> None:
     runs = tmp_path / "runs"
@@ -208,7 +154,9 @@ def test_end_to_end_writes_run_dir_then_resumes(demo_dir: Path, tmp_path: Path, 
     state = json.loads((run / "checkpoints" / latest / TRAINER_FILE).read_text())
     assert state["step"] == 4
     rng = torch.load(run / "checkpoints" / latest / RNG_FILE, weights_only=True)
-    assert {"python", "numpy", "torch_cpu"} <= set(rng["global"]) and {"sampler", "augment"} <= set(rng["streams"])
+    assert {"python", "numpy", "torch_cpu"} <= set(rng["global"]) and {"sampler", "augment"} <= set(
+        rng["streams"]
+    )
     summary = json.loads((run / "summary.json").read_text())  # provenance: which data, which code
     assert len(summary["data"]["fingerprint"]) >= 16 and summary["data"]["train_frames"] > 0
     assert summary["data"]["train_episodes"] < summary["data"]["episodes"]  # val_fraction=0.25
@@ -307,40 +255,30 @@ def test_bad_data_sources_are_one_line(tmp_path: Path, capsys) -> None:
     assert "has no checkpoint" in err
 
 
-def test_busy_cores_sees_a_spinning_process() -> None:
-    import subprocess
-    import sys
-    import time
-
-    from stemvla.recipes.common import busy_cores
-
-    spinner = subprocess.Popen([sys.executable, "-c", "while True: pass"])
-    try:
-        time.sleep(0.3)
-        assert busy_cores(0.5) >= 0.7  # one core spins (plus whatever else runs)
-    finally:
-        spinner.kill()
-        spinner.wait()
-
-
 def test_optimizer_is_the_fused_two_group_adamw():
     policy = make_stemvla("tiny")
     opt = offline_bc.make_optimizer(policy, train_config("quick"))
     assert opt.defaults["fused"] is True
     assert [g["name"] for g in opt.param_groups] == ["backbone", "action_head"]
-    assert not fused_adamw_ok([torch.zeros(2, device="meta", requires_grad=True)])
-    assert not fused_adamw_ok([])
 
 
 def test_suite_presets_train_one_policy_on_every_task_of_a_suite() -> None:
-    for name, suite in {"spatial": "libero_spatial", "object": "libero_object", "goal": "libero_goal"}.items():
+    for name, suite in {
+        "spatial": "libero_spatial",
+        "object": "libero_object",
+        "goal": "libero_goal",
+    }.items():
         cfg = train_config(f"{name}-suite")
         assert (cfg.data.suite, cfg.eval.suite) == (suite, suite)
         assert cfg.data.tasks == cfg.eval.tasks == tuple(range(10))
         assert cfg.eval.num_episodes == 50 and cfg.model == "small" and cfg.preset == f"{name}-suite"
     long = train_config("long-suite")
-    assert long.data.suite == "libero_10" and long.optim.max_steps > train_config("goal-suite").optim.max_steps
-    assert offline_bc.demo_dir(train_config("goal-suite"), 128).name == "libero_goal-n50-128px-lowpoly-noise0.2"
+    assert (
+        long.data.suite == "libero_10" and long.optim.max_steps > train_config("goal-suite").optim.max_steps
+    )
+    assert (
+        offline_bc.demo_dir(train_config("goal-suite"), 128).name == "libero_goal-n50-128px-lowpoly-noise0.2"
+    )
 
 
 @pytest.mark.libero

@@ -11,10 +11,9 @@ import warnings
 import pytest
 import torch
 
-from stemvla import keys, make_stemvla
+from stemvla import keys, make_stemvla, training
 from stemvla.configs.cli import ConfigError
 from stemvla.configs.rl import rl_config
-from stemvla.recipes import common
 from stemvla.recipes.online_finetune import (
     DECISION_COUNT,
     ENV_STEPS,
@@ -102,7 +101,7 @@ class TestConfigAndCli:
         from stemvla.recipes.online_finetune import main
 
         with pytest.raises(SystemExit) as exc:
-            common.run_cli(main, ["quick", "env.kind=mujoco", f"run.out_dir={tmp_path}"])
+            training.run_cli(main, ["quick", "env.kind=mujoco", f"run.out_dir={tmp_path}"])
         assert exc.value.code == 2
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and err[0].startswith("error: online_finetune: env.kind")
@@ -117,7 +116,7 @@ class TestConfigAndCli:
 
         bc = train_config("default")
         bc.eval.render_mode = "fast"  # a run made before the default became lowpoly
-        ckpt = common.save_checkpoint(tmp_path / "ckpt", make_stemvla("tiny"), train_config=bc)
+        ckpt = training.save_checkpoint(tmp_path / "ckpt", make_stemvla("tiny"), train_config=bc)
         hits = {}
         for mode in ("lowpoly", "fast"):
             cfg = rl_config("libero", **{"model.init_from": str(ckpt), "env.render_mode": mode})
@@ -161,16 +160,16 @@ class TestToyRun:
         assert summary["iterations"] == 2 and len(rows) == 2
         assert {"before", "after"} <= set(summary) and 0 <= summary["after"]["success"] <= 1
         assert float(rows[0]["train/ratio"]) == 1.0  # first update: on-policy, ratio exactly 1
-        ckpt = common.resolve_checkpoint(run, prefer=common.LATEST)
-        assert (ckpt / "rl_state.pt").is_file() and (ckpt / common.MODEL_FILE).is_file()
+        ckpt = training.resolve_checkpoint(run, prefer=training.LATEST)
+        assert (ckpt / "rl_state.pt").is_file() and (ckpt / training.MODEL_FILE).is_file()
         assert json.loads((run / "summary.json").read_text())["iterations"] == 2
         # an online_finetune checkpoint loads like an offline_bc one (evaluate / init_from)
-        assert type(common.load_policy(ckpt)).__name__ == "StemVLAPolicy"
+        assert type(training.load_policy(ckpt)).__name__ == "StemVLAPolicy"
         # resume continues from the LATEST iteration, with the run's saved config and the new
         # iteration count on top
         cfg2 = parse_args([f"run.out_dir={tmp_path}", "run.resume=true", "train.iterations=3"])
         assert cfg2 == _tiny_cfg(tmp_path, **{"train.iterations": 3, "run.resume": True})
-        with pytest.raises(common.RecipeError, match="preset 'quick', not 'toy'"):
+        with pytest.raises(training.RecipeError, match="preset 'quick', not 'toy'"):
             parse_args(["toy", f"run.out_dir={tmp_path}", "run.resume=true"])
         capsys.readouterr()
         out = train(cfg2)
@@ -187,17 +186,17 @@ class TestToyRun:
         monkeypatch.setenv("WANDB_SILENT", "true")
         monkeypatch.setenv("WANDB_DIR", str(tmp_path / "wandb-home"))
         seen = []
-        make = common.make_logger
+        make = training.make_logger
 
         def recording(*args, **kwargs):
             seen.append(make(*args, **kwargs))
             return seen[-1]
 
-        monkeypatch.setattr(common, "make_logger", recording)
+        monkeypatch.setattr(training, "make_logger", recording)
         over = {"run.log": "wandb", "run.wandb_mode": "offline", "train.iterations": 1, "eval.every": 0}
         train(_tiny_cfg(tmp_path, **over))
         run = tmp_path / "t"
-        run_id = (run / common.WANDB_RUN_ID_FILE).read_text().strip()
+        run_id = (run / training.WANDB_RUN_ID_FILE).read_text().strip()
         first = seen[0].loggers[1].experiment
         assert first.id == run_id
         assert first.config["train"]["iterations"] == 1 and first.config["run"]["wandb_mode"] == "offline"
@@ -212,12 +211,12 @@ class TestToyRun:
         assert type(seen[2]).__name__ == "CSVLogger"
         assert (
             not (tmp_path / "off" / "wandb").exists()
-            and not (tmp_path / "off" / common.WANDB_RUN_ID_FILE).exists()
+            and not (tmp_path / "off" / training.WANDB_RUN_ID_FILE).exists()
         )
         from stemvla.recipes.online_finetune import main
 
         with pytest.raises(SystemExit) as exc:
-            common.run_cli(
+            training.run_cli(
                 main, ["quick", "run.wandb_mode=off", f"run.out_dir={tmp_path}", "run.run_name=bad"]
             )
         assert exc.value.code == 2 and not (tmp_path / "bad").exists()  # refused before the run dir is made
@@ -320,7 +319,7 @@ class TestDecisions:
             rl_config("quick", **{"env.reward": "dense"})
         bad = rl_config("quick")
         bad.env.reward = "dense"  # set in code, past the typed overrides: the env factory refuses it
-        with pytest.raises(common.RecipeError, match="env.reward"):
+        with pytest.raises(training.RecipeError, match="env.reward"):
             make_env_factory(bad, batch=2)()
 
     def test_a_decision_runs_the_executed_prefix_and_the_limit_counts_decisions(self):
@@ -345,7 +344,7 @@ class TestDecisions:
             "libero", **{"env.eval_init_states": 5, "eval.episodes": 6, "run.out_dir": str(tmp_path)}
         )
         with pytest.raises(
-            common.RecipeError, match="6 episodes asked on the 'eval' init states, which are only 5"
+            training.RecipeError, match="6 episodes asked on the 'eval' init states, which are only 5"
         ):
             train(cfg)
         assert not any(tmp_path.iterdir())  # refused before the run directory was made
