@@ -1,7 +1,8 @@
 """The package's layering: the blocks are a leaf, and ``import stemvla`` stays light.
 
 ``stemvla.modules`` may import ``stemvla.keys``, ``stemvla._checks``, torch, tensordict and
-transformers, nothing else of StemVLA; the policy, data, env, loss and recipe layers sit above it.
+transformers, nothing else of StemVLA; the policy, data, env, loss, training and recipe layers sit
+above it. ``stemvla.training`` (run helpers for the recipes) never imports the recipes.
 """
 
 from __future__ import annotations
@@ -26,6 +27,7 @@ ABOVE_THE_BLOCKS = (
     "stemvla.envs",
     "stemvla.objectives",
     "stemvla.recipes",
+    "stemvla.training",
     "stemvla.configs",
     "stemvla.policy",
     "stemvla.normalize",
@@ -158,6 +160,31 @@ def _stemvla_imports(path: Path) -> list[tuple[int, str]]:
             elif node.module and node.module.split(".")[0] == "stemvla":
                 found.append((node.lineno, node.module))
     return found
+
+
+def test_import_stemvla_training_loads_no_simulator_nor_recipe():
+    proc = _run(
+        """
+        import json, sys
+        import stemvla.training
+        heavy = sorted(m for m in sys.modules if m.split(".")[0] in ("h5py", "mujoco", "robosuite", "libero"))
+        layers = sorted(m for m in sys.modules if m.startswith(("stemvla.data", "stemvla.envs", "stemvla.recipes")))
+        print(json.dumps({"heavy": heavy, "layers": layers}))
+        """
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    out = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert out == {"heavy": [], "layers": []}
+
+
+def test_training_never_imports_the_recipes():
+    bad = [
+        f"{path.name}:{line}: {module}"
+        for path in sorted((ROOT / "stemvla" / "training").glob("*.py"))
+        for line, module in _stemvla_imports(path)
+        if module == "stemvla.recipes" or module.startswith("stemvla.recipes.")
+    ]
+    assert not bad, "stemvla.training sits below the recipes; it imports " + ", ".join(bad)
 
 
 def test_modules_import_only_keys_checks_and_each_other():
