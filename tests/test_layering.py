@@ -163,8 +163,8 @@ def _stemvla_imports(path: Path) -> list[tuple[int, str]]:
 def test_modules_import_only_keys_checks_and_each_other():
     allowed = ("stemvla.keys", "stemvla._checks", "stemvla.modules")
     bad = [
-        f"{path.name}:{line}: {module}"
-        for path in sorted(MODULES.glob("*.py"))
+        f"{path.relative_to(MODULES)}:{line}: {module}"
+        for path in sorted(MODULES.rglob("*.py"))
         for line, module in _stemvla_imports(path)
         if not any(module == a or module.startswith(a + ".") for a in allowed)
     ]
@@ -172,7 +172,7 @@ def test_modules_import_only_keys_checks_and_each_other():
 
 
 def test_chain_actor_uses_only_the_actors_public_api():
-    tree = ast.parse((MODULES / "actors.py").read_text())
+    tree = ast.parse((MODULES / "actors" / "chain.py").read_text())
     chain = next(n for n in tree.body if isinstance(n, ast.ClassDef) and n.name == "ChainActor")
     private = [
         f"line {n.lineno}: {ast.unparse(n)}"

@@ -37,7 +37,7 @@ from torchrl.objectives.common import LossModule
 
 from stemvla import keys as K
 from stemvla._checks import StemVLAInputError, check_tensor
-from stemvla.modules.actors import DiTActor, FlowMatchingActor, _ChunkActor
+from stemvla.modules.actors import ChunkActor, DiTActor, FlowMatchingActor
 
 __all__ = ["DiffusionActionLoss", "FlowMatchingActionLoss", "default_action_loss", "hold_last_valid"]
 
@@ -87,14 +87,14 @@ class _ChunkActionLoss(LossModule):
     tensor_keys: _AcceptedKeys
     default_keys = _AcceptedKeys
     out_keys = ["loss_action"]
-    _actor_type: type = _ChunkActor
+    _actor_type: type = ChunkActor
 
-    actor_network: _ChunkActor
+    actor_network: ChunkActor
     actor_network_params: TensorDictParams
     target_actor_network_params: TensorDictParams
 
     def __init__(
-        self, actor_network: _ChunkActor, *, repeated_diffusion_steps: int = 1, reduction: str = "mean"
+        self, actor_network: ChunkActor, *, repeated_diffusion_steps: int = 1, reduction: str = "mean"
     ) -> None:
         if not isinstance(actor_network, self._actor_type):
             raise TypeError(

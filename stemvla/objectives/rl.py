@@ -55,7 +55,7 @@ from torchrl.objectives.common import LossModule
 
 from stemvla import keys as K
 from stemvla._checks import StemVLAInputError, check_tensor
-from stemvla.modules.actors import ChainActor, _ChunkActor, gaussian_log_prob  # ChainActor: re-exported
+from stemvla.modules.actors import ChainActor, ChunkActor, gaussian_log_prob  # ChainActor: re-exported
 
 __all__ = [
     "ChainActor",
@@ -267,7 +267,7 @@ class DenoisingPPOLoss(LossModule):
         actor = policy.actor
         if isinstance(actor, ChainActor):
             actor = actor.actor
-        if not isinstance(actor, _ChunkActor):
+        if not isinstance(actor, ChunkActor):
             raise TypeError(f"DenoisingPPOLoss needs a DiT or flow actor, got {type(actor).__name__}")
         total = actor.num_inference_steps
         self.ft_steps = total if ft_steps is None else int(ft_steps)
