@@ -49,17 +49,31 @@ NestedKey = str | tuple[str, ...]
 
 @dataclass
 class StemBackboneConfig:
-    """Sizes of the GPT-2 backbone and its learnable queries."""
+    """Sizes of the GPT-2 backbone and its learnable queries.
+
+    Attributes:
+        hidden_size: token width ``D`` of the backbone (every input token has it).
+        num_layers: number of GPT-2 transformer layers.
+        num_heads: attention heads per GPT-2 layer.
+        num_geometry_queries: learnable ``<spatial-geometric>`` queries, read by the foresight heads.
+        num_action_queries: learnable ``<action>`` queries, read by the actor.
+        history_tokens_per_frame: VideoFormer latents per history frame (``q``); the causal mask
+            groups the history tokens by frame with it.
+        max_positions: size of GPT-2's position table, the longest token sequence.
+        dropout: dropout of GPT-2's embeddings, attention and residuals.
+        pretrained: a GPT-2 checkpoint directory or hub id (its token embedding ``wte`` is not used);
+            ``None`` builds a random-init GPT-2 from the sizes above.
+    """
 
     hidden_size: int = 384
     num_layers: int = 12
     num_heads: int = 12
     num_geometry_queries: int = 9
     num_action_queries: int = 1
-    history_tokens_per_frame: int = 1  # VideoFormer latents per frame (q)
+    history_tokens_per_frame: int = 1
     max_positions: int = 1024
     dropout: float = 0.0
-    pretrained: str | None = None  # a GPT-2 checkpoint dir or hub id (its wte is not used)
+    pretrained: str | None = None
 
 
 def build_attention_mask(

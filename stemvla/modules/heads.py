@@ -34,9 +34,17 @@ NestedKey = str | tuple[str, ...]
 
 @dataclass
 class ForesightDecoderConfig:
-    """Sizes of an MAE-style foresight decoder."""
+    """Sizes of an MAE-style foresight decoder.
 
-    hidden_size: int = 384  # width of the backbone latents it reads
+    Attributes:
+        hidden_size: width of the backbone latents it reads.
+        width: token width inside the decoder.
+        depth: number of decoder transformer layers.
+        num_heads: attention heads per decoder layer (must divide ``width``).
+        mlp_ratio: hidden width of each layer's MLP as a multiple of ``width``.
+    """
+
+    hidden_size: int = 384
     width: int = 384
     depth: int = 2
     num_heads: int = 8

@@ -58,12 +58,20 @@ class ImageEncoderConfig:
         pretrained: hub id or local directory for ``ViTMAEModel.from_pretrained``; ``None`` builds a
             random-init ViT from the sizes below (which are ignored when loading).
         trainable: train the ViT; ``None`` means trainable iff ``pretrained`` is ``None``.
-        image_size, patch_size, hidden_size, num_layers, num_heads, intermediate_size: ViT sizes.
+        image_size: side of the square ViT input; camera images are resized to it (bilinear).
+        patch_size: side of a square ViT patch in pixels.
+        hidden_size: ViT token width, also the resampler's width.
+        num_layers: number of ViT transformer layers.
+        num_heads: attention heads per ViT layer.
+        intermediate_size: hidden width of each ViT layer's MLP.
         num_latents: resampler tokens per camera.
-        resampler_depth, resampler_heads, resampler_dim_head: resampler sizes (width = ViT width).
+        resampler_depth: number of (cross-attention, feed-forward) layers of the resampler.
+        resampler_heads: attention heads of the resampler.
+        resampler_dim_head: width of one resampler attention head.
         use_wrist: also encode ``WRIST_IMAGE``.
         use_cls: add the ViT CLS token as one extra token per camera (Seer style).
-        image_mean, image_std: normalisation applied after scaling to ``[0, 1]`` (ImageNet, as MAE).
+        image_mean: per-channel mean subtracted after scaling to ``[0, 1]`` (ImageNet, as MAE).
+        image_std: per-channel std divided by after subtracting ``image_mean`` (ImageNet, as MAE).
     """
 
     out_dim: int = 384

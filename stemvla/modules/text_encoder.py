@@ -105,7 +105,10 @@ class TextEncoderConfig:
         tokenizer: ``"byte"`` for :class:`ByteTokenizer`, a hub id / dir for ``CLIPTokenizer``;
             ``None`` means ``pretrained`` if set, else ``"byte"``.
         trainable: train the CLIP model; ``None`` means trainable iff ``pretrained`` is ``None``.
-        hidden_size, num_layers, num_heads, intermediate_size: random-init CLIP sizes.
+        hidden_size: token width of a random-init CLIP text model.
+        num_layers: number of transformer layers of a random-init CLIP text model.
+        num_heads: attention heads per layer of a random-init CLIP text model.
+        intermediate_size: hidden width of each layer's MLP of a random-init CLIP text model.
         vocab_size: random-init token table size (at least the tokenizer's: 259 for bytes); 49408 with
             ``max_length=77`` mirrors CLIP ViT-B/32's text tower, e.g. for meta-device parameter counts.
         max_length: token limit (capped by the model's position embeddings).

@@ -48,7 +48,8 @@ class VideoFormerConfig:
         in_dim: per-token feature width ``Cg`` of the input.
         dim: output token width ``D``.
         depth: number of (spatial, temporal, feed-forward) layers.
-        heads, dim_head: attention heads and head width (both attentions).
+        heads: attention heads of both the spatial and the temporal attention.
+        dim_head: width of one attention head (both attentions).
         latents_per_frame: ``q``, output tokens per frame.
         max_frames: largest ``T`` (size of the time embedding and of the latent table).
         ff_mult: feed-forward hidden width as a multiple of ``dim``.

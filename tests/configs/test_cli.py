@@ -214,4 +214,5 @@ def test_type_names_and_docstring_sources() -> None:
 
     docs = cli.field_docs(ImageEncoderConfig)  # a Google-style ``Attributes:`` section
     assert docs["num_latents"] == "resampler tokens per camera."
-    assert docs["patch_size"] == docs["num_layers"] and "ViT sizes" in docs["patch_size"]
+    assert docs["patch_size"] == "side of a square ViT patch in pixels."
+    assert docs["image_mean"] != docs["image_std"]
