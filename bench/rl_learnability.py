@@ -58,7 +58,7 @@ def greedy_error_stats(policy: torch.nn.Module, cfg: RLConfig, *, states: int = 
     from stemvla import keys
     from stemvla.modules.actors import ChainActor
     from stemvla.objectives.rl import encode_latents
-    from stemvla.recipes.online_finetune import toy_demos
+    from stemvla.rl.toy import toy_demos
 
     td = toy_demos(cfg, states, torch.Generator().manual_seed(777))
     target = td.get(keys.STATE)[:, cfg.env.toy_action_dim :]
@@ -84,7 +84,7 @@ def diagnose(cfg: RLConfig, summary: dict) -> dict:
     the run's "before" success) and of the fine-tuned one (its final checkpoint)."""
     from stemvla.modules.actors import ChainActor
     from stemvla.recipes import common
-    from stemvla.recipes.online_finetune import build_policy, configure_actor, evaluate
+    from stemvla.rl import build_policy, configure_actor, evaluate
 
     common.seed_everything(cfg.run.seed)
     before = build_policy(cfg)

@@ -54,7 +54,7 @@ def throughput_config(env: str, *, workers: int, image: int, decisions: int = 8)
 
 def measure(cfg: RLConfig, batches: int) -> dict[str, Any]:
     from stemvla.modules.actors import ChainActor
-    from stemvla.recipes.online_finetune import ENV_STEPS, build_policy, executed_prefix, make_collector
+    from stemvla.rl import ENV_STEPS, build_policy, executed_prefix, make_collector
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")

@@ -21,6 +21,7 @@ from safetensors.torch import load_file
 
 from stemvla.recipes import common, offline_bc
 from stemvla.recipes.common import LATEST, MODEL_FILE, TRAIN_WEIGHTS_FILE, TRAINER_FILE
+from stemvla.rl.checkpoint import RL_STATE_FILE
 
 STEPS = 8
 # augmentation, a validation split and EMA: every stream a resume has to put back
@@ -160,9 +161,10 @@ def test_online_finetune_stops_between_iterations_with_a_consistent_checkpoint(
     """SIGTERM / Ctrl-C during iteration 2: the iteration finishes, the checkpoint holds 2 updates (equal
     to an uninterrupted run's weights, critic and optimizer after its second), the run says how to go on
     in one line, and the resumed run ends bitwise where the uninterrupted one does."""
+    import stemvla.rl.checkpoint
     from stemvla.recipes import online_finetune
 
-    monkeypatch.setattr(common, "prune_checkpoints", lambda *a, **k: None)
+    monkeypatch.setattr(stemvla.rl.checkpoint, "prune_checkpoints", lambda *a, **k: None)
     online_finetune.train(_rl_cfg(tmp_path, "ref"))
 
     def signal_in_iteration_2(row):
@@ -179,8 +181,8 @@ def test_online_finetune_stops_between_iterations_with_a_consistent_checkpoint(
     ref = tmp_path / "ref" / "checkpoints" / "step_000002"
     a, b = load_file(str(ckpt / MODEL_FILE)), load_file(str(ref / MODEL_FILE))
     assert all(torch.equal(a[k], b[k]) for k in a)
-    rl_a = torch.load(ckpt / online_finetune.RL_STATE_FILE, weights_only=True)
-    rl_b = torch.load(ref / online_finetune.RL_STATE_FILE, weights_only=True)
+    rl_a = torch.load(ckpt / RL_STATE_FILE, weights_only=True)
+    rl_b = torch.load(ref / RL_STATE_FILE, weights_only=True)
     assert all(torch.equal(rl_a["critic"][k], rl_b["critic"][k]) for k in rl_b["critic"])
     assert rl_a["opt_actor"]["state"].keys() == rl_b["opt_actor"]["state"].keys()
     for k, s in rl_b["opt_actor"]["state"].items():
@@ -196,13 +198,13 @@ def test_online_finetune_stops_between_iterations_with_a_consistent_checkpoint(
 RL_WRAPPER = """
 import os, signal, sys
 from stemvla.recipes import common, online_finetune
-count, kill_at, update = [0], int(os.environ["KILL_AT"]), online_finetune._update
+count, kill_at, update = [0], int(os.environ["KILL_AT"]), online_finetune.ppo_update
 def counted(*a, **k):
     count[0] += 1
     if count[0] == kill_at:
         os.kill(os.getpid(), signal.SIGKILL)
     return update(*a, **k)
-online_finetune._update = counted
+online_finetune.ppo_update = counted
 common.run_cli(online_finetune.main, sys.argv[1:])
 """
 
@@ -219,9 +221,7 @@ def _rl_argv(cfg) -> list[str]:
 
 
 def _rl_weights(ckpt: Path) -> dict[str, torch.Tensor]:
-    from stemvla.recipes import online_finetune
-
-    rl = torch.load(ckpt / online_finetune.RL_STATE_FILE, weights_only=True)
+    rl = torch.load(ckpt / RL_STATE_FILE, weights_only=True)
     out = {f"policy.{k}": v for k, v in load_file(str(ckpt / MODEL_FILE)).items()}
     out.update({f"critic.{k}": v for k, v in rl["critic"].items()})
     for name in ("opt_actor", "opt_critic"):

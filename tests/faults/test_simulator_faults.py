@@ -21,7 +21,7 @@ import stemvla.envs.libero
 from stemvla import make_stemvla
 from stemvla.configs.train import EvalConfig
 from stemvla.recipes import evaluate
-from stemvla.recipes.common import RecipeError, save_checkpoint
+from stemvla.recipes.common import RecipeError, resolve_checkpoint, save_checkpoint
 
 ARGS = ["max_steps=5", "replan_every=2", "num_videos=0", "amp=false", "render_mode=lowpoly", "settle_steps=2"]
 UNSTABLE = "MuJoCo Warning: Nan, Inf or huge value in QACC at DOF 0. The simulation is unstable."
@@ -193,16 +193,18 @@ def test_a_collector_worker_killed_during_online_finetune_is_rebuilt_and_the_run
     assert (
         fault["iteration"] == 1 and fault["episodes"] == 8 and "worker 0 (exit code -9)" in fault["reason"]
     ), fault
-    ckpt = online_finetune.common.resolve_checkpoint(tmp_path / "w", prefer="LATEST")
+    ckpt = resolve_checkpoint(tmp_path / "w", prefer="LATEST")
     trainer = json.loads((ckpt / "trainer_state.json").read_text())
     assert trainer["history"]["faulted_episodes"] == 8
     assert rows[1]["train/ratio_dev"] < 1e-4  # the rebuilt workers collected with the current weights
 
 
 def test_a_collection_that_keeps_failing_stops_the_run_in_one_line(tmp_path, monkeypatch) -> None:
-    from stemvla.recipes import collection, online_finetune
+    import stemvla.rl.envs
+    from stemvla.recipes import online_finetune
+    from stemvla.rl import collector
 
-    make = online_finetune._toy_env
+    make = stemvla.rl.envs._toy_env
 
     def broken(*args, **kwargs):
         env = make(*args, **kwargs)
@@ -210,11 +212,11 @@ def test_a_collection_that_keeps_failing_stops_the_run_in_one_line(tmp_path, mon
             env.append_transform(RaiseOnStep(1))
         return env
 
-    monkeypatch.setattr(online_finetune, "_toy_env", broken)
+    monkeypatch.setattr(stemvla.rl.envs, "_toy_env", broken)
     with pytest.raises(RecipeError, match="failed 4 times in a row") as exc:
         online_finetune.train(_rl_cfg(tmp_path, "b"))
     assert "\n" not in str(exc.value) and UNSTABLE in str(exc.value)
-    assert collection.MAX_FAULTS_IN_A_ROW == 3
+    assert collector.MAX_FAULTS_IN_A_ROW == 3
 
 
 @pytest.mark.libero
@@ -224,11 +226,12 @@ def test_mujoco_raising_during_online_finetune_collection_is_a_counted_fault_and
     """Real LIBERO (direct backend): the first training env raises as MuJoCo does on its 2nd decision;
     the batch is collected again on a rebuilt env, the run finishes, its summary, metrics and checkpoint
     count the fault, and ``python -m stemvla.recipes.evaluate`` runs the online checkpoint."""
+    import stemvla.rl.envs
     from stemvla.configs.rl import rl_config
     from stemvla.recipes import online_finetune
 
     built: list = []
-    make = online_finetune._libero_env
+    make = stemvla.rl.envs._libero_env
 
     def first_unstable(*args, **kwargs):
         built.append(make(*args, **kwargs))
@@ -236,7 +239,7 @@ def test_mujoco_raising_during_online_finetune_collection_is_a_counted_fault_and
             built[0].append_transform(RaiseOnStep(2))
         return built[-1]
 
-    monkeypatch.setattr(online_finetune, "_libero_env", first_unstable)
+    monkeypatch.setattr(stemvla.rl.envs, "_libero_env", first_unstable)
     over = {
         "model.init_from": str(checkpoint), "env.backend": "direct", "env.num_workers": 1,
         "env.max_decisions": 2, "env.max_env_steps": 8, "env.settle_steps": 2, "algo.num_exec_steps": 2,

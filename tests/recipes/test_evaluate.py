@@ -17,6 +17,8 @@ def test_wilson_interval() -> None:
     assert lo == pytest.approx(0.6696, abs=1e-4) and hi == pytest.approx(0.8875, abs=1e-4)
     assert evaluate.wilson_interval(0, 50)[0] == 0.0 and evaluate.wilson_interval(50, 50)[1] == 1.0
     assert evaluate.wilson_interval(0, 0) == (0.0, 1.0)
+    lo, hi = evaluate.wilson_interval(0, 20)
+    assert lo == 0.0 and 0.1 < hi < 0.2
     lo, hi = evaluate.wilson_interval(25, 50)
     assert lo + hi == pytest.approx(1.0)
 

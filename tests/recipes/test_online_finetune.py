@@ -1,36 +1,20 @@
-"""online_finetune recipe: config/CLI, toy run end to end (run dir, checkpoint, resume), held-out
-evaluation, and the learnability check (greedy success improves on ToyVLAEnv for both actors)."""
+"""online_finetune recipe: config/CLI, toy run end to end (run dir, checkpoint, resume), refusals
+before the run starts, and the learnability check (greedy success improves on ToyVLAEnv for both
+actors). The library blocks it puts together are tested in tests/rl/."""
 
 from __future__ import annotations
 
 import argparse
 import importlib.util
 import json
-import warnings
 
 import pytest
-import torch
 
-from stemvla import keys, make_stemvla
+import stemvla.rl.metrics
 from stemvla.configs.cli import ConfigError
 from stemvla.configs.rl import rl_config
 from stemvla.recipes import common
-from stemvla.recipes.online_finetune import (
-    DECISION_COUNT,
-    ENV_STEPS,
-    build_policy,
-    configure_actor,
-    evaluate,
-    executed_prefix,
-    first_episode_success,
-    libero_init_ids,
-    make_env_factory,
-    parse_args,
-    parse_overrides,
-    toy_demos,
-    train,
-    wilson_interval,
-)
+from stemvla.recipes.online_finetune import parse_args, parse_overrides, train
 
 
 def _tiny_cfg(tmp_path, **kw):
@@ -82,22 +66,6 @@ class TestConfigAndCli:
         with pytest.raises(ConfigError, match="'iterations'"):
             parse_overrides(["iterations"])
 
-    def test_configure_actor_applies_the_sampler_settings(self):
-        over = {
-            "model.min_std": 0.07,
-            "model.noise_clip": 2.0,
-            "model.inference_steps": 4,
-            "model.rl_eta": 0.5,
-        }
-        dit = make_stemvla("tiny").actor
-        configure_actor(dit, rl_config("toy", **over))
-        assert (dit.min_std, dit.noise_clip, dit.num_inference_steps, dit.rl_eta) == (0.07, 2.0, 4, 0.5)
-        flow = make_stemvla("tiny", actor="flow").actor
-        configure_actor(
-            flow, rl_config("toy", **over, **{"model.flow_noise_method": "sde", "model.flow_min_std": 0.02})
-        )
-        assert (flow.min_std, flow.noise_method, flow.num_inference_steps) == (0.02, "sde", 4)
-
     def test_cli_reports_bad_input_in_one_line(self, tmp_path, capsys):
         from stemvla.recipes.online_finetune import main
 
@@ -106,50 +74,6 @@ class TestConfigAndCli:
         assert exc.value.code == 2
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and err[0].startswith("error: online_finetune: env.kind")
-
-    def test_libero_splits_are_disjoint(self):
-        cfg = rl_config("libero")
-        ev, tr = set(libero_init_ids(cfg, "eval")), set(libero_init_ids(cfg, "train"))
-        assert ev.isdisjoint(tr) and len(ev | tr) == 50 and len(ev) == cfg.env.eval_init_states
-
-    def test_warns_when_the_env_renders_other_frames_than_the_policy_learned_from(self, tmp_path):
-        from stemvla.configs.train import train_config
-
-        bc = train_config("default")
-        bc.eval.render_mode = "fast"  # a run made before the default became lowpoly
-        ckpt = common.save_checkpoint(tmp_path / "ckpt", make_stemvla("tiny"), train_config=bc)
-        hits = {}
-        for mode in ("lowpoly", "fast"):
-            cfg = rl_config("libero", **{"model.init_from": str(ckpt), "env.render_mode": mode})
-            with warnings.catch_warnings(record=True) as rec:
-                warnings.simplefilter("always")
-                build_policy(cfg)
-            hits[mode] = [str(w.message) for w in rec if "render_mode" in str(w.message)]
-        assert hits["fast"] == []
-        assert len(hits["lowpoly"]) == 1
-        assert "evaluated on 'fast' frames but env.render_mode='lowpoly'" in hits["lowpoly"][0]
-
-    def test_toy_policy_reads_the_toy_env(self):
-        cfg = rl_config("quick")
-        with warnings.catch_warnings(record=True) as rec:
-            warnings.simplefilter("always")
-            policy = build_policy(cfg)
-        assert any("init_from is not set" in str(w.message) for w in rec)
-        env = make_env_factory(cfg, batch=3)()
-        td = policy(env.reset())
-        assert td[keys.ACTION_CHUNK].shape == (3, policy.config.chunk_size, cfg.env.toy_action_dim)
-        demos = toy_demos(cfg, 4, torch.Generator().manual_seed(0))
-        assert demos[keys.STATE].shape == (4, 4)
-
-    def test_helpers(self):
-        from tensordict import TensorDict
-
-        done = torch.tensor([[False, True, False], [False, False, False]]).unsqueeze(-1)
-        succ = torch.tensor([[False, True, True], [False, False, True]]).unsqueeze(-1)
-        got = first_episode_success(TensorDict({"next": {"done": done, "success": succ}}, [2, 3]))
-        assert got.tolist() == [True, True]
-        lo, hi = wilson_interval(0, 20)
-        assert lo == 0.0 and 0.1 < hi < 0.2
 
 
 class TestToyRun:
@@ -193,7 +117,7 @@ class TestToyRun:
             seen.append(make(*args, **kwargs))
             return seen[-1]
 
-        monkeypatch.setattr(common, "make_logger", recording)
+        monkeypatch.setattr(stemvla.rl.metrics, "make_logger", recording)
         over = {"run.log": "wandb", "run.wandb_mode": "offline", "train.iterations": 1, "eval.every": 0}
         train(_tiny_cfg(tmp_path, **over))
         run = tmp_path / "t"
@@ -291,55 +215,8 @@ class TestToyRun:
         assert rows[0]["rollout/episodes"] > 0 and "train/loss_objective" in rows[0]
         assert rows[0]["train/ratio_dev"] < 1e-4 and rows[1]["train/ratio_dev"] < 1e-4
 
-    def test_eval_is_paired(self):
-        cfg = rl_config("quick", **{"eval.episodes": 16})
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            policy = build_policy(cfg)
-        from stemvla.modules.actors import ChainActor
 
-        greedy = policy.with_actor(ChainActor(policy.actor).greedy())
-        assert evaluate(cfg, greedy) == evaluate(cfg, greedy)
-
-
-class TestDecisions:
-    def test_reward_is_sparse_success_or_the_envs_own(self):
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            cfg = rl_config("quick", **{"env.max_decisions": 2})
-            policy = build_policy(cfg, pretrain=False)
-        rewards = {}
-        for mode in ("success", "env"):
-            cfg = rl_config("quick", **{"env.max_decisions": 2, "env.reward": mode})
-            torch.manual_seed(0)
-            roll = make_env_factory(cfg, batch=16)().rollout(2, policy, break_when_any_done=False)
-            rewards[mode] = roll["next", "reward"]
-        assert set(rewards["success"].unique().tolist()) <= {0.0, 1.0}
-        assert (rewards["env"] < 0).any()  # the toy env's dense reward: minus the tracking error
-        with pytest.raises(ConfigError, match="env.reward: expected one of 'success', 'env', got 'dense'"):
-            rl_config("quick", **{"env.reward": "dense"})
-        bad = rl_config("quick")
-        bad.env.reward = "dense"  # set in code, past the typed overrides: the env factory refuses it
-        with pytest.raises(common.RecipeError, match="env.reward"):
-            make_env_factory(bad, batch=2)()
-
-    def test_a_decision_runs_the_executed_prefix_and_the_limit_counts_decisions(self):
-        from stemvla.modules.actors import ChainActor
-
-        cfg = rl_config("quick", **{"algo.num_exec_steps": 2, "env.max_decisions": 3})
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            policy = build_policy(cfg, pretrain=False)
-        assert policy.config.chunk_size == 4
-        actor = executed_prefix(policy.with_actor(ChainActor(policy.actor)), cfg)
-        roll = make_env_factory(cfg, batch=6)().rollout(3, actor, break_when_any_done=False)
-        assert roll[keys.ACTION_CHUNK].shape[-2] == 2  # what the env executed
-        assert roll["vla_action", "chain"].shape[-2] == 4  # the loss still sees the whole chunk
-        # toy success needs 2 consecutive steps, so no env finishes inside its first decision
-        assert roll["next", ENV_STEPS][:, 0].flatten().tolist() == [2] * 6
-        assert roll["next", DECISION_COUNT][:, 0].flatten().tolist() == [1] * 6
-        assert bool(roll["next", "done"][:, 2].all())  # the third decision ends every episode
-
+class TestRefusals:
     def test_libero_eval_larger_than_its_split_is_refused(self, tmp_path):
         cfg = rl_config(
             "libero", **{"env.eval_init_states": 5, "eval.episodes": 6, "run.out_dir": str(tmp_path)}
@@ -349,37 +226,6 @@ class TestDecisions:
         ):
             train(cfg)
         assert not any(tmp_path.iterdir())  # refused before the run directory was made
-
-    @pytest.mark.libero
-    def test_libero_episode_limit_counts_decisions_not_frames(self, tiny_checkpoint):
-        """LIBERO's frame history keeps its own per-step ``step_count``: the decision limit must not
-        read it (it did, and ``max_decisions=35`` ended episodes after 35 simulator steps)."""
-        from stemvla.modules.actors import ChainActor
-
-        over = {
-            "model.init_from": str(tiny_checkpoint),
-            "env.max_decisions": 3,
-            "env.max_env_steps": 40,
-            "algo.num_exec_steps": 2,
-            "env.eval_init_states": 2,
-            "eval.episodes": 1,
-            "eval.num_envs": 1,
-        }
-        cfg = rl_config("libero", **over)
-        policy = build_policy(cfg)
-        actor = executed_prefix(policy.with_actor(ChainActor(policy.actor)), cfg)
-        env = make_env_factory(cfg, split="train")()
-        try:
-            roll = env.rollout(5, actor, break_when_any_done=True)
-        finally:
-            env.close()
-        assert roll.shape == (3,)
-        assert roll["next", ENV_STEPS].flatten().tolist() == [2, 4, 6]
-        assert roll["next", keys.STEP_COUNT].flatten().tolist() == [2, 4, 6]  # the history's counter
-        assert roll["next", "done"].flatten().tolist() == [False, False, True]
-        greedy = policy.with_actor(ChainActor(policy.actor).greedy())
-        result = evaluate(cfg, greedy)  # offline evaluation's protocol on held-out state 0
-        assert result["n"] == 1 and result == evaluate(cfg, greedy)
 
 
 @pytest.mark.slow

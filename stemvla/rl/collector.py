@@ -1,7 +1,8 @@
-"""On-policy batches from a torchrl collector that a resumed run can reproduce and a dying simulator
-cannot stop: each iteration's collection is seeded from ``(seed, iteration)``, and a collection that
-raises (a worker process killed, MuJoCo raising on an unstable state) is discarded and collected again
-on a rebuilt collector.
+"""The torchrl collector of an RL run: :func:`make_collector` builds it for the configured backend,
+and :class:`SeededCollection` draws batches from it that a resumed run can reproduce and a dying
+simulator cannot stop: each iteration's collection is seeded from ``(seed, iteration)``, and a
+collection that raises (a worker process killed, MuJoCo raising on an unstable state) is discarded and
+collected again on a rebuilt collector.
 
 Why re-seed instead of saving the envs: torchrl's ``Collector`` does not save runtime env state (its
 ``load_state_dict`` says so) and a LIBERO worker's MuJoCo state cannot travel through a checkpoint.
@@ -23,8 +24,11 @@ from typing import Any
 import numpy as np
 import torch
 from tensordict import TensorDictBase
+from torch import nn
 
-from stemvla.recipes.common import RecipeError
+from stemvla.configs.rl import RLConfig
+from stemvla.recipes.common import RecipeError, resolve_device
+from stemvla.rl.envs import make_env_factory
 
 __all__ = [
     "MAX_FAULTS_IN_A_ROW",
@@ -33,11 +37,74 @@ __all__ = [
     "dead_workers",
     "fault_reason",
     "iteration_seed",
+    "make_collector",
 ]
 
 # A rebuilt collector that fails again this many times in a row is a broken setup, not a passing
 # fault (as evaluate.MAX_FAULTS_IN_A_ROW): the run stops in one line instead of retrying for ever.
 MAX_FAULTS_IN_A_ROW = 3
+
+
+def make_collector(cfg: RLConfig, policy: nn.Module) -> Any:
+    """torchrl ``Collector`` over ``env.num_workers`` workers with the configured backend.
+
+    Example:
+        >>> from torchrl.envs.utils import RandomPolicy
+        >>> from stemvla.configs.rl import rl_config
+        >>> cfg = rl_config("quick", **{"env.toy_envs": 2, "env.max_decisions": 2})
+        >>> collector = make_collector(cfg, RandomPolicy(make_env_factory(cfg)().full_action_spec))
+        >>> next(iter(collector)).shape
+        torch.Size([4])
+        >>> collector.shutdown()
+    """
+    from torchrl.collectors import Collector
+
+    e = cfg.env
+    per_worker = (e.toy_envs if e.kind == "toy" else 1) * e.max_decisions
+    frames = per_worker * e.num_workers
+    common_kw: dict[str, Any] = dict(frames_per_batch=frames, total_frames=-1)
+    device = resolve_device(cfg.run.device)
+    if device.type != "cpu":  # envs on the CPU, the policy where the learner is, batches back on the CPU
+        common_kw.update(policy_device=device, env_device="cpu", storing_device="cpu")
+    if e.backend == "direct":
+        if e.num_workers != 1:
+            raise ValueError("env.backend='direct' runs one worker; use 'process' for env.num_workers > 1")
+        return Collector(make_env_factory(cfg)(), policy, auto_register_policy_transforms=False, **common_kw)
+    factories = [make_env_factory(cfg, worker=i) for i in range(e.num_workers)]
+    if e.backend == "process":
+        from torchrl.weight_update import SharedMemWeightSyncScheme
+
+        return Collector(
+            factories,
+            policy,
+            backend="process",
+            num_collectors=e.num_workers,
+            sync=True,
+            auto_register_policy_transforms=False,
+            # workers keep a private copy that only update_policy_weights_() (after each PPO update)
+            # replaces, so no rollout reads half-updated weights (torchrl's default from v0.16)
+            weight_sync_schemes={"policy": SharedMemWeightSyncScheme(atomic=True)},
+            **common_kw,
+        )
+    if e.backend == "ray":
+        try:
+            import ray  # noqa: F401
+        except ImportError as err:
+            raise ImportError(
+                "env.backend='ray' needs `pip install ray` and a cluster (see docs/rl.md)"
+            ) from err
+        return Collector(
+            factories,
+            policy,
+            backend="ray",
+            num_collectors=e.num_workers,
+            sync=True,  # on-policy: every batch comes from the weights of the last update
+            ray_init_config={"address": e.ray_address, "ignore_reinit_error": True},
+            remote_configs={"num_cpus": 1, "memory": int(e.ray_worker_memory_gb * 1024**3)},
+            # RayCollector stops at total_frames and reads -1 as "none at all", not "endless"
+            **{**common_kw, "total_frames": frames * (cfg.train.iterations + 1)},
+        )
+    raise ValueError(f"env.backend must be 'direct', 'process' or 'ray', got {e.backend!r}")
 
 
 def iteration_seed(seed: int, iteration: int, attempt: int = 0) -> int:

@@ -1,0 +1,128 @@
+"""Greedy success of an RL run's policy on held-out (or training) episodes, toy or LIBERO.
+
+The LIBERO episodes run offline evaluation's protocol (:mod:`stemvla.recipes.evaluate`), so the
+numbers compare with ``python -m stemvla.recipes.evaluate`` on the same init states.
+
+Example:
+    >>> from stemvla.configs.rl import rl_config
+    >>> check_libero_episodes(rl_config("libero"), "eval", 10)[-1]
+    9
+"""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDictBase
+from torch import nn
+
+from stemvla import keys
+from stemvla.configs.rl import RLConfig
+from stemvla.recipes.common import RecipeError
+from stemvla.rl.envs import libero_init_ids, make_env_factory
+from stemvla.rl.policy import executed_prefix
+
+__all__ = ["check_libero_episodes", "evaluate", "first_episode_success"]
+
+
+def first_episode_success(rollout: TensorDictBase) -> torch.Tensor:
+    """Per env (``[N, T]`` rollout), whether its first episode ended in success.
+
+    Example:
+        >>> from tensordict import TensorDict
+        >>> done = torch.tensor([[False, True, True], [False, False, True]]).unsqueeze(-1)
+        >>> succ = torch.tensor([[False, True, False], [False, False, False]]).unsqueeze(-1)
+        >>> first_episode_success(TensorDict({"next": {"done": done, "success": succ}}, [2, 3])).tolist()
+        [True, False]
+    """
+    if rollout.ndim == 1:
+        rollout = rollout.unsqueeze(0)
+    done = rollout.get(("next", "done")).reshape(*rollout.shape[:2], -1).any(-1)
+    succ = rollout.get(("next", keys.SUCCESS)).reshape(*rollout.shape[:2], -1).any(-1)
+    t = rollout.shape[1]
+    first = torch.where(
+        done.any(-1), done.float().argmax(-1), torch.full_like(done[:, 0], t - 1, dtype=torch.long)
+    )
+    return succ.gather(-1, first[:, None]).squeeze(-1)
+
+
+@torch.no_grad()
+def evaluate(cfg: RLConfig, policy: nn.Module, *, split: str = "eval", episodes: int | None = None) -> dict:
+    """Greedy success on ``split`` (held-out by default): ``{"success", "n", "successes", "ci95"}``.
+
+    ``policy`` is the greedy :class:`~stemvla.policy.StemVLAPolicy` (it writes whole chunks).
+    The toy env runs all episodes as one batch with a fixed seed (the same targets and initial noises
+    every call, so before/after numbers are paired). LIBERO runs offline evaluation's protocol
+    (:func:`stemvla.recipes.evaluate.rollout_task`: ``cycle`` over the split's init states from its
+    first, replanning every ``algo.num_exec_steps`` steps, ``eval.num_envs`` parallel envs, seeded by
+    ``run.seed``), so the numbers compare with ``python -m stemvla.recipes.evaluate`` on those states.
+
+    Example:
+        >>> import warnings
+        >>> from stemvla.configs.rl import rl_config
+        >>> from stemvla.modules.actors import ChainActor
+        >>> from stemvla.rl.policy import build_policy
+        >>> cfg = rl_config("quick", **{"eval.episodes": 4})
+        >>> with warnings.catch_warnings():  # a fresh policy warns that init_from is not set
+        ...     warnings.simplefilter("ignore")
+        ...     policy = build_policy(cfg, pretrain=False)
+        >>> evaluate(cfg, policy.with_actor(ChainActor(policy.actor).greedy()))["n"]
+        4
+    """
+    from stemvla.recipes.evaluate import wilson_interval
+
+    n = cfg.eval.episodes if episodes is None else int(episodes)
+    was_training = policy.training
+    policy.eval()
+    try:
+        if cfg.env.kind == "toy":
+            from stemvla.recipes.evaluate import InferencePolicy
+
+            env = make_env_factory(cfg, split=split, batch=n)()
+            with torch.random.fork_rng():  # the same initial noises x_K at every evaluation
+                torch.manual_seed(cfg.run.seed + 999)
+                # InferencePolicy moves the env's CPU inputs to the policy's device
+                actor = InferencePolicy(executed_prefix(policy, cfg), amp=False)
+                roll = env.rollout(cfg.env.max_decisions, actor, break_when_any_done=False)
+            succ = first_episode_success(roll)
+        else:
+            with torch.random.fork_rng():
+                succ = torch.tensor([r.success for r in _libero_episodes(cfg, policy, split, n)])
+    finally:
+        policy.train(was_training)
+    k = int(succ.sum())
+    return {"success": k / max(n, 1), "n": n, "successes": k, "ci95": list(wilson_interval(k, n))}
+
+
+def check_libero_episodes(cfg: RLConfig, split: str, n: int) -> list[int]:
+    """The split's init-state ids; a :class:`~stemvla.recipes.common.RecipeError` if ``n`` episodes (one
+    per state) do not fit."""
+    ids = libero_init_ids(cfg, split)
+    if n > len(ids):
+        raise RecipeError(
+            f"eval: {n} episodes asked on the {split!r} init states, which are only {len(ids)} "
+            f"(ids {ids[0]}..{ids[-1]}, env.eval_init_states={cfg.env.eval_init_states}); "
+            "raise or lower env.eval_init_states, or lower the episodes"
+        )
+    return ids
+
+
+def _libero_episodes(cfg: RLConfig, policy: nn.Module, split: str, n: int) -> list:
+    from stemvla.configs.train import EvalConfig as Protocol
+    from stemvla.recipes.evaluate import rollout_task
+
+    e = cfg.env
+    ids = check_libero_episodes(cfg, split, n)
+    protocol = Protocol(
+        suite=e.task_suite,
+        tasks=(e.task_id,),
+        num_episodes=n,
+        init_state_offset=ids[0],
+        max_steps=e.max_env_steps or 0,
+        settle_steps=e.settle_steps,
+        render_mode=e.render_mode,
+        replan_every=cfg.algo.num_exec_steps or policy.config.chunk_size,
+        num_envs=cfg.eval.num_envs,
+        seed=cfg.run.seed,
+        num_videos=0,
+    )
+    return rollout_task(policy, protocol, e.task_id, progress=False)
