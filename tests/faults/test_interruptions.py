@@ -7,6 +7,7 @@ The interrupted runs are real subprocesses (``python -m stemvla.recipes.offline_
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 import signal
@@ -143,20 +144,15 @@ def test_stop_requested_exits_with_the_signal_code_and_one_line(capsys) -> None:
     assert signal.getsignal(signal.SIGINT) is before  # the previous handler is back
 
 
-def _rl_cfg(out: Path, name: str, **kw):
-    from stemvla.configs.rl import rl_config
-
-    over = {
-        "env.toy_envs": 8, "env.max_decisions": 3, "train.iterations": 4, "train.epochs": 1,
-        "train.minibatch": 12, "train.critic_warmup": 1, "train.save_every": 1, "eval.episodes": 4,
-        "eval.every": 0, "run.out_dir": str(out), "run.run_name": name, "run.log": "",
-    }  # fmt: skip
-    return rl_config("quick", **{**over, **kw})
+@pytest.fixture
+def rl_cfg(toy_rl_config):
+    """8 envs and 4 iterations: a stop in iteration 2 has checkpoints on both sides."""
+    return functools.partial(toy_rl_config, **{"env.toy_envs": 8, "train.iterations": 4})
 
 
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
 def test_online_finetune_stops_between_iterations_with_a_consistent_checkpoint(
-    tmp_path, monkeypatch, sig
+    tmp_path, monkeypatch, sig, rl_cfg
 ) -> None:
     """SIGTERM / Ctrl-C during iteration 2: the iteration finishes, the checkpoint holds 2 updates (equal
     to an uninterrupted run's weights, critic and optimizer after its second), the run says how to go on
@@ -165,14 +161,14 @@ def test_online_finetune_stops_between_iterations_with_a_consistent_checkpoint(
     from stemvla.recipes import online_finetune
 
     monkeypatch.setattr(stemvla.rl.checkpoint, "prune_checkpoints", lambda *a, **k: None)
-    online_finetune.train(_rl_cfg(tmp_path, "ref"))
+    online_finetune.train(rl_cfg("ref"))
 
     def signal_in_iteration_2(row):
         if row["iteration"] == 2:
             os.kill(os.getpid(), sig)
 
     with pytest.raises(common.StopRequested) as exc:
-        online_finetune.train(_rl_cfg(tmp_path, "s"), log_fn=signal_in_iteration_2)
+        online_finetune.train(rl_cfg("s"), log_fn=signal_in_iteration_2)
     assert exc.value.exit_code == 128 + sig and "\n" not in str(exc.value)
     assert f"stopped by {signal.Signals(sig).name} at iteration 2/4" in str(exc.value)
     assert "run.resume=true run.run_name=s" in str(exc.value)
@@ -187,7 +183,7 @@ def test_online_finetune_stops_between_iterations_with_a_consistent_checkpoint(
     assert rl_a["opt_actor"]["state"].keys() == rl_b["opt_actor"]["state"].keys()
     for k, s in rl_b["opt_actor"]["state"].items():
         assert torch.equal(rl_a["opt_actor"]["state"][k]["exp_avg"], s["exp_avg"])
-    out = online_finetune.train(_rl_cfg(tmp_path, "s", **{"run.resume": True}))
+    out = online_finetune.train(rl_cfg("s", **{"run.resume": True}))
     assert out["iterations"] == 4
     got = _rl_weights(common.resolve_checkpoint(tmp_path / "s", prefer=LATEST))
     want = _rl_weights(tmp_path / "ref" / "checkpoints" / "step_000004")
@@ -210,7 +206,7 @@ common.run_cli(online_finetune.main, sys.argv[1:])
 
 
 def _rl_argv(cfg) -> list[str]:
-    """The command line of an :func:`_rl_cfg` config (the keys it sets, as ``key=value``)."""
+    """The command line of an :func:`rl_cfg` config (the keys it sets, as ``key=value``)."""
     keys = [
         "env.toy_envs", "env.max_decisions", "train.iterations", "train.epochs", "train.minibatch",
         "train.critic_warmup", "train.save_every", "eval.episodes", "eval.every", "run.out_dir",
@@ -230,16 +226,18 @@ def _rl_weights(ckpt: Path) -> dict[str, torch.Tensor]:
     return out
 
 
-def test_online_finetune_kill_9_then_resume_ends_bitwise_equal_to_an_uninterrupted_run(tmp_path) -> None:
+def test_online_finetune_kill_9_then_resume_ends_bitwise_equal_to_an_uninterrupted_run(
+    tmp_path, rl_cfg
+) -> None:
     """SIGKILL inside the 4th iteration's update (checkpoints every 2): the run resumes from iteration 2
     and its final policy, critic and optimizer states equal an uninterrupted run's bit for bit, because
     each iteration's collection is seeded from (seed, iteration) on freshly reset envs."""
     from stemvla.recipes import online_finetune
 
     iterations, every, kill_at = 5, 2, 4
-    ref_cfg = _rl_cfg(tmp_path, "ref", **{"train.iterations": iterations, "train.save_every": every})
+    ref_cfg = rl_cfg("ref", **{"train.iterations": iterations, "train.save_every": every})
     online_finetune.train(ref_cfg)
-    cfg = _rl_cfg(tmp_path, "k", **{"train.iterations": iterations, "train.save_every": every})
+    cfg = rl_cfg("k", **{"train.iterations": iterations, "train.save_every": every})
     root = str(Path(__file__).resolve().parents[2])  # this checkout, whatever the venv installed
     env = {**os.environ, "KILL_AT": str(kill_at), "PYTHONPATH": root}
     proc = subprocess.run(
@@ -252,9 +250,7 @@ def test_online_finetune_kill_9_then_resume_ends_bitwise_equal_to_an_uninterrupt
     assert proc.returncode == -signal.SIGKILL, proc.stderr[-2000:]
     latest = json.loads((tmp_path / "k" / "checkpoints" / LATEST).read_text())
     assert kill_at - every <= latest["step"] < kill_at  # at most one checkpoint interval lost
-    summary = online_finetune.train(
-        _rl_cfg(tmp_path, "k", **{"train.iterations": iterations, "run.resume": True})
-    )
+    summary = online_finetune.train(rl_cfg("k", **{"train.iterations": iterations, "run.resume": True}))
     assert summary["iterations"] == iterations
     got = _rl_weights(common.resolve_checkpoint(tmp_path / "k", prefer=LATEST))
     want = _rl_weights(common.resolve_checkpoint(tmp_path / "ref", prefer=LATEST))

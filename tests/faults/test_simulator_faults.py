@@ -148,19 +148,8 @@ def test_a_simulator_that_keeps_failing_stops_the_evaluation_in_one_line(monkeyp
 
 
 # ------------------------------------------------------------------------------- during online_finetune
-def _rl_cfg(tmp_path: Path, name: str, **kw):
-    from stemvla.configs.rl import rl_config
-
-    over = {
-        "env.toy_envs": 4, "env.max_decisions": 3, "train.iterations": 3, "train.epochs": 1,
-        "train.minibatch": 12, "train.critic_warmup": 1, "train.save_every": 1, "eval.episodes": 4,
-        "eval.every": 0, "run.out_dir": str(tmp_path), "run.run_name": name, "run.log": "",
-    }  # fmt: skip
-    return rl_config("quick", **{**over, **kw})
-
-
 def test_a_collector_worker_killed_during_online_finetune_is_rebuilt_and_the_run_goes_on(
-    tmp_path, monkeypatch
+    tmp_path, monkeypatch, toy_rl_config
 ) -> None:
     """Two process workers; worker 0 is SIGKILLed after iteration 1: iteration 2's collection fails, its
     batch is discarded, a new collector (with the current weights) collects it again, and the run,
@@ -183,7 +172,7 @@ def test_a_collector_worker_killed_during_online_finetune_is_rebuilt_and_the_run
 
     # one minibatch per iteration and a big step: a batch collected with stale weights shows in its ratio
     over = {"train.critic_warmup": 0, "train.minibatch": 1000, "train.actor_lr": 0.05}
-    cfg = _rl_cfg(tmp_path, "w", **{"env.backend": "process", "env.num_workers": 2, **over})
+    cfg = toy_rl_config("w", **{"env.backend": "process", "env.num_workers": 2, **over})
     rows: list = []
     summary = online_finetune.train(cfg, log_fn=lambda row: (rows.append(row), kill_worker_0(row)))
     assert summary["iterations"] == 3 and len(built) == 2
@@ -199,7 +188,7 @@ def test_a_collector_worker_killed_during_online_finetune_is_rebuilt_and_the_run
     assert rows[1]["train/ratio_dev"] < 1e-4  # the rebuilt workers collected with the current weights
 
 
-def test_a_collection_that_keeps_failing_stops_the_run_in_one_line(tmp_path, monkeypatch) -> None:
+def test_a_collection_that_keeps_failing_stops_the_run_in_one_line(monkeypatch, toy_rl_config) -> None:
     import stemvla.rl.envs
     from stemvla.recipes import online_finetune
     from stemvla.rl import collector
@@ -214,7 +203,7 @@ def test_a_collection_that_keeps_failing_stops_the_run_in_one_line(tmp_path, mon
 
     monkeypatch.setattr(stemvla.rl.envs, "_toy_env", broken)
     with pytest.raises(RecipeError, match="failed 4 times in a row") as exc:
-        online_finetune.train(_rl_cfg(tmp_path, "b"))
+        online_finetune.train(toy_rl_config("b"))
     assert "\n" not in str(exc.value) and UNSTABLE in str(exc.value)
     assert collector.MAX_FAULTS_IN_A_ROW == 3
 
