@@ -52,9 +52,9 @@ def make_collector(cfg: RLConfig, policy: nn.Module) -> Any:
         >>> from torchrl.envs.utils import RandomPolicy
         >>> from stemvla.configs.rl import rl_config
         >>> cfg = rl_config("quick", **{"env.toy_envs": 2, "env.max_decisions": 2})
-        >>> collector = make_collector(cfg, RandomPolicy(make_env_factory(cfg)().full_action_spec))
-        >>> next(iter(collector)).shape
-        torch.Size([4])
+        >>> collector = make_collector(cfg, RandomPolicy(make_env_factory(cfg)().action_spec))
+        >>> next(iter(collector)).numel()  # toy_envs x max_decisions decisions
+        4
         >>> collector.shutdown()
     """
     from torchrl.collectors import Collector

@@ -5,8 +5,8 @@ of LIBERO's init states, and a picklable constructor per collector worker.
 Example:
     >>> from stemvla.configs.rl import rl_config
     >>> env = make_env_factory(rl_config("quick", **{"env.max_decisions": 2}), batch=2)()
-    >>> env.rollout(2, break_when_any_done=False)["next", DECISION_COUNT].flatten().tolist()
-    [1, 1, 2, 2]
+    >>> env.rollout(2, break_when_any_done=False)["next", DECISION_COUNT].squeeze(-1).tolist()
+    [[1, 2], [1, 2]]
 """
 
 from __future__ import annotations
