@@ -7,6 +7,7 @@ The interrupted runs are real subprocesses (``python -m stemvla.recipes.offline_
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 import signal
@@ -19,9 +20,9 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
-from stemvla import training
-from stemvla.recipes import offline_bc
+from stemvla.recipes import common, offline_bc
 from stemvla.training import LATEST, MODEL_FILE, TRAIN_WEIGHTS_FILE, TRAINER_FILE
+from stemvla.rl.checkpoint import RL_STATE_FILE
 
 STEPS = 8
 # augmentation, a validation split and EMA: every stream a resume has to put back
@@ -35,8 +36,7 @@ BASE = [
 # inside that optimizer step; with $SLOW, sleeps that long in each step (time to send a signal).
 WRAPPER = """
 import atexit, os, signal, sys, time, torch
-from stemvla import training
-from stemvla.recipes import offline_bc
+from stemvla.recipes import common, offline_bc
 count, kill_at, slow = [0], int(os.environ.get("KILL_AT", 0)), float(os.environ.get("SLOW", 0))
 step = torch.optim.AdamW.step
 def counted(self, *a, **k):
@@ -48,7 +48,7 @@ def counted(self, *a, **k):
     return out
 torch.optim.AdamW.step = counted
 atexit.register(lambda: open(os.environ["COUNT_FILE"], "w").write(str(count[0])))
-training.run_cli(offline_bc.main, sys.argv[1:])
+common.run_cli(offline_bc.main, sys.argv[1:])
 """
 
 
@@ -97,7 +97,7 @@ def test_kill_9_then_resume_ends_bitwise_equal_to_an_uninterrupted_run(tmp_path,
     latest = json.loads((tmp_path / "k" / "checkpoints" / LATEST).read_text())
     assert kill_at - every <= latest["step"] < kill_at  # at most one checkpoint interval lost
     offline_bc.main([f"out_dir={tmp_path}", "run_name=k", "resume=true"])
-    resumed = training.resolve_checkpoint(tmp_path / "k", prefer=LATEST)
+    resumed = common.resolve_checkpoint(tmp_path / "k", prefer=LATEST)
     assert json.loads((resumed / TRAINER_FILE).read_text())["step"] == STEPS
     _assert_bitwise(resumed, reference / f"step_{STEPS:07d}")
 
@@ -117,28 +117,26 @@ def test_a_signal_stops_at_a_step_boundary_with_a_consistent_checkpoint(tmp_path
     last = err.strip().splitlines()[-1]
     assert f"stopped by {signal.Signals(sig).name}" in last and "resume=true run_name=s" in last, last
     applied = int((tmp_path / "count").read_text())
-    ckpt = training.resolve_checkpoint(tmp_path / "s", prefer=LATEST)
+    ckpt = common.resolve_checkpoint(tmp_path / "s", prefer=LATEST)
     step = json.loads((ckpt / TRAINER_FILE).read_text())["step"]
     assert step == applied and 0 < step < STEPS
     _assert_bitwise(ckpt, reference / f"step_{step:07d}")
     offline_bc.main([f"out_dir={tmp_path}", "run_name=s", "resume=true"])
-    _assert_bitwise(
-        training.resolve_checkpoint(tmp_path / "s", prefer=LATEST), reference / f"step_{STEPS:07d}"
-    )
+    _assert_bitwise(common.resolve_checkpoint(tmp_path / "s", prefer=LATEST), reference / f"step_{STEPS:07d}")
 
 
 def test_stop_requested_exits_with_the_signal_code_and_one_line(capsys) -> None:
     def stopped(argv):
-        raise training.StopRequested("[x] stopped by SIGTERM at step 3/8; saved y; resume with: z", "SIGTERM")
+        raise common.StopRequested("[x] stopped by SIGTERM at step 3/8; saved y; resume with: z", "SIGTERM")
 
     with pytest.raises(SystemExit) as exc:
-        training.run_cli(stopped, [])
+        common.run_cli(stopped, [])
     assert exc.value.code == 143
     assert capsys.readouterr().err.strip().splitlines() == [
         "[x] stopped by SIGTERM at step 3/8; saved y; resume with: z"
     ]
     before = signal.getsignal(signal.SIGINT)  # Python's, or one a library installed earlier (torchrl)
-    with training.stop_on_signal("t") as stop:
+    with common.stop_on_signal("t") as stop:
         os.kill(os.getpid(), signal.SIGINT)  # handled: a request, not a KeyboardInterrupt
         assert stop.requested and stop.signal_name == "SIGINT"
         with pytest.raises(KeyboardInterrupt):
@@ -146,52 +144,48 @@ def test_stop_requested_exits_with_the_signal_code_and_one_line(capsys) -> None:
     assert signal.getsignal(signal.SIGINT) is before  # the previous handler is back
 
 
-def _rl_cfg(out: Path, name: str, **kw):
-    from stemvla.configs.rl import rl_config
-
-    over = {
-        "env.toy_envs": 8, "env.max_decisions": 3, "train.iterations": 4, "train.epochs": 1,
-        "train.minibatch": 12, "train.critic_warmup": 1, "train.save_every": 1, "eval.episodes": 4,
-        "eval.every": 0, "run.out_dir": str(out), "run.run_name": name, "run.log": "",
-    }  # fmt: skip
-    return rl_config("quick", **{**over, **kw})
+@pytest.fixture
+def rl_cfg(toy_rl_config):
+    """8 envs and 4 iterations: a stop in iteration 2 has checkpoints on both sides."""
+    return functools.partial(toy_rl_config, **{"env.toy_envs": 8, "train.iterations": 4})
 
 
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
 def test_online_finetune_stops_between_iterations_with_a_consistent_checkpoint(
-    tmp_path, monkeypatch, sig
+    tmp_path, monkeypatch, sig, rl_cfg
 ) -> None:
     """SIGTERM / Ctrl-C during iteration 2: the iteration finishes, the checkpoint holds 2 updates (equal
     to an uninterrupted run's weights, critic and optimizer after its second), the run says how to go on
     in one line, and the resumed run ends bitwise where the uninterrupted one does."""
+    import stemvla.rl.checkpoint
     from stemvla.recipes import online_finetune
 
-    monkeypatch.setattr(training, "prune_checkpoints", lambda *a, **k: None)
-    online_finetune.train(_rl_cfg(tmp_path, "ref"))
+    monkeypatch.setattr(stemvla.rl.checkpoint, "prune_checkpoints", lambda *a, **k: None)
+    online_finetune.train(rl_cfg("ref"))
 
     def signal_in_iteration_2(row):
         if row["iteration"] == 2:
             os.kill(os.getpid(), sig)
 
-    with pytest.raises(training.StopRequested) as exc:
-        online_finetune.train(_rl_cfg(tmp_path, "s"), log_fn=signal_in_iteration_2)
+    with pytest.raises(common.StopRequested) as exc:
+        online_finetune.train(rl_cfg("s"), log_fn=signal_in_iteration_2)
     assert exc.value.exit_code == 128 + sig and "\n" not in str(exc.value)
     assert f"stopped by {signal.Signals(sig).name} at iteration 2/4" in str(exc.value)
     assert "run.resume=true run.run_name=s" in str(exc.value)
-    ckpt = training.resolve_checkpoint(tmp_path / "s", prefer=LATEST)
+    ckpt = common.resolve_checkpoint(tmp_path / "s", prefer=LATEST)
     assert json.loads((ckpt / TRAINER_FILE).read_text())["iteration"] == 2
     ref = tmp_path / "ref" / "checkpoints" / "step_000002"
     a, b = load_file(str(ckpt / MODEL_FILE)), load_file(str(ref / MODEL_FILE))
     assert all(torch.equal(a[k], b[k]) for k in a)
-    rl_a = torch.load(ckpt / online_finetune.RL_STATE_FILE, weights_only=True)
-    rl_b = torch.load(ref / online_finetune.RL_STATE_FILE, weights_only=True)
+    rl_a = torch.load(ckpt / RL_STATE_FILE, weights_only=True)
+    rl_b = torch.load(ref / RL_STATE_FILE, weights_only=True)
     assert all(torch.equal(rl_a["critic"][k], rl_b["critic"][k]) for k in rl_b["critic"])
     assert rl_a["opt_actor"]["state"].keys() == rl_b["opt_actor"]["state"].keys()
     for k, s in rl_b["opt_actor"]["state"].items():
         assert torch.equal(rl_a["opt_actor"]["state"][k]["exp_avg"], s["exp_avg"])
-    out = online_finetune.train(_rl_cfg(tmp_path, "s", **{"run.resume": True}))
+    out = online_finetune.train(rl_cfg("s", **{"run.resume": True}))
     assert out["iterations"] == 4
-    got = _rl_weights(training.resolve_checkpoint(tmp_path / "s", prefer=LATEST))
+    got = _rl_weights(common.resolve_checkpoint(tmp_path / "s", prefer=LATEST))
     want = _rl_weights(tmp_path / "ref" / "checkpoints" / "step_000004")
     assert all(torch.equal(got[k], want[k]) for k in want)
 
@@ -199,21 +193,20 @@ def test_online_finetune_stops_between_iterations_with_a_consistent_checkpoint(
 # Runs online_finetune's CLI; SIGKILLs itself inside the $KILL_AT-th PPO update (1-based).
 RL_WRAPPER = """
 import os, signal, sys
-from stemvla import training
-from stemvla.recipes import online_finetune
-count, kill_at, update = [0], int(os.environ["KILL_AT"]), online_finetune._update
+from stemvla.recipes import common, online_finetune
+count, kill_at, update = [0], int(os.environ["KILL_AT"]), online_finetune.ppo_update
 def counted(*a, **k):
     count[0] += 1
     if count[0] == kill_at:
         os.kill(os.getpid(), signal.SIGKILL)
     return update(*a, **k)
-online_finetune._update = counted
-training.run_cli(online_finetune.main, sys.argv[1:])
+online_finetune.ppo_update = counted
+common.run_cli(online_finetune.main, sys.argv[1:])
 """
 
 
 def _rl_argv(cfg) -> list[str]:
-    """The command line of an :func:`_rl_cfg` config (the keys it sets, as ``key=value``)."""
+    """The command line of an :func:`rl_cfg` config (the keys it sets, as ``key=value``)."""
     keys = [
         "env.toy_envs", "env.max_decisions", "train.iterations", "train.epochs", "train.minibatch",
         "train.critic_warmup", "train.save_every", "eval.episodes", "eval.every", "run.out_dir",
@@ -224,9 +217,7 @@ def _rl_argv(cfg) -> list[str]:
 
 
 def _rl_weights(ckpt: Path) -> dict[str, torch.Tensor]:
-    from stemvla.recipes import online_finetune
-
-    rl = torch.load(ckpt / online_finetune.RL_STATE_FILE, weights_only=True)
+    rl = torch.load(ckpt / RL_STATE_FILE, weights_only=True)
     out = {f"policy.{k}": v for k, v in load_file(str(ckpt / MODEL_FILE)).items()}
     out.update({f"critic.{k}": v for k, v in rl["critic"].items()})
     for name in ("opt_actor", "opt_critic"):
@@ -235,16 +226,18 @@ def _rl_weights(ckpt: Path) -> dict[str, torch.Tensor]:
     return out
 
 
-def test_online_finetune_kill_9_then_resume_ends_bitwise_equal_to_an_uninterrupted_run(tmp_path) -> None:
+def test_online_finetune_kill_9_then_resume_ends_bitwise_equal_to_an_uninterrupted_run(
+    tmp_path, rl_cfg
+) -> None:
     """SIGKILL inside the 4th iteration's update (checkpoints every 2): the run resumes from iteration 2
     and its final policy, critic and optimizer states equal an uninterrupted run's bit for bit, because
     each iteration's collection is seeded from (seed, iteration) on freshly reset envs."""
     from stemvla.recipes import online_finetune
 
     iterations, every, kill_at = 5, 2, 4
-    ref_cfg = _rl_cfg(tmp_path, "ref", **{"train.iterations": iterations, "train.save_every": every})
+    ref_cfg = rl_cfg("ref", **{"train.iterations": iterations, "train.save_every": every})
     online_finetune.train(ref_cfg)
-    cfg = _rl_cfg(tmp_path, "k", **{"train.iterations": iterations, "train.save_every": every})
+    cfg = rl_cfg("k", **{"train.iterations": iterations, "train.save_every": every})
     root = str(Path(__file__).resolve().parents[2])  # this checkout, whatever the venv installed
     env = {**os.environ, "KILL_AT": str(kill_at), "PYTHONPATH": root}
     proc = subprocess.run(
@@ -257,12 +250,10 @@ def test_online_finetune_kill_9_then_resume_ends_bitwise_equal_to_an_uninterrupt
     assert proc.returncode == -signal.SIGKILL, proc.stderr[-2000:]
     latest = json.loads((tmp_path / "k" / "checkpoints" / LATEST).read_text())
     assert kill_at - every <= latest["step"] < kill_at  # at most one checkpoint interval lost
-    summary = online_finetune.train(
-        _rl_cfg(tmp_path, "k", **{"train.iterations": iterations, "run.resume": True})
-    )
+    summary = online_finetune.train(rl_cfg("k", **{"train.iterations": iterations, "run.resume": True}))
     assert summary["iterations"] == iterations
-    got = _rl_weights(training.resolve_checkpoint(tmp_path / "k", prefer=LATEST))
-    want = _rl_weights(training.resolve_checkpoint(tmp_path / "ref", prefer=LATEST))
+    got = _rl_weights(common.resolve_checkpoint(tmp_path / "k", prefer=LATEST))
+    want = _rl_weights(common.resolve_checkpoint(tmp_path / "ref", prefer=LATEST))
     assert got.keys() == want.keys()
     differ = [k for k in want if not torch.equal(got[k], want[k])]
     assert not differ, f"{len(differ)} of {len(want)} tensors differ, e.g. {differ[:3]}"
@@ -272,8 +263,7 @@ def test_online_finetune_kill_9_then_resume_ends_bitwise_equal_to_an_uninterrupt
 # One torchrun rank of offline_bc: writes its pid at start, its optimizer steps and exit status at exit.
 DDP_WRAPPER = """
 import os, sys, time, torch
-from stemvla import training
-from stemvla.recipes import offline_bc
+from stemvla.recipes import common, offline_bc
 out, rank, count = sys.argv[1], os.environ["RANK"], [0]
 step = torch.optim.AdamW.step
 def counted(self, *a, **k):
@@ -284,7 +274,7 @@ def counted(self, *a, **k):
 torch.optim.AdamW.step = counted
 open(f"{out}/pid{rank}", "w").write(str(os.getpid()))
 try:
-    training.run_cli(offline_bc.main, sys.argv[2:])
+    common.run_cli(offline_bc.main, sys.argv[2:])
 except SystemExit as exc:
     open(f"{out}/exit{rank}", "w").write(f"{exc.code} {count[0]}")
     raise
@@ -325,6 +315,6 @@ def test_sigterm_to_both_torchrun_ranks_stops_them_at_one_step_with_one_checkpoi
     assert [c[0] for c in codes] == ["143", "143"], err[-3000:]
     assert codes[0][1] == codes[1][1], codes  # the stop request is all-reduced: the same last step
     assert proc.returncode != 0
-    ckpt = training.resolve_checkpoint(tmp_path / "ddp", prefer=LATEST)
+    ckpt = common.resolve_checkpoint(tmp_path / "ddp", prefer=LATEST)
     assert json.loads((ckpt / TRAINER_FILE).read_text())["step"] == int(codes[0][1])
     assert json.loads(latest.read_text())["step"] == int(codes[0][1])
