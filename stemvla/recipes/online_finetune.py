@@ -44,6 +44,14 @@ from stemvla.configs.rl import RL_PRESETS, RLConfig, rl_config
 from stemvla.modules.actors import ChainActor
 from stemvla.modules.critic import ValueHead
 from stemvla.objectives.rl import DenoisingPPOLoss, add_values, group_advantage
+from stemvla.rl.checkpoint import Learner, resolve_run_dir, restore_checkpoint, save_rl_checkpoint
+from stemvla.rl.checks import check_rl_config
+from stemvla.rl.collector import SeededCollection, make_collector
+from stemvla.rl.envs import DECISION_COUNT
+from stemvla.rl.evaluation import evaluate
+from stemvla.rl.metrics import RunMetrics, plot_metrics, rollout_stats
+from stemvla.rl.policy import build_policy, executed_prefix
+from stemvla.rl.update import ppo_update
 from stemvla.training import (
     StopRequested,
     atomic_write_text,
@@ -54,14 +62,6 @@ from stemvla.training import (
     seed_everything,
     stop_on_signal,
 )
-from stemvla.rl.checkpoint import Learner, resolve_run_dir, restore_checkpoint, save_rl_checkpoint
-from stemvla.rl.checks import check_rl_config
-from stemvla.rl.collector import SeededCollection, make_collector
-from stemvla.rl.envs import DECISION_COUNT
-from stemvla.rl.evaluation import evaluate
-from stemvla.rl.metrics import RunMetrics, plot_metrics, rollout_stats
-from stemvla.rl.policy import build_policy, executed_prefix
-from stemvla.rl.update import ppo_update
 
 __all__ = ["console_main", "help_text", "main", "parse_args", "parse_overrides", "resumed_config", "train"]
 

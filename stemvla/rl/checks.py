@@ -15,8 +15,8 @@ from __future__ import annotations
 import importlib.util
 
 from stemvla.configs.rl import RLConfig
-from stemvla.training import WANDB_MODES, RecipeError
 from stemvla.rl.evaluation import check_libero_episodes
+from stemvla.training import WANDB_MODES, RecipeError
 
 __all__ = ["check_rl_config"]
 

@@ -27,8 +27,8 @@ from tensordict import TensorDictBase
 from torch import nn
 
 from stemvla.configs.rl import RLConfig
-from stemvla.training import RecipeError, resolve_device
 from stemvla.rl.envs import make_env_factory
+from stemvla.training import RecipeError, resolve_device
 
 __all__ = [
     "MAX_FAULTS_IN_A_ROW",

@@ -17,8 +17,8 @@ from collections.abc import Callable
 from torchrl.envs import Compose, SerialEnv, StepCounter, SuccessReward, ToyVLAEnv, TransformedEnv
 
 from stemvla.configs.rl import RLConfig
-from stemvla.training import RecipeError
 from stemvla.rl.policy import policy_model_config
+from stemvla.training import RecipeError
 
 __all__ = [
     "DECISION_COUNT",

@@ -17,9 +17,9 @@ from torch import nn
 
 from stemvla import keys
 from stemvla.configs.rl import RLConfig
-from stemvla.training import RecipeError
 from stemvla.rl.envs import libero_init_ids, make_env_factory
 from stemvla.rl.policy import executed_prefix
+from stemvla.training import RecipeError
 
 __all__ = ["check_libero_episodes", "evaluate", "first_episode_success"]
 

@@ -18,8 +18,8 @@ from stemvla import make_stemvla
 from stemvla.configs.rl import RLConfig
 from stemvla.modules.actors import DiTActor, FlowMatchingActor
 from stemvla.policy import StemVLAConfig
-from stemvla.training import load_policy, read_checkpoint_config
 from stemvla.rl.toy import toy_behaviour_cloning, toy_model_overrides
+from stemvla.training import load_policy, read_checkpoint_config
 
 __all__ = ["build_policy", "configure_actor", "executed_prefix", "policy_model_config"]
 

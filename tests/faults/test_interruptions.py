@@ -21,8 +21,8 @@ import torch
 from safetensors.torch import load_file
 
 from stemvla.recipes import common, offline_bc
-from stemvla.training import LATEST, MODEL_FILE, TRAIN_WEIGHTS_FILE, TRAINER_FILE
 from stemvla.rl.checkpoint import RL_STATE_FILE
+from stemvla.training import LATEST, MODEL_FILE, TRAIN_WEIGHTS_FILE, TRAINER_FILE
 
 STEPS = 8
 # augmentation, a validation split and EMA: every stream a resume has to put back
