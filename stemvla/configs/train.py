@@ -124,7 +124,7 @@ class OptimConfig:
     flow_time: Literal["uniform", "beta"] = "uniform"
     """The flow actor's training time distribution (beta: pi0's)."""
     ema_decay: float = 0.0
-    """> 0: checkpoints and evaluation use an EMA of the weights (stemvla.recipes.ema)."""
+    """> 0: checkpoints and evaluation use an EMA of the weights (stemvla.training.ema)."""
 
 
 @dataclass

@@ -103,7 +103,7 @@ from stemvla.recipes.common import (
     stop_on_signal,
     stop_requested_anywhere,
 )
-from stemvla.recipes.ema import WeightEMA
+from stemvla.training.ema import WeightEMA
 
 # Keys that name or steer the run rather than what it trains; resume does not report them as changed.
 _RUN_KEYS = ("resume", "run_name", "out_dir", "threads", "device", "log.progress")

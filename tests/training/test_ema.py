@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from stemvla.recipes.ema import WeightEMA
+from stemvla.training.ema import WeightEMA
 
 
 def _net() -> torch.nn.Module:

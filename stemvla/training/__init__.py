@@ -1,0 +1,1 @@
+"""Reusable pieces of the training recipes: data, objectives, optimizers, checkpoints, evaluation."""
