@@ -43,7 +43,8 @@ from stemvla.recipes.common import (
     resolve_checkpoint,
 )
 from stemvla.recipes.evaluate import actor_settings, still_history, with_actor_settings
-from stemvla.recipes.offline_bc import frame_features, make_validation_buffer, resolve_source
+from stemvla.training.bc_data import make_validation_buffer, resolve_source
+from stemvla.training.features import frame_features
 
 
 def validation_batches(run: str | Path, *, num_batches: int, batch_size: int) -> tuple[Any, list, str]:

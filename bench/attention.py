@@ -31,7 +31,8 @@ from stemvla.configs.train import train_config
 from stemvla.modules.attention import sdpa_only
 from stemvla.objectives import StemVLALoss
 from stemvla.policy import make_stemvla
-from stemvla.recipes.offline_bc import TrainStep, make_optimizer
+from stemvla.training.bc_step import TrainStep
+from stemvla.training.optim import make_optimizer
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from train_throughput import make_batch  # noqa: E402  (a sibling bench script)

@@ -1,12 +1,13 @@
 """How hard each loss term pulls on each block of a trained run: gradient norms per term and block.
 
 For each run, rebuilds the run's validation split (as ``bench/action_error.py`` does), builds the
-run's own training objective (``offline_bc.make_loss_module``: its loss weights, noise draws and
-flow time distribution) and, for every batch, takes the gradient of each weighted ``loss_*`` term
-on its own. For every block of the policy (the encoder's modules by class, the action head, the
-FSGWP head, the pixel head) the table gives the L2 norm of each term's gradient, averaged over the
-batches, the cosine between the action term's and the geometry term's gradients, and the share of
-the block's weights whose FSGWP gradient is larger in magnitude than their action gradient.
+run's own training objective (``stemvla.training.bc_step.make_loss_module``: its loss weights,
+noise draws and flow time distribution) and, for every batch, takes the gradient of each weighted
+``loss_*`` term on its own. For every block of the policy (the encoder's modules by class, the
+action head, the FSGWP head, the pixel head) the table gives the L2 norm of each term's gradient,
+averaged over the batches, the cosine between the action term's and the geometry term's gradients,
+and the share of the block's weights whose FSGWP gradient is larger in magnitude than their action
+gradient.
 
 Why a table of this: AdamW scales each parameter's step by its own gradient history, so what
 decides how much a small loss term shapes a block that several terms share (the GPT-2 backbone)
@@ -32,7 +33,7 @@ import torch.nn.functional as F
 
 from stemvla.configs.train import TrainConfig
 from stemvla.recipes.common import configure_threads, read_checkpoint_config
-from stemvla.recipes.offline_bc import make_loss_module
+from stemvla.training.bc_step import make_loss_module
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from action_error import validation_batches  # noqa: E402  (a sibling bench script)

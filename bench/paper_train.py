@@ -32,8 +32,9 @@ from stemvla import keys
 from stemvla.configs.train import train_config
 from stemvla.policy import make_stemvla
 from stemvla.policy.config import model_config
-from stemvla.recipes.offline_bc import TrainStep, make_loss_module, make_optimizer
 from stemvla.synthetic import synthetic_batch
+from stemvla.training.bc_step import TrainStep, make_loss_module
+from stemvla.training.optim import make_optimizer
 
 PRETRAINED_PARTS = ("geometry", "image", "text")
 

@@ -45,8 +45,9 @@ from torch.utils.flop_counter import FlopCounterMode, sdpa_flop_count
 from stemvla import keys, make_stemvla
 from stemvla.configs.train import train_config
 from stemvla.objectives import StemVLALoss, total_loss
-from stemvla.recipes.offline_bc import TrainStep, make_optimizer
 from stemvla.synthetic import synthetic_batch
+from stemvla.training.bc_step import TrainStep
+from stemvla.training.optim import make_optimizer
 
 # dtype name -> (bf16 autocast, oneDNN fp32 matmul precision)
 DTYPES = {"fp32": (False, "ieee"), "bf16": (True, "ieee"), "fp32-bf16mm": (False, "bf16")}

@@ -170,7 +170,7 @@ def test_a_column_missing_from_the_parquet_or_a_missing_video_is_one_line(tmp_pa
 
 def test_offline_bc_reads_a_v3_directory_with_the_configured_key_map(tmp_path: Path) -> None:
     from stemvla.configs.train import train_config
-    from stemvla.recipes.offline_bc import resolve_source
+    from stemvla.training.bc_data import resolve_source
 
     root = write_v3(tmp_path / "ds", image="observation.images.agentview")
     overrides = {

@@ -104,11 +104,13 @@ def test_a_lerobot_dataset_missing_a_column_names_it() -> None:
 
 def test_a_stats_cache_of_other_data_is_recomputed_not_used(tmp_path) -> None:
     """The frame store's stats.json from other data (another fingerprint) is replaced, atomically."""
+    from stemvla.configs.train import train_config
     from stemvla.data.stats import load_or_compute_stats
     from stemvla.data.store import build_frame_store
+    from stemvla.training.bc_data import synthetic_source
 
-    cfg = offline_bc.train_config("quick")
-    store = build_frame_store(offline_bc.synthetic_source(cfg, 16), tmp_path / "store")
+    cfg = train_config("quick")
+    store = build_frame_store(synthetic_source(cfg, 16), tmp_path / "store")
     path = tmp_path / "stats.json"
     x = torch.randn(20, 7)
     DatasetStats(FieldStats.compute(x), FieldStats.compute(torch.randn(20, 8)), 20, "someone else's").save(

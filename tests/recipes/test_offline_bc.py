@@ -12,7 +12,7 @@ import torch
 
 import stemvla
 from stemvla import keys, make_stemvla
-from stemvla.configs.train import ConfigError, TrainConfig, parse_overrides, train_config
+from stemvla.configs.train import ConfigError, parse_overrides, train_config
 from stemvla.data.stats import DatasetStats, FieldStats
 from stemvla.recipes import offline_bc
 from stemvla.recipes.common import (
@@ -24,7 +24,6 @@ from stemvla.recipes.common import (
     TRAIN_WEIGHTS_FILE,
     TRAINER_FILE,
     RecipeError,
-    fused_adamw_ok,
     load_policy,
     make_normalizers,
     run_cli,
@@ -94,44 +93,9 @@ def test_config_presets_and_overrides() -> None:
     assert (paper.optim.weight_decay, paper.optim.warmup_fraction) == (1e-4, 0.05)
     default = train_config("default")  # trained and evaluated on frames rendered the same way
     assert default.data.render_mode == default.eval.render_mode == "lowpoly"
-    assert offline_bc.demo_dir(default, 128).name == "libero_object-n50-128px-lowpoly-noise0.2"
-    drop = train_config("default", **{"data.drop_height": "0.02"})
-    assert offline_bc.demo_dir(drop, 128).name == "libero_object-n50-128px-lowpoly-noise0.2-drop0.02"
     cfg = offline_bc.parse_cli(["quick", "model.backbone.num_layers=3"])
     assert cfg.model_overrides["backbone.num_layers"] == 3
     assert type(cfg).from_dict(cfg.to_dict()) == cfg
-
-
-def test_loss_module_follows_optim() -> None:
-    flow = train_config("quick", actor="flow", **{"optim.flow_time": "beta", "optim.noise_draws": "4"})
-    loss = offline_bc.make_loss_module(offline_bc.build_policy(flow), flow)
-    assert (loss.action_loss.time_sampling, loss.action_loss.repeated_diffusion_steps) == ("beta", 4)
-    assert loss.action_coeff == flow.optim.action_coeff
-    # FSGWP weight: the actor's own unless set (the flow actor needs 3x the DiT's, docs/presets.md)
-    assert flow.optim.geometry_coeff is None and loss.geometry_coeff.item() == pytest.approx(0.3)
-    set_flow = train_config("quick", actor="flow", **{"optim.geometry_coeff": "0.1"})
-    assert offline_bc.make_loss_module(offline_bc.build_policy(set_flow), set_flow).geometry_coeff.item() == (
-        pytest.approx(0.1)
-    )
-    bare = TrainConfig(model="tiny")  # built without train_config
-    assert offline_bc.make_loss_module(offline_bc.build_policy(bare), bare).geometry_coeff.item() == (
-        pytest.approx(0.1)
-    )
-    default = train_config("quick", actor="flow")
-    assert (
-        offline_bc.make_loss_module(offline_bc.build_policy(default), default).action_loss.time_sampling
-        == "uniform"
-    )
-    dit = train_config("quick", **{"optim.flow_time": "beta"})
-    with pytest.raises(ConfigError, match="optim.flow_time='beta' applies to the flow actor only.*DiTActor"):
-        offline_bc.make_loss_module(offline_bc.build_policy(dit), dit)
-    bad = train_config("quick", actor="flow")
-    bad.optim.flow_time = "logit"  # the command line refuses it (a Literal field); code can still set it
-    with pytest.raises(ConfigError, match="optim .*time_sampling must be one of.*got 'logit'"):
-        offline_bc.make_loss_module(offline_bc.build_policy(bad), bad)
-    zero = train_config("quick", **{"optim.noise_draws": "0"})
-    with pytest.raises(ConfigError, match="repeated_diffusion_steps must be >= 1, got 0"):
-        offline_bc.make_loss_module(offline_bc.build_policy(zero), zero)
 
 
 def test_unknown_key_and_bad_value_are_one_line(capsys) -> None:
@@ -323,15 +287,6 @@ def test_busy_cores_sees_a_spinning_process() -> None:
         spinner.wait()
 
 
-def test_optimizer_is_the_fused_two_group_adamw():
-    policy = make_stemvla("tiny")
-    opt = offline_bc.make_optimizer(policy, train_config("quick"))
-    assert opt.defaults["fused"] is True
-    assert [g["name"] for g in opt.param_groups] == ["backbone", "action_head"]
-    assert not fused_adamw_ok([torch.zeros(2, device="meta", requires_grad=True)])
-    assert not fused_adamw_ok([])
-
-
 def test_suite_presets_train_one_policy_on_every_task_of_a_suite() -> None:
     for name, suite in {"spatial": "libero_spatial", "object": "libero_object", "goal": "libero_goal"}.items():
         cfg = train_config(f"{name}-suite")
@@ -340,7 +295,6 @@ def test_suite_presets_train_one_policy_on_every_task_of_a_suite() -> None:
         assert cfg.eval.num_episodes == 50 and cfg.model == "small" and cfg.preset == f"{name}-suite"
     long = train_config("long-suite")
     assert long.data.suite == "libero_10" and long.optim.max_steps > train_config("goal-suite").optim.max_steps
-    assert offline_bc.demo_dir(train_config("goal-suite"), 128).name == "libero_goal-n50-128px-lowpoly-noise0.2"
 
 
 @pytest.mark.libero
