@@ -96,6 +96,7 @@ def checked_config(cfg: TrainConfig) -> TrainConfig:
 
 
 def every(step: int, interval: int) -> bool:
+    """Whether ``step`` is due for something done every ``interval`` steps (never when ``interval`` <= 0)."""
     return interval > 0 and step % interval == 0
 
 
