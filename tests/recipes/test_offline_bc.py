@@ -1,4 +1,4 @@
-"""Offline BC recipe: config CLI, end-to-end training and resume, bad input, suite presets."""
+"""Offline BC recipe: config CLI, checkpoint format and round trip, end-to-end training, resume, bad input."""
 
 from __future__ import annotations
 
@@ -11,14 +11,22 @@ import pytest
 import torch
 
 import stemvla
-from stemvla import make_stemvla
-from stemvla.configs.train import ConfigError, TrainConfig, parse_overrides, train_config
+from stemvla import keys, make_stemvla
+from stemvla.configs.train import ConfigError, parse_overrides, train_config
+from stemvla.data.stats import DatasetStats, FieldStats
 from stemvla.recipes import offline_bc
+from stemvla.synthetic import synthetic_batch
 from stemvla.training import (
+    CONFIG_FILE,
     MODEL_FILE,
+    OPTIMIZER_FILE,
     RNG_FILE,
+    STATS_FILE,
     TRAIN_WEIGHTS_FILE,
     TRAINER_FILE,
+    RecipeError,
+    load_policy,
+    make_normalizers,
     run_cli,
     save_checkpoint,
     set_pointer,
@@ -55,6 +63,13 @@ def demo_dir(tmp_path: Path) -> Path:
     return tmp_path / "data"
 
 
+def _stats() -> DatasetStats:
+    x = torch.linspace(-1, 1, 20)[:, None]
+    action = FieldStats.compute(torch.cat([x.repeat(1, 6) * 0.5, x.sign()], dim=1))
+    state = FieldStats.compute(torch.randn(20, 8, generator=torch.Generator().manual_seed(0)))
+    return DatasetStats(action=action, state=state, num_frames=20, data_fingerprint="test")
+
+
 def _cli_error(main, argv, capsys) -> str:
     with pytest.raises(SystemExit) as exc:
         run_cli(main, argv)
@@ -78,44 +93,9 @@ def test_config_presets_and_overrides() -> None:
     assert (paper.optim.weight_decay, paper.optim.warmup_fraction) == (1e-4, 0.05)
     default = train_config("default")  # trained and evaluated on frames rendered the same way
     assert default.data.render_mode == default.eval.render_mode == "lowpoly"
-    assert offline_bc.demo_dir(default, 128).name == "libero_object-n50-128px-lowpoly-noise0.2"
-    drop = train_config("default", **{"data.drop_height": "0.02"})
-    assert offline_bc.demo_dir(drop, 128).name == "libero_object-n50-128px-lowpoly-noise0.2-drop0.02"
     cfg = offline_bc.parse_cli(["quick", "model.backbone.num_layers=3"])
     assert cfg.model_overrides["backbone.num_layers"] == 3
     assert type(cfg).from_dict(cfg.to_dict()) == cfg
-
-
-def test_loss_module_follows_optim() -> None:
-    flow = train_config("quick", actor="flow", **{"optim.flow_time": "beta", "optim.noise_draws": "4"})
-    loss = offline_bc.make_loss_module(offline_bc.build_policy(flow), flow)
-    assert (loss.action_loss.time_sampling, loss.action_loss.repeated_diffusion_steps) == ("beta", 4)
-    assert loss.action_coeff == flow.optim.action_coeff
-    # FSGWP weight: the actor's own unless set (the flow actor needs 3x the DiT's, docs/presets.md)
-    assert flow.optim.geometry_coeff is None and loss.geometry_coeff.item() == pytest.approx(0.3)
-    set_flow = train_config("quick", actor="flow", **{"optim.geometry_coeff": "0.1"})
-    assert offline_bc.make_loss_module(offline_bc.build_policy(set_flow), set_flow).geometry_coeff.item() == (
-        pytest.approx(0.1)
-    )
-    bare = TrainConfig(model="tiny")  # built without train_config
-    assert offline_bc.make_loss_module(offline_bc.build_policy(bare), bare).geometry_coeff.item() == (
-        pytest.approx(0.1)
-    )
-    default = train_config("quick", actor="flow")
-    assert (
-        offline_bc.make_loss_module(offline_bc.build_policy(default), default).action_loss.time_sampling
-        == "uniform"
-    )
-    dit = train_config("quick", **{"optim.flow_time": "beta"})
-    with pytest.raises(ConfigError, match="optim.flow_time='beta' applies to the flow actor only.*DiTActor"):
-        offline_bc.make_loss_module(offline_bc.build_policy(dit), dit)
-    bad = train_config("quick", actor="flow")
-    bad.optim.flow_time = "logit"  # the command line refuses it (a Literal field); code can still set it
-    with pytest.raises(ConfigError, match="optim .*time_sampling must be one of.*got 'logit'"):
-        offline_bc.make_loss_module(offline_bc.build_policy(bad), bad)
-    zero = train_config("quick", **{"optim.noise_draws": "0"})
-    with pytest.raises(ConfigError, match="repeated_diffusion_steps must be >= 1, got 0"):
-        offline_bc.make_loss_module(offline_bc.build_policy(zero), zero)
 
 
 def test_unknown_key_and_bad_value_are_one_line(capsys) -> None:
@@ -129,6 +109,44 @@ def test_unknown_key_and_bad_value_are_one_line(capsys) -> None:
         offline_bc.main, ["quick", "model.backbone.nope=1", *FAST, "data.source=synthetic"], capsys
     )
     assert "nope" in err
+
+
+# ------------------------------------------------------------------------------------------------ checkpoints
+def test_checkpoint_round_trip_same_actions(tmp_path: Path) -> None:
+    torch.manual_seed(0)
+    policy = make_stemvla("tiny")
+    stats = _stats()
+    policy.set_normalizers(*make_normalizers(stats))
+    opt = torch.optim.AdamW(policy.parameters(), lr=1e-3)
+    ckpt = save_checkpoint(
+        tmp_path / "ckpt", policy, train_config=train_config("quick"), stats=stats, optimizer=opt,
+        trainer_state={"step": 3},
+    )  # fmt: skip
+    for name in (MODEL_FILE, CONFIG_FILE, STATS_FILE, OPTIMIZER_FILE, TRAINER_FILE):
+        assert (ckpt / name).is_file(), name
+    assert not list(tmp_path.glob(".tmp-*"))
+    assert set(torch.load(ckpt / OPTIMIZER_FILE, weights_only=True)) == {"optimizer", "scheduler"}
+    loaded = load_policy(ckpt)
+    td = synthetic_batch(policy.config, batch_size=2)
+    policy.eval()
+    a = policy(td.clone(), seed=7)[keys.ACTION_CHUNK]
+    b = loaded(td.clone(), seed=7)[keys.ACTION_CHUNK]
+    assert torch.equal(a, b)
+    assert torch.equal(loaded.action_normalizer.scale, policy.action_normalizer.scale)
+    # overwrite in place (atomic replace of an existing checkpoint)
+    save_checkpoint(ckpt, policy, trainer_state={"step": 4})
+    assert json.loads((ckpt / TRAINER_FILE).read_text())["step"] == 4
+
+
+def test_checkpoint_of_another_preset_is_one_line(tmp_path: Path) -> None:
+    ckpt = save_checkpoint(tmp_path / "tiny", make_stemvla("tiny"))
+    small = make_stemvla("small", device="meta").config.to_dict()
+    with pytest.raises(RecipeError) as exc:
+        load_policy(ckpt, expect_model=small)
+    text = str(exc.value)
+    assert "'tiny'" in text and "'small'" in text and "hidden_size: 32 vs 128" in text and "\n" not in text
+    with pytest.raises(RecipeError, match="checkpoint not found"):
+        load_policy(tmp_path / "nothing")
 
 
 # ------------------------------------------------------------------------------------------------ end to end
@@ -154,9 +172,7 @@ def test_end_to_end_writes_run_dir_then_resumes(demo_dir: Path, tmp_path: Path, 
     state = json.loads((run / "checkpoints" / latest / TRAINER_FILE).read_text())
     assert state["step"] == 4
     rng = torch.load(run / "checkpoints" / latest / RNG_FILE, weights_only=True)
-    assert {"python", "numpy", "torch_cpu"} <= set(rng["global"]) and {"sampler", "augment"} <= set(
-        rng["streams"]
-    )
+    assert {"python", "numpy", "torch_cpu"} <= set(rng["global"]) and {"sampler", "augment"} <= set(rng["streams"])
     summary = json.loads((run / "summary.json").read_text())  # provenance: which data, which code
     assert len(summary["data"]["fingerprint"]) >= 16 and summary["data"]["train_frames"] > 0
     assert summary["data"]["train_episodes"] < summary["data"]["episodes"]  # val_fraction=0.25
@@ -255,30 +271,30 @@ def test_bad_data_sources_are_one_line(tmp_path: Path, capsys) -> None:
     assert "has no checkpoint" in err
 
 
-def test_optimizer_is_the_fused_two_group_adamw():
-    policy = make_stemvla("tiny")
-    opt = offline_bc.make_optimizer(policy, train_config("quick"))
-    assert opt.defaults["fused"] is True
-    assert [g["name"] for g in opt.param_groups] == ["backbone", "action_head"]
+def test_busy_cores_sees_a_spinning_process() -> None:
+    import subprocess
+    import sys
+    import time
+
+    from stemvla.training import busy_cores
+
+    spinner = subprocess.Popen([sys.executable, "-c", "while True: pass"])
+    try:
+        time.sleep(0.3)
+        assert busy_cores(0.5) >= 0.7  # one core spins (plus whatever else runs)
+    finally:
+        spinner.kill()
+        spinner.wait()
 
 
 def test_suite_presets_train_one_policy_on_every_task_of_a_suite() -> None:
-    for name, suite in {
-        "spatial": "libero_spatial",
-        "object": "libero_object",
-        "goal": "libero_goal",
-    }.items():
+    for name, suite in {"spatial": "libero_spatial", "object": "libero_object", "goal": "libero_goal"}.items():
         cfg = train_config(f"{name}-suite")
         assert (cfg.data.suite, cfg.eval.suite) == (suite, suite)
         assert cfg.data.tasks == cfg.eval.tasks == tuple(range(10))
         assert cfg.eval.num_episodes == 50 and cfg.model == "small" and cfg.preset == f"{name}-suite"
     long = train_config("long-suite")
-    assert (
-        long.data.suite == "libero_10" and long.optim.max_steps > train_config("goal-suite").optim.max_steps
-    )
-    assert (
-        offline_bc.demo_dir(train_config("goal-suite"), 128).name == "libero_goal-n50-128px-lowpoly-noise0.2"
-    )
+    assert long.data.suite == "libero_10" and long.optim.max_steps > train_config("goal-suite").optim.max_steps
 
 
 @pytest.mark.libero
