@@ -7,12 +7,16 @@ For each preset and history length T it times one decision two ways:
   (what the env's feature-cache transform does), so the encoder cost does not grow with T.
 
 Prints a markdown table and the ratio latency(T=8)/latency(T=1) with the cache (target <= 1.15).
+``--actors`` times other action heads on the same weights of the rest: ``kind:steps``, e.g. the DiT
+with 10 DDIM steps against the flow actor with 2 Euler steps (the settings that reach the same success
+on the default protocol, docs/results/flow-actor.md).
 
 Usage:
     python bench/policy_latency.py                       # tiny + small on CPU, fp32 and bf16
     python bench/policy_latency.py --presets small --repeats 20
     python bench/policy_latency.py --presets paper --device cuda   # needs a GPU (random weights)
     python bench/policy_latency.py --presets paper --history 4 --dtypes bf16 --json lat.json
+    python bench/policy_latency.py --presets small --history 4 --dtypes fp32 --actors dit:10 flow:2
 
 The ``paper`` preset's pretrained parts are built at their sizes with random init (no download:
 ``bench/paper_train.py``'s ``random_init_overrides``); the latency is the same as with the weights.
@@ -68,11 +72,20 @@ def time_decisions(policy, batch, *, cached: bool, repeats: int, device: str, dt
     return statistics.median(times)
 
 
+def parse_actor(spec: str) -> tuple[str, int]:
+    """``"flow:2"`` -> ``("flow", 2)``; a bare kind keeps the preset's step count (0)."""
+    kind, _, steps = spec.partition(":")
+    if kind not in ("dit", "flow") or (steps and not steps.isdigit()):
+        raise SystemExit(f"--actors: expected dit[:steps] or flow[:steps], got {spec!r}")
+    return kind, int(steps or 0)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--presets", nargs="+", default=["tiny", "small"])
     parser.add_argument("--history", nargs="+", type=int, default=[1, 4, 8])
     parser.add_argument("--dtypes", nargs="+", default=["fp32", "bf16"], choices=["fp32", "bf16"])
+    parser.add_argument("--actors", nargs="+", default=["dit"], help="kind[:steps], e.g. dit:10 flow:2")
     parser.add_argument("--repeats", type=int, default=10)
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     parser.add_argument("--threads", type=int, default=None)
@@ -88,37 +101,49 @@ def main() -> None:
         if build_device == "meta":
             print("paper preset: skipped on CPU (use --device cuda on a GPU machine)")
             continue
-        torch.manual_seed(0)
-        overrides = random_init_overrides(preset)
-        policy = make_stemvla(preset, history_len=max(args.history), **overrides).to(args.device).eval()
-        for dtype in args.dtypes:
-            per_t = {}
-            for t in args.history:
-                batch = synthetic_batch(policy.config, batch_size=1, history_len=t).to(args.device)
-                rec = time_decisions(
-                    policy, batch, cached=False, repeats=args.repeats, device=args.device, dtype=dtype
-                )
-                cac = time_decisions(
-                    policy, batch, cached=True, repeats=args.repeats, device=args.device, dtype=dtype
-                )
-                per_t[t] = cac
-                rows.append((preset, dtype, t, rec, cac))
-            lo, hi = min(args.history), max(args.history)
-            ratios.append((preset, dtype, lo, hi, per_t[hi] / per_t[lo]))
+        for kind, steps in map(parse_actor, args.actors):
+            torch.manual_seed(0)
+            overrides = random_init_overrides(preset)
+            if steps:
+                overrides["actor.num_inference_steps"] = steps
+            policy = make_stemvla(preset, actor=kind, history_len=max(args.history), **overrides)
+            policy = policy.to(args.device).eval()
+            actor = f"{kind}:{policy.config.actor.num_inference_steps}"
+            for dtype in args.dtypes:
+                per_t = {}
+                for t in args.history:
+                    batch = synthetic_batch(policy.config, batch_size=1, history_len=t).to(args.device)
+                    timed = {
+                        cached: time_decisions(
+                            policy,
+                            batch,
+                            cached=cached,
+                            repeats=args.repeats,
+                            device=args.device,
+                            dtype=dtype,
+                        )
+                        for cached in (False, True)
+                    }
+                    per_t[t] = timed[True]
+                    rows.append((preset, actor, dtype, t, timed[False], timed[True]))
+                lo, hi = min(args.history), max(args.history)
+                ratios.append((preset, actor, dtype, lo, hi, per_t[hi] / per_t[lo]))
 
     if args.json:
-        fields = ("preset", "dtype", "history", "recomputed_ms", "cached_ms")
+        fields = ("preset", "actor", "dtype", "history", "recomputed_ms", "cached_ms")
         with open(args.json, "w") as f:
             json.dump({"device": args.device, "rows": [dict(zip(fields, r)) for r in rows]}, f, indent=1)
     print(f"\ndevice: {args.device}, threads: {torch.get_num_threads()}, batch 1, median of {args.repeats}\n")
-    print("| preset | dtype | T | recomputed (ms) | cached (ms) | speed-up |")
-    print("|---|---|---|---|---|---|")
-    for preset, dtype, t, rec, cac in rows:
-        print(f"| {preset} | {dtype} | {t} | {rec:.1f} | {cac:.1f} | {rec / cac:.2f}x |")
-    print("\n| preset | dtype | cached latency(T=hi)/latency(T=lo) | target |")
-    print("|---|---|---|---|")
-    for preset, dtype, lo, hi, r in ratios:
-        print(f"| {preset} | {dtype} | T={hi}/T={lo}: {r:.2f} | <= 1.15 {'ok' if r <= 1.15 else 'MISSED'} |")
+    print("| preset | actor:steps | dtype | T | recomputed (ms) | cached (ms) | speed-up |")
+    print("|---|---|---|---|---|---|---|")
+    for preset, actor, dtype, t, rec, cac in rows:
+        print(f"| {preset} | {actor} | {dtype} | {t} | {rec:.1f} | {cac:.1f} | {rec / cac:.2f}x |")
+    if min(args.history) < max(args.history):
+        print("\n| preset | actor:steps | dtype | cached latency(T=hi)/latency(T=lo) | target |")
+        print("|---|---|---|---|---|")
+        for preset, actor, dtype, lo, hi, r in ratios:
+            verdict = "ok" if r <= 1.15 else "MISSED"
+            print(f"| {preset} | {actor} | {dtype} | T={hi}/T={lo}: {r:.2f} | <= 1.15 {verdict} |")
 
 
 if __name__ == "__main__":
