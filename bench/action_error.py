@@ -13,6 +13,11 @@ still_history=true`` does in closed loop), and the table adds that error and the
 still history - chunk|`` (the shift, arm dimensions). A policy without the history encoder shifts
 by exactly 0.
 
+``--instruction swapped`` (or ``blank``) asks the same of the language: every batch is sampled again,
+same seeds, with each frame's instruction replaced by the next distinct instruction of the run's data
+(``blank``: the empty string), and the table adds that error and the arm shift. A policy that ignores
+its instruction shifts by exactly 0; on one-task data there is no other instruction to swap in.
+
 This is the offline check behind the "integration steps" figures in ``docs/results/flow-actor.md``; it does
 not predict LIBERO success (a policy can be closer to the labels and succeed less), so use it to
 choose what to evaluate, not instead of ``python -m stemvla.recipes.evaluate``.
@@ -21,6 +26,7 @@ Example:
     python bench/action_error.py runs/ablation/intact-flow runs/ablation/no_fsgwp-dit
     python bench/action_error.py runs/my-run --steps 1 2 10 --batches 2 --batch-size 32
     python bench/action_error.py runs/ablation/intact-flow-seed1 --steps 2 --still-history
+    python bench/action_error.py runs/goal-suite --steps 10 --instruction swapped
 """
 
 from __future__ import annotations
@@ -30,6 +36,7 @@ from pathlib import Path
 from typing import Any
 
 import torch
+from tensordict import NonTensorData, NonTensorStack
 
 from stemvla import keys
 from stemvla.configs.train import TrainConfig
@@ -115,6 +122,34 @@ def history_reliance(policy: torch.nn.Module, batches: list, num_steps: int) -> 
     }
 
 
+def replace_instructions(batch: Any, mode: str) -> Any:
+    """The batch with each frame's instruction swapped for the next distinct one (or blanked)."""
+    texts = list(batch[keys.INSTRUCTION].tolist())
+    distinct = sorted(set(texts))
+    if mode == "blank":
+        new = [""] * len(texts)
+    elif len(distinct) < 2:
+        raise RecipeError("--instruction swapped: the batch has one instruction, nothing to swap in")
+    else:
+        new = [distinct[(distinct.index(t) + 1) % len(distinct)] for t in texts]
+    out = batch.clone(False)
+    out[keys.INSTRUCTION] = NonTensorStack(*(NonTensorData(t) for t in new), batch_size=batch.batch_size)
+    return out
+
+
+def instruction_reliance(
+    policy: torch.nn.Module, batches: list, num_steps: int, mode: str
+) -> dict[str, float]:
+    """Error with the own and with a ``swapped``/``blank`` instruction, and the arm shift between them."""
+    own = sampled_chunks(policy, batches, num_steps)
+    other = sampled_chunks(policy, [replace_instructions(b, mode) for b in batches], num_steps)
+    return {
+        **masked_abs_mean(batches, own),
+        **{f"{part}_other": v for part, v in masked_abs_mean(batches, other).items()},
+        "arm_shift": masked_abs_mean(batches, other, own)["arm"],
+    }
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("runs", nargs="+", help="run or checkpoint directories of offline_bc")
@@ -123,11 +158,19 @@ def main() -> None:
     p.add_argument("--batch-size", type=int, default=64)
     p.add_argument("--threads", type=int, default=0, help="torch threads (0: the recipe's choice)")
     p.add_argument("--still-history", action="store_true", help="also sample with a still history")
+    p.add_argument(
+        "--instruction",
+        choices=["own", "swapped", "blank"],
+        default="own",
+        help="also sample with other text",
+    )
     args = p.parse_args()
     configure_threads(args.threads)
     header = "| run | actor | steps | arm mean abs error | gripper mean abs error |"
     if args.still_history:
         header += " arm error, still history | gripper error, still history | arm shift |"
+    if args.instruction != "own":
+        header += f" arm error, {args.instruction} | gripper error, {args.instruction} | arm shift |"
     lines = [header, "|---" * header.count(" | ") + "|---|"]
     for run in args.runs:
         policy, batches, checkpoint = validation_batches(
@@ -136,7 +179,12 @@ def main() -> None:
         actor = (actor_settings(policy) or {}).get("class", "?")
         print(f"{run}: {checkpoint}, {len(batches)} x {args.batch_size} validation frames", flush=True)
         for steps in args.steps:
-            if args.still_history:
+            if args.instruction != "own":
+                err = instruction_reliance(policy, batches, steps, args.instruction)
+                cells = " | ".join(
+                    f"{err[k]:.4f}" for k in ("arm", "gripper", "arm_other", "gripper_other", "arm_shift")
+                )
+            elif args.still_history:
                 err = history_reliance(policy, batches, steps)
                 cells = " | ".join(
                     f"{err[k]:.4f}" for k in ("arm", "gripper", "arm_still", "gripper_still", "arm_shift")
