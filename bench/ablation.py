@@ -35,7 +35,7 @@ import json
 from pathlib import Path
 
 from stemvla.configs.train import parse_overrides, train_config
-from stemvla.recipes.evaluate import wilson_interval
+from stemvla.evaluation import wilson_interval
 from stemvla.recipes.offline_bc import train
 from stemvla.training import LATEST, atomic_write_text, init_distributed, read_pointer
 

@@ -8,7 +8,7 @@ seeded per batch, so every step count sees the same batches and the same initial
 
 ``--still-history`` asks how much a policy reads motion from its history: every batch is sampled
 again, same seeds, with each history frame replaced by the current one
-(``stemvla.recipes.evaluate.still_history``, what ``python -m stemvla.recipes.evaluate <run>
+(``stemvla.evaluation.still_history``, what ``python -m stemvla.recipes.evaluate <run>
 still_history=true`` does in closed loop), and the table adds that error and the mean ``|chunk with
 still history - chunk|`` (the shift, arm dimensions). A policy without the history encoder shifts
 by exactly 0.
@@ -41,7 +41,7 @@ from tensordict import NonTensorData, NonTensorStack
 from stemvla import keys
 from stemvla.configs.train import TrainConfig
 from stemvla.data.replay_buffer import make_train_val_buffers
-from stemvla.recipes.evaluate import actor_settings, still_history, with_actor_settings
+from stemvla.evaluation import actor_settings, still_history, with_actor_settings
 from stemvla.training import (
     RecipeError,
     configure_threads,

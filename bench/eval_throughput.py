@@ -1,6 +1,6 @@
-"""Evaluation-loop throughput: env steps/s of ``stemvla.recipes.evaluate`` with and without its speed-ups.
+"""Evaluation-loop throughput: env steps/s of ``stemvla.evaluation`` with and without its speed-ups.
 
-Runs the evaluation recipe's own episode loop (2 LIBERO workers, receding-horizon policy; the env
+Runs the evaluation's own episode loop, ``run_episodes`` (2 LIBERO workers, receding-horizon policy; the env
 start-up is not timed) with a random-init policy of the chosen preset on fixed init states and a
 short step limit, so every variant steps the same number of env steps, and prints a table. The
 variants add, cumulatively, the three changes of today's loop to torchrl's, and one change that was
@@ -10,7 +10,7 @@ tried and not adopted (``docs/envs.md``):
   ``cores - workers`` torch threads), every camera rendered at every step, reset and settle step;
 - ``+ yielding wait``: :class:`stemvla.envs.parallel.YieldingParallelEnv`'s sleep-polling wait;
 - ``+ parent threads``: the parent keeps its torch threads for the policy;
-- ``+ render gate`` (the recipe's loop today): the wrist camera only at decision steps, only the
+- ``+ render gate`` (the evaluation loop today): the wrist camera only at decision steps, only the
   last settle step rendered (``stemvla.envs.render_gate``);
 - ``+ env history features`` (tried, not adopted: slower,
   ``docs/results/rendering-and-eval-speed.md``): the env computes the history's VGGT features, one
@@ -40,7 +40,7 @@ import stemvla.envs.libero as libero_mod
 from stemvla import make_stemvla
 from stemvla.configs.train import EvalConfig
 from stemvla.envs.parallel import YieldingParallelEnv
-from stemvla.recipes.evaluate import InferencePolicy, run_episodes
+from stemvla.evaluation import InferencePolicy, run_episodes
 
 VARIANTS = ("torchrl", "+ yielding wait", "+ parent threads", "+ render gate", "+ env history features")
 
@@ -65,7 +65,7 @@ def parallel_env_class(name: str) -> Iterator[None]:
 
 
 def run_once(policy: torch.nn.Module, cfg: EvalConfig, name: str) -> tuple[float, int]:
-    """(wall seconds of the recipe's episode loop, env steps); the env start-up is not timed."""
+    """(wall seconds of the evaluation's episode loop, env steps); the env start-up is not timed."""
     from stemvla.envs.chunking import receding_horizon
 
     threads = torch.get_num_threads()

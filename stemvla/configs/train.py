@@ -531,7 +531,7 @@ def check_values(cfg: Any, ranges: dict[str, tuple[Any, str]], prefix: str = "")
 
 def check_eval_config(cfg: EvalConfig, prefix: str = "eval.") -> EvalConfig:
     """Range checks of an :class:`EvalConfig` (the suite and task ids are checked against LIBERO by
-    :func:`stemvla.recipes.evaluate.check_protocol`)."""
+    :func:`stemvla.evaluation.check_protocol`)."""
     check_values(cfg, _EVAL_RANGES, prefix)
     if not cfg.tasks or any(isinstance(t, bool) or not isinstance(t, int) or t < 0 for t in cfg.tasks):
         raise ConfigError(

@@ -83,12 +83,12 @@ def checked_config(cfg: TrainConfig) -> TrainConfig:
     """Refuse a bad value in one line before the run directory fills; fix the FSGWP weight to a number."""
     check_train_config(cfg)
     if cfg.final_eval or cfg.sim_eval_every > 0:
-        from stemvla.recipes.evaluate import check_protocol, check_suite_tasks
+        from stemvla.evaluation import check_protocol, check_suite_tasks
 
         check_protocol(cfg.eval)
         check_suite_tasks(cfg.eval.suite, cfg.eval.tasks)
     if cfg.data.source == "generated":
-        from stemvla.recipes.evaluate import check_suite_tasks
+        from stemvla.evaluation import check_suite_tasks
 
         check_suite_tasks(cfg.data.suite, cfg.data.tasks, key="data.suite", tasks_key="data.tasks")
     # the run's config.json and checkpoints record the FSGWP weight it trains with, not None
@@ -238,7 +238,7 @@ def train(cfg: TrainConfig, info: DistInfo) -> dict[str, Any]:
 # ------------------------------------------------------------------------------------------------ eval
 def periodic_eval(policy: nn.Module, cfg: TrainConfig, run_dir: Path, step: int, logger: Any) -> dict:
     """Simulator evaluation on held-out init states (the last ``sim_eval_episodes`` of the 50)."""
-    from stemvla.recipes.evaluate import evaluate_policy
+    from stemvla.evaluation import evaluate_policy
 
     ecfg = dataclasses.replace(
         cfg.eval,
@@ -256,7 +256,7 @@ def periodic_eval(policy: nn.Module, cfg: TrainConfig, run_dir: Path, step: int,
 
 def final_eval(cfg: TrainConfig, run_dir: Path, ckpt: Path, step: int, logger: Any) -> dict[str, Any]:
     """Evaluate the selected checkpoint with ``cfg.eval``; prints and writes the success table."""
-    from stemvla.recipes.evaluate import evaluate_policy, markdown_table
+    from stemvla.evaluation import evaluate_policy, markdown_table
     from stemvla.training import load_policy, resolve_eval_device, trained_device
 
     device = resolve_eval_device(cfg.eval.device, trained_device(ckpt))

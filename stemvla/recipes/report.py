@@ -29,8 +29,8 @@ from typing import Any
 from stemvla._io import atomic_write_text
 from stemvla.configs import cli
 from stemvla.configs.cli import ConfigError
+from stemvla.evaluation import PERTURBATIONS, wilson_interval
 from stemvla.recipes.common import RecipeError, run_cli
-from stemvla.recipes.evaluate import PERTURBATIONS, wilson_interval
 
 SUITE_COLUMNS = {
     "libero_spatial": "Spatial",

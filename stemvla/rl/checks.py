@@ -50,7 +50,7 @@ def check_rl_config(cfg: RLConfig) -> None:
         if not ok:
             raise RecipeError(msg)
     if e.kind == "libero":  # before the run dir fills: both evaluations need one init state per episode
-        from stemvla.recipes.evaluate import check_suite_tasks
+        from stemvla.evaluation import check_suite_tasks
 
         check_suite_tasks(e.task_suite, (e.task_id,), key="env.task_suite", tasks_key="env.task_id")
         check_libero_episodes(cfg, "eval", cfg.eval.episodes)

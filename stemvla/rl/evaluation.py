@@ -1,6 +1,6 @@
 """Greedy success of an RL run's policy on held-out (or training) episodes, toy or LIBERO.
 
-The LIBERO episodes run offline evaluation's protocol (:mod:`stemvla.recipes.evaluate`), so the
+The LIBERO episodes run offline evaluation's protocol (:mod:`stemvla.evaluation`), so the
 numbers compare with ``python -m stemvla.recipes.evaluate`` on the same init states.
 
 Example:
@@ -52,7 +52,7 @@ def evaluate(cfg: RLConfig, policy: nn.Module, *, split: str = "eval", episodes:
     ``policy`` is the greedy :class:`~stemvla.policy.StemVLAPolicy` (it writes whole chunks).
     The toy env runs all episodes as one batch with a fixed seed (the same targets and initial noises
     every call, so before/after numbers are paired). LIBERO runs offline evaluation's protocol
-    (:func:`stemvla.recipes.evaluate.rollout_task`: ``cycle`` over the split's init states from its
+    (:func:`stemvla.evaluation.rollout_task`: ``cycle`` over the split's init states from its
     first, replanning every ``algo.num_exec_steps`` steps, ``eval.num_envs`` parallel envs, seeded by
     ``run.seed``), so the numbers compare with ``python -m stemvla.recipes.evaluate`` on those states.
 
@@ -68,14 +68,16 @@ def evaluate(cfg: RLConfig, policy: nn.Module, *, split: str = "eval", episodes:
         >>> evaluate(cfg, policy.with_actor(ChainActor(policy.actor).greedy()))["n"]
         4
     """
-    from stemvla.recipes.evaluate import wilson_interval
+    # imported here: stemvla.evaluation loads the env layer (which sets MUJOCO_GL), and
+    # ``import stemvla.rl`` stays without it
+    from stemvla.evaluation import wilson_interval
 
     n = cfg.eval.episodes if episodes is None else int(episodes)
     was_training = policy.training
     policy.eval()
     try:
         if cfg.env.kind == "toy":
-            from stemvla.recipes.evaluate import InferencePolicy
+            from stemvla.evaluation import InferencePolicy
 
             env = make_env_factory(cfg, split=split, batch=n)()
             with torch.random.fork_rng():  # the same initial noises x_K at every evaluation
@@ -108,7 +110,7 @@ def check_libero_episodes(cfg: RLConfig, split: str, n: int) -> list[int]:
 
 def _libero_episodes(cfg: RLConfig, policy: nn.Module, split: str, n: int) -> list:
     from stemvla.configs.train import EvalConfig as Protocol
-    from stemvla.recipes.evaluate import rollout_task
+    from stemvla.evaluation import rollout_task
 
     e = cfg.env
     ids = check_libero_episodes(cfg, split, n)
