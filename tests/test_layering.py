@@ -2,7 +2,8 @@
 
 ``stemvla.modules`` may import ``stemvla.keys``, ``stemvla._checks``, torch, tensordict and
 transformers, nothing else of StemVLA; the policy, data, env, loss, training and recipe layers sit
-above it. ``stemvla.training`` (run helpers for the recipes) never imports the recipes.
+above it. The library packages the recipes are built from (``stemvla.training``, ``stemvla.rl``,
+``stemvla.evaluation``) never import the recipes.
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ import sys
 import textwrap
 from pathlib import Path
 
+import pytest
 import torch
 
 from stemvla import keys
@@ -25,6 +27,7 @@ SIMULATOR_AND_DATA = ("h5py", "mujoco", "robosuite", "libero")
 ABOVE_THE_BLOCKS = (
     "stemvla.data",
     "stemvla.envs",
+    "stemvla.evaluation",
     "stemvla.objectives",
     "stemvla.recipes",
     "stemvla.training",
@@ -177,14 +180,18 @@ def test_import_stemvla_training_loads_no_simulator_nor_recipe():
     assert out == {"heavy": [], "layers": []}
 
 
-def test_training_never_imports_the_recipes():
+LIBRARY_BELOW_THE_RECIPES = ("training", "rl", "evaluation")
+
+
+@pytest.mark.parametrize("package", LIBRARY_BELOW_THE_RECIPES)
+def test_library_packages_never_import_the_recipes(package: str):
     bad = [
         f"{path.name}:{line}: {module}"
-        for path in sorted((ROOT / "stemvla" / "training").glob("*.py"))
+        for path in sorted((ROOT / "stemvla" / package).glob("*.py"))
         for line, module in _stemvla_imports(path)
         if module == "stemvla.recipes" or module.startswith("stemvla.recipes.")
     ]
-    assert not bad, "stemvla.training sits below the recipes; it imports " + ", ".join(bad)
+    assert not bad, f"stemvla.{package} sits below the recipes; it imports " + ", ".join(bad)
 
 
 def test_modules_import_only_keys_checks_and_each_other():

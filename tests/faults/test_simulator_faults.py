@@ -20,8 +20,9 @@ import stemvla.envs.chunking
 import stemvla.envs.libero
 from stemvla import make_stemvla
 from stemvla.configs.train import EvalConfig
+from stemvla.evaluation import TaskProtocol, rollout, summarize
 from stemvla.recipes import evaluate
-from stemvla.training import RecipeError, resolve_checkpoint, save_checkpoint
+from stemvla.training import RecipeError, load_policy, resolve_checkpoint, save_checkpoint
 
 ARGS = ["max_steps=5", "replan_every=2", "num_videos=0", "amp=false", "render_mode=lowpoly", "settle_steps=2"]
 UNSTABLE = "MuJoCo Warning: Nan, Inf or huge value in QACC at DOF 0. The simulation is unstable."
@@ -104,8 +105,8 @@ def test_mujoco_raising_fails_that_episode_and_the_others_run_as_without_it(chec
     cfg = EvalConfig(
         num_episodes=3, max_steps=5, replan_every=2, num_videos=0, render_mode="lowpoly", settle_steps=2
     )
-    policy = evaluate.load_policy(checkpoint)
-    clean = evaluate.rollout_task(policy, cfg, 0, progress=False)
+    policy = load_policy(checkpoint)
+    clean = rollout.rollout_task(policy, cfg, 0, progress=False)
     make, built = stemvla.envs.libero.make_libero_env, []
 
     def first_env_unstable(*args, **kwargs):
@@ -115,12 +116,12 @@ def test_mujoco_raising_fails_that_episode_and_the_others_run_as_without_it(chec
         return built[-1]
 
     monkeypatch.setattr(stemvla.envs.libero, "make_libero_env", first_env_unstable)
-    faulted = evaluate.rollout_task(policy, cfg, 0, progress=False)
+    faulted = rollout.rollout_task(policy, cfg, 0, progress=False)
     assert [r.init_state_id for r in faulted] == [0, 1, 2]
     assert faulted[0].fault == f"RuntimeError: {UNSTABLE}" and not faulted[0].success
     assert faulted[0].steps == 2  # two steps done, the third raised
     assert faulted[1:] == clean[1:]  # per-episode seeds: the rest is what it would have been
-    assert evaluate.summarize(faulted, cfg)["faults"] == 1 and len(built) == 2
+    assert summarize(faulted, cfg)["faults"] == 1 and len(built) == 2
 
 
 def test_a_simulator_that_keeps_failing_stops_the_evaluation_in_one_line(monkeypatch) -> None:
@@ -137,14 +138,13 @@ def test_a_simulator_that_keeps_failing_stops_the_evaluation_in_one_line(monkeyp
             raise RuntimeError("the pipe is closed")  # closing a dead env must not hide the fault
 
     monkeypatch.setattr(stemvla.envs.libero, "make_libero_env", Broken)
-    monkeypatch.setattr(
-        evaluate, "task_protocol", lambda cfg, t: evaluate.TaskProtocol("libero_object", t, "", t)
-    )
+    # rollout_task looks task_protocol up in its own module
+    monkeypatch.setattr(rollout, "task_protocol", lambda cfg, t: TaskProtocol("libero_object", t, "", t))
     cfg = EvalConfig(num_episodes=5, max_steps=5, num_videos=0)
     with pytest.raises(RecipeError, match="failed 3 times in a row right after being rebuilt") as exc:
-        evaluate.rollout_task(make_stemvla("tiny"), cfg, 0, progress=False)
+        rollout.rollout_task(make_stemvla("tiny"), cfg, 0, progress=False)
     assert "\n" not in str(exc.value) and "worker 0 dead" in str(exc.value)
-    assert Broken.built == evaluate.MAX_FAULTS_IN_A_ROW
+    assert Broken.built == rollout.MAX_FAULTS_IN_A_ROW
 
 
 # ------------------------------------------------------------------------------- during online_finetune

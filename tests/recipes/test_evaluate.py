@@ -1,4 +1,5 @@
-"""Evaluation recipe: Wilson intervals, summaries and tables, CLI errors, and a real LIBERO smoke run."""
+"""The evaluate recipe end to end: its config and CLI errors, and real LIBERO runs (results, videos,
+instruction modes, LIBERO-PRO)."""
 
 from __future__ import annotations
 
@@ -7,71 +8,15 @@ from pathlib import Path
 
 import pytest
 
-from stemvla.configs.train import ConfigError, EvalConfig
+from stemvla.configs.train import ConfigError
+from stemvla.evaluation import max_steps_for
 from stemvla.recipes import evaluate
 from stemvla.recipes.common import run_cli
 
 
-def test_wilson_interval() -> None:
-    lo, hi = evaluate.wilson_interval(40, 50)
-    assert lo == pytest.approx(0.6696, abs=1e-4) and hi == pytest.approx(0.8875, abs=1e-4)
-    assert evaluate.wilson_interval(0, 50)[0] == 0.0 and evaluate.wilson_interval(50, 50)[1] == 1.0
-    assert evaluate.wilson_interval(0, 0) == (0.0, 1.0)
-    lo, hi = evaluate.wilson_interval(0, 20)
-    assert lo == 0.0 and 0.1 < hi < 0.2
-    lo, hi = evaluate.wilson_interval(25, 50)
-    assert lo + hi == pytest.approx(1.0)
-
-
-def test_summary_and_markdown_report_the_protocol() -> None:
-    cfg = EvalConfig(tasks=(0, 1), num_episodes=2, replan_every=3)
-    results = [
-        evaluate.EpisodeResult("libero_object", t, i, ok, 100, 1.0)
-        for t, i, ok in [(0, 0, True), (0, 1, True), (1, 0, False), (1, 1, True)]
-    ]
-    summary = evaluate.summarize(results, cfg)
-    assert summary["success_rate"] == 0.75 and summary["tasks"]["0"]["success_rate"] == 1.0
-    assert summary["protocol"]["replan_every"] == 3 and summary["protocol"]["max_steps"] == 280
-    table = evaluate.markdown_table(summary)
-    assert "Replan every 3 steps" in table and "| libero_object | 1 |  | 50.0% |" in table
-
-
-def test_still_history_hides_the_past_frames_from_the_policy_and_is_reported() -> None:
-    import torch
-
-    from stemvla import keys, make_stemvla
-    from stemvla.synthetic import synthetic_batch
-    from tests._actors import condition_sensitive
-
-    policy = condition_sensitive(make_stemvla("tiny", actor="flow"))
-    batch = synthetic_batch(policy.config, 2)
-    moved = batch.clone()
-    moved[keys.HISTORY_IMAGE][:, :-1] = torch.randint(
-        0, 256, moved[keys.HISTORY_IMAGE][:, :-1].shape, dtype=torch.uint8
-    )
-
-    def chunk(module, td):
-        torch.manual_seed(1)  # the same initial noise
-        return module(td.clone())[keys.ACTION_CHUNK]
-
-    plain = evaluate.InferencePolicy(policy, amp=False)
-    still = evaluate.InferencePolicy(policy, amp=False, still_history=True)
-    assert not torch.equal(chunk(plain, batch), chunk(plain, moved))  # the past frames matter ...
-    assert torch.equal(chunk(still, batch), chunk(still, moved))  # ... and are not seen
-    assert torch.equal(chunk(still, batch), chunk(plain, evaluate.still_history(batch)))
-    before = moved[keys.HISTORY_IMAGE].clone()
-    evaluate.still_history(moved)
-    assert torch.equal(moved[keys.HISTORY_IMAGE], before)  # the caller's entries are left as they were
-    cfg = EvalConfig(num_episodes=1, still_history=True)
-    summary = evaluate.summarize([evaluate.EpisodeResult("libero_object", 0, 0, True, 10, 1.0)], cfg)
-    assert summary["protocol"]["still_history"] is True
-    assert "Still history" in evaluate.markdown_table(summary)
-    assert "still_history" not in evaluate.summarize([], EvalConfig())["protocol"]
-
-
 def test_eval_config_and_cli_errors(tmp_path: Path, capsys) -> None:
     cfg = evaluate.eval_config_from({"suite": "libero_goal", "tasks": [1, 2]}, {"num_episodes": "5"})
-    assert (cfg.suite, cfg.tasks, cfg.num_episodes, evaluate.max_steps_for(cfg)) == (
+    assert (cfg.suite, cfg.tasks, cfg.num_episodes, max_steps_for(cfg)) == (
         "libero_goal",
         (1, 2),
         5,
@@ -84,25 +29,6 @@ def test_eval_config_and_cli_errors(tmp_path: Path, capsys) -> None:
     assert exc.value.code == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("error: checkpoint not found") and "\n" not in err
-
-
-def test_actor_settings_are_changed_validated_and_reported() -> None:
-    from stemvla import make_stemvla
-
-    policy = make_stemvla("tiny", actor="flow")
-    fewer = evaluate.with_actor_settings(policy, {"num_inference_steps": "3"})
-    assert fewer.actor.num_inference_steps == 3 and policy.actor.num_inference_steps == 10  # a copy
-    assert evaluate.actor_settings(fewer) == {
-        "class": "FlowMatchingActor",
-        "num_inference_steps": 3,
-        "clip_sample": 1.5,
-    }
-    with pytest.raises(ConfigError, match=r"unknown settings \['steps'\]"):
-        evaluate.with_actor_settings(policy, {"steps": "3"})
-    summary = evaluate.summarize([], EvalConfig(), actor=evaluate.actor_settings(fewer))
-    assert "Actor: FlowMatchingActor (num_inference_steps=3, clip_sample=1.5)." in evaluate.markdown_table(
-        summary
-    )
 
 
 @pytest.mark.libero
@@ -146,53 +72,6 @@ def test_parallel_envs_run_each_worker_through_its_own_init_states(
         "1",
         "2",
     ]
-
-
-def test_instruction_modes_and_perturbations_are_checked_in_one_line() -> None:
-    with pytest.raises(
-        ConfigError, match=r"instruction='swap'.*expected one of \('own', 'swapped', 'blank'\)"
-    ):
-        evaluate.check_protocol(EvalConfig(instruction="swap"))
-    with pytest.raises(ConfigError, match=r"perturbation='position'.*'swap', 'lan', 'object', 'task'"):
-        evaluate.check_protocol(EvalConfig(perturbation="position"))
-    with pytest.raises(ConfigError, match=r"swapped needs at least two tasks.*tasks=\(0,\)"):
-        evaluate.check_protocol(EvalConfig(tasks=(0,), instruction="swapped"))
-    evaluate.check_protocol(EvalConfig(tasks=(0, 3), instruction="blank", perturbation="lan"))
-
-
-def test_summary_and_table_name_each_task_instruction_and_scene() -> None:
-    cfg = EvalConfig(suite="libero_goal", tasks=(1, 7), instruction="swapped")
-    protocols = {
-        1: evaluate.TaskProtocol("libero_goal", 1, "put the bowl on the stove", 7),
-        7: evaluate.TaskProtocol("libero_goal", 7, "turn on the stove", 1),
-    }
-    results = [evaluate.EpisodeResult("libero_goal", t, 0, t == 7, 50, 1.0) for t in (1, 7)]
-    summary = evaluate.summarize(results, cfg, protocols)
-    assert summary["protocol"]["instruction"] == "swapped" and summary["protocol"]["perturbation"] == ""
-    assert summary["tasks"]["7"]["instruction"] == "turn on the stove"
-    assert summary["tasks"]["7"]["init_states_task"] == 1
-    table = evaluate.markdown_table(summary)
-    assert "Swapped instructions" in table
-    assert '| libero_goal | 7 | "turn on the stove" (init states of task 1) | 100.0% |' in table
-
-
-@pytest.mark.libero
-def test_task_protocol_swaps_cyclically_blanks_and_reads_libero_pro_instructions() -> None:
-    swapped = EvalConfig(suite="libero_goal", tasks=(1, 7, 8), instruction="swapped")
-    got = [evaluate.task_protocol(swapped, t) for t in (1, 7, 8)]
-    assert [p.init_states_task for p in got] == [7, 8, 1]
-    assert [p.instruction for p in got] == [
-        "put the bowl on the stove",
-        "turn on the stove",
-        "put the bowl on the plate",
-    ]
-    blank = evaluate.task_protocol(EvalConfig(suite="libero_goal", instruction="blank"), 1)
-    assert blank.instruction == "" and blank.init_states_task == 1
-    # LIBERO-PRO keeps a changed task's instruction in its BDDL only (the registry's is the old one)
-    changed = evaluate.task_protocol(EvalConfig(suite="libero_goal", perturbation="task"), 1)
-    assert changed.env_suite == "libero_goal_task" and changed.instruction == "put the plate on the stove"
-    moved = evaluate.task_protocol(EvalConfig(suite="libero_goal", perturbation="swap"), 1)
-    assert moved.env_suite == "libero_goal_swap" and moved.instruction == "put the bowl on the stove"
 
 
 @pytest.mark.libero

@@ -10,9 +10,9 @@ import pytest
 
 from stemvla.configs.cli import ConfigError
 from stemvla.configs.train import EvalConfig
+from stemvla.evaluation import EpisodeResult, summarize
 from stemvla.recipes import report
 from stemvla.recipes.common import RecipeError
-from stemvla.recipes.evaluate import EpisodeResult, summarize
 
 
 def _write(path: Path, suite: str, successes: int, episodes: int, **kw: object) -> Path:

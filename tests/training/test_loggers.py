@@ -11,7 +11,7 @@ import pytest
 
 from stemvla import training
 from stemvla.configs.train import EvalConfig, LogConfig
-from stemvla.recipes import evaluate
+from stemvla.evaluation import EpisodeResult, summarize
 
 
 def test_bad_wandb_mode_is_one_line(tmp_path) -> None:
@@ -34,10 +34,10 @@ def test_an_evaluation_sends_its_success_table_and_videos_to_wandb(tmp_path, mon
     monkeypatch.setenv("WANDB_SILENT", "true")
     cfg = EvalConfig(tasks=(0, 1), num_episodes=2)
     results = [
-        evaluate.EpisodeResult(cfg.suite, task, init, success, 5, 1.0)
+        EpisodeResult(cfg.suite, task, init, success, 5, 1.0)
         for task, init, success in [(0, 0, True), (0, 1, False), (1, 0, True), (1, 1, True)]
     ]
-    summary = evaluate.summarize(results, cfg)
+    summary = summarize(results, cfg)
     videos = tmp_path / "videos"
     videos.mkdir()
     imageio.mimwrite(
