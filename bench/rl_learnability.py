@@ -82,8 +82,8 @@ def greedy_error_stats(policy: torch.nn.Module, cfg: RLConfig, *, states: int = 
 def diagnose(cfg: RLConfig, summary: dict) -> dict:
     """:func:`greedy_error_stats` of the starting policy (rebuilt with the run's seed, checked to give
     the run's "before" success) and of the fine-tuned one (its final checkpoint)."""
+    from stemvla import training as common
     from stemvla.modules.actors import ChainActor
-    from stemvla.recipes import common
     from stemvla.rl import build_policy, configure_actor, evaluate
 
     common.seed_everything(cfg.run.seed)

@@ -20,7 +20,8 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
-from stemvla.recipes import common, offline_bc
+from stemvla import training as common
+from stemvla.recipes import offline_bc
 from stemvla.rl.checkpoint import RL_STATE_FILE
 from stemvla.training import LATEST, MODEL_FILE, TRAIN_WEIGHTS_FILE, TRAINER_FILE
 
@@ -36,7 +37,8 @@ BASE = [
 # inside that optimizer step; with $SLOW, sleeps that long in each step (time to send a signal).
 WRAPPER = """
 import atexit, os, signal, sys, time, torch
-from stemvla.recipes import common, offline_bc
+from stemvla import training as common
+from stemvla.recipes import offline_bc
 count, kill_at, slow = [0], int(os.environ.get("KILL_AT", 0)), float(os.environ.get("SLOW", 0))
 step = torch.optim.AdamW.step
 def counted(self, *a, **k):
@@ -193,7 +195,8 @@ def test_online_finetune_stops_between_iterations_with_a_consistent_checkpoint(
 # Runs online_finetune's CLI; SIGKILLs itself inside the $KILL_AT-th PPO update (1-based).
 RL_WRAPPER = """
 import os, signal, sys
-from stemvla.recipes import common, online_finetune
+from stemvla import training as common
+from stemvla.recipes import online_finetune
 count, kill_at, update = [0], int(os.environ["KILL_AT"]), online_finetune.ppo_update
 def counted(*a, **k):
     count[0] += 1
@@ -263,7 +266,8 @@ def test_online_finetune_kill_9_then_resume_ends_bitwise_equal_to_an_uninterrupt
 # One torchrun rank of offline_bc: writes its pid at start, its optimizer steps and exit status at exit.
 DDP_WRAPPER = """
 import os, sys, time, torch
-from stemvla.recipes import common, offline_bc
+from stemvla import training as common
+from stemvla.recipes import offline_bc
 out, rank, count = sys.argv[1], os.environ["RANK"], [0]
 step = torch.optim.AdamW.step
 def counted(self, *a, **k):

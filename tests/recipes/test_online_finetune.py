@@ -11,9 +11,9 @@ import json
 import pytest
 
 import stemvla.rl.metrics
+from stemvla import training as common
 from stemvla.configs.cli import ConfigError
 from stemvla.configs.rl import rl_config
-from stemvla.recipes import common
 from stemvla.recipes.online_finetune import parse_args, parse_overrides, train
 
 

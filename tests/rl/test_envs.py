@@ -10,10 +10,10 @@ import pytest
 import torch
 
 from stemvla import keys, make_stemvla
+from stemvla import training as common
 from stemvla.configs.cli import ConfigError
 from stemvla.configs.rl import rl_config
 from stemvla.modules.actors import ChainActor
-from stemvla.recipes import common
 from stemvla.rl.envs import DECISION_COUNT, ENV_STEPS, libero_init_ids, make_env_factory
 from stemvla.rl.evaluation import evaluate
 from stemvla.rl.policy import build_policy, executed_prefix

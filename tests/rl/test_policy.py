@@ -5,9 +5,8 @@ from __future__ import annotations
 
 import warnings
 
-from stemvla import make_stemvla
+from stemvla import make_stemvla, training
 from stemvla.configs.rl import rl_config
-from stemvla.recipes import common
 from stemvla.rl.policy import build_policy, configure_actor
 
 
@@ -33,7 +32,7 @@ def test_warns_when_the_env_renders_other_frames_than_the_policy_learned_from(tm
 
     bc = train_config("default")
     bc.eval.render_mode = "fast"  # a run made before the default became lowpoly
-    ckpt = common.save_checkpoint(tmp_path / "ckpt", make_stemvla("tiny"), train_config=bc)
+    ckpt = training.save_checkpoint(tmp_path / "ckpt", make_stemvla("tiny"), train_config=bc)
     hits = {}
     for mode in ("lowpoly", "fast"):
         cfg = rl_config("libero", **{"model.init_from": str(ckpt), "env.render_mode": mode})
