@@ -7,7 +7,7 @@ Example:
     >>> check_rl_config(rl_config("quick", **{"env.num_workers": 2}))
     Traceback (most recent call last):
     ...
-    stemvla.training.RecipeError: env.backend=direct runs one worker; use process for more
+    stemvla.training.errors.RecipeError: env.backend=direct runs one worker; use process for more
 """
 
 from __future__ import annotations
