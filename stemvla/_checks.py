@@ -16,8 +16,7 @@ from collections.abc import Sequence
 
 import torch
 from tensordict import TensorDictBase
-
-NestedKey = str | tuple[str, ...]
+from tensordict.utils import NestedKey
 
 
 class StemVLAInputError(ValueError):

@@ -55,6 +55,12 @@ ACTION_CHAIN_LOG_PROB = (
     "chain_log_prob",
 )  # float [K, n]: per-step, per-chunk-step Gaussian log-prob
 ACTION_NOISE = ("vla_action", "noise")  # float [n, A]: the initial noise x_K (for replay)
+EXEC_MASK = ("vla_action", "executed")  # optional bool [..., n]: True where the chunk step was executed
+ADVANTAGE = "advantage"  # float [1]: GAE or group-normalised advantage of a decision
+VALUE_TARGET = "value_target"  # float [1]: the critic's regression target
+VALUE = "state_value"  # float [1]: the critic's V(s) (torchrl's default value key)
+ENV_STEPS = "env_steps"  # int64 [1]: inner simulator steps; next - current = actions a decision ran
+DECISION_COUNT = "decision_count"  # int64 [1]: chunk decisions since reset (the RL episode limit)
 
 # --- bookkeeping ---------------------------------------------------------------------------------
 SUCCESS = "success"

@@ -38,13 +38,12 @@ from dataclasses import dataclass
 import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
+from tensordict.utils import NestedKey
 from torch import nn
 
 from stemvla import keys
 from stemvla._checks import StemVLAInputError, check_tensor
 from stemvla.modules.attention import HF_ATTENTION
-
-NestedKey = str | tuple[str, ...]
 
 
 @dataclass

@@ -23,6 +23,7 @@ from __future__ import annotations
 import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
+from tensordict.utils import NestedKey
 from torch import nn
 
 from stemvla import keys
@@ -30,7 +31,6 @@ from stemvla._checks import check_tensor
 
 __all__ = ["ValueHead", "VALUE"]
 
-NestedKey = str | tuple[str, ...]
 
 VALUE = "state_value"  # torchrl's default value key (GAE, ClipPPOLoss)
 

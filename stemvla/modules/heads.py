@@ -24,12 +24,11 @@ import torch
 import torch.nn.functional as F
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
+from tensordict.utils import NestedKey
 from torch import nn
 
 from stemvla import keys
 from stemvla._checks import check_tensor
-
-NestedKey = str | tuple[str, ...]
 
 
 @dataclass

@@ -33,6 +33,7 @@ from typing import Any
 import torch
 from tensordict import TensorDict, TensorDictBase, TensorDictParams
 from tensordict.nn import TensorDictModuleBase
+from tensordict.utils import NestedKey
 from torchrl.objectives.common import LossModule
 
 from stemvla import keys as K
@@ -41,7 +42,6 @@ from stemvla.modules.actors import ChunkActor, DiTActor, FlowMatchingActor
 
 __all__ = ["DiffusionActionLoss", "FlowMatchingActionLoss", "default_action_loss", "hold_last_valid"]
 
-NestedKey = str | tuple[str, ...]
 
 
 def hold_last_valid(chunk: torch.Tensor, pad: torch.Tensor) -> torch.Tensor:

@@ -19,13 +19,12 @@ from dataclasses import dataclass
 
 import torch
 from tensordict import TensorDict, TensorDictBase
+from tensordict.utils import NestedKey
 from torchrl.objectives.common import LossModule
 
 from stemvla import keys
 from stemvla._checks import StemVLAInputError, check_tensor
 from stemvla.modules.heads import image_target
-
-NestedKey = str | tuple[str, ...]
 
 
 class _ForesightLoss(LossModule):

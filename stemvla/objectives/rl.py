@@ -50,11 +50,13 @@ from dataclasses import dataclass
 
 import torch
 from tensordict import TensorDict, TensorDictBase
+from tensordict.utils import NestedKey
 from torch import nn
 from torchrl.objectives.common import LossModule
 
 from stemvla import keys as K
 from stemvla._checks import StemVLAInputError, check_tensor
+from stemvla.keys import ADVANTAGE, EXEC_MASK, VALUE, VALUE_TARGET
 from stemvla.modules.actors import ChainActor, ChunkActor, gaussian_log_prob  # ChainActor: re-exported
 
 __all__ = [
@@ -65,13 +67,6 @@ __all__ = [
     "encode_latents",
     "group_advantage",
 ]
-
-NestedKey = str | tuple[str, ...]
-
-EXEC_MASK = ("vla_action", "executed")  # optional bool [..., n]: True where the chunk step was executed
-ADVANTAGE = "advantage"
-VALUE_TARGET = "value_target"
-VALUE = "state_value"
 
 
 # --------------------------------------------------------------------------------------------------

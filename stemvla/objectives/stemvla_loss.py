@@ -23,13 +23,12 @@ from dataclasses import dataclass
 
 import torch
 from tensordict import TensorDict, TensorDictBase
+from tensordict.utils import NestedKey
 from torchrl.objectives.common import LossModule
 
 from stemvla import keys
 from stemvla.objectives.action import default_action_loss
 from stemvla.objectives.foresight import FutureGeometryLoss, FutureImageLoss
-
-NestedKey = str | tuple[str, ...]
 
 
 class StemVLALoss(LossModule):

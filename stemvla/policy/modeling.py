@@ -34,6 +34,7 @@ import torch
 from huggingface_hub import ModelHubMixin
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase, TensorDictSequential
+from tensordict.utils import NestedKey
 from torch import nn
 
 from stemvla import keys
@@ -57,8 +58,6 @@ from stemvla.policy.pretrained import (
     save_encoder_parts,
     text_encoder_from_dir,
 )
-
-NestedKey = str | tuple[str, ...]
 
 
 class StemVLAPolicy(

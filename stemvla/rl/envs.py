@@ -17,6 +17,7 @@ from collections.abc import Callable
 from torchrl.envs import Compose, SerialEnv, StepCounter, SuccessReward, ToyVLAEnv, TransformedEnv
 
 from stemvla.configs.rl import RLConfig
+from stemvla.keys import DECISION_COUNT, ENV_STEPS
 from stemvla.rl.policy import policy_model_config
 from stemvla.training import RecipeError
 
@@ -30,8 +31,6 @@ __all__ = [
     "make_env_factory",
 ]
 
-ENV_STEPS = "env_steps"  # inner (simulator) step counter; next - current = actions run by a decision
-DECISION_COUNT = "decision_count"  # chunk decisions since reset (the episode limit counts these)
 REWARDS = ("success", "env")
 
 

@@ -12,10 +12,10 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import torch
+from tensordict.utils import NestedKey
 
 from stemvla import keys as K
 
-NestedKey = str | tuple[str, ...]
 Steps = slice | Sequence[int] | None
 Grid = dict[str, torch.Tensor]
 
