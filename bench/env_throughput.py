@@ -203,9 +203,9 @@ class ConvEncoder(torch.nn.Module):
 
 
 def _vggt_tiny() -> Callable[[torch.Tensor], torch.Tensor]:
-    from stemvla.modules.vggt import VGGTAggregator, VGGTAggregatorConfig, VGGTFeatureEncoder
+    from stemvla.modules.vggt import VGGTAggregator, VGGTAggregatorConfig, VGGTFeaturesNet
 
-    return VGGTFeatureEncoder(VGGTAggregator(VGGTAggregatorConfig.tiny()), image_size=56, pool=2).eval()
+    return VGGTFeaturesNet(VGGTAggregator(VGGTAggregatorConfig.tiny()), image_size=56, pool=2).eval()
 
 
 def _encoder_ms(encoder, size: int, n: int = 20) -> float:

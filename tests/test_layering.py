@@ -71,7 +71,7 @@ torch.manual_seed(0)
 d = 32
 agg = M.VGGTAggregatorConfig.tiny(embed_dim=16, num_heads=2, depth=2,
                                   patch_embed=DinoV2Config(depth=1, num_heads=2))
-geometry = M.VGGTFeatureEncoder(M.VGGTAggregator(agg), image_size=28)
+geometry = M.VGGTFeaturesNet(M.VGGTAggregator(agg), image_size=28)
 decoder = dict(hidden_size=d, width=32, depth=1, num_heads=2)
 encoder = TensorDictSequential(
     M.HistoryEncoder(M.VideoFormerConfig(in_dim=geometry.out_dim, dim=d, depth=1, heads=2, dim_head=16,

@@ -210,7 +210,7 @@ class FeatureHistoryEncoder(ResetModuleTransform):
     ``encoder``: a ``TensorDictModuleBase`` reading the current frame (e.g.
     ``VGGTFeatures(enc, in_key=keys.IMAGE, out_key=keys.HISTORY_GEOMETRY)``) or any callable /
     ``nn.Module`` mapping frames ``[...,3,H,W]`` to features ``[...,P,C]`` (e.g.
-    ``VGGTFeatureEncoder``), which is wrapped to read ``in_key`` and write ``out_key``. Frames are
+    ``VGGTFeaturesNet``), which is wrapped to read ``in_key`` and write ``out_key``. Frames are
     passed as the env gives them (uint8). The encoder is put in eval mode and run under no_grad.
 
     Example:
@@ -234,7 +234,7 @@ class FeatureHistoryEncoder(ResetModuleTransform):
                 raise StemVLAInputError(
                     f"FeatureHistoryEncoder: the encoder reads {keys.HISTORY_IMAGE!r} (all T frames each step); "
                     f"give it the current frame {keys.IMAGE!r} instead, e.g. "
-                    "VGGTFeatures(enc, in_key=keys.IMAGE), or pass the bare VGGTFeatureEncoder"
+                    "VGGTFeatures(enc, in_key=keys.IMAGE), or pass the bare VGGTFeaturesNet"
                 )
         elif callable(encoder):
             module = TensorDictModule(encoder, in_keys=[in_key], out_keys=[out_key])

@@ -9,16 +9,16 @@ from stemvla.modules.backbone import StemBackbone, StemBackboneConfig, StemBackb
 from stemvla.modules.heads import ForesightDecoderConfig, FutureGeometryHead, FutureImageHead
 from stemvla.modules.history_encoder import HistoryEncoder, HistoryEncoderNet
 from stemvla.modules.image_encoder import ImageEncoder, ImageEncoderConfig, ImageEncoderNet
-from stemvla.modules.resampler import PerceiverResampler, PerceiverResamplerConfig, PerceiverResamplerModule
+from stemvla.modules.resampler import PerceiverResampler, PerceiverResamplerConfig, PerceiverResamplerNet
 from stemvla.modules.state_encoder import StateEncoder, StateEncoderConfig, StateEncoderNet
 from stemvla.modules.text_encoder import ByteTokenizer, TextEncoder, TextEncoderConfig, TextEncoderNet
 from stemvla.modules.vggt import (
     VGGTAggregator,
     VGGTAggregatorConfig,
-    VGGTFeatureEncoder,
     VGGTFeatures,
+    VGGTFeaturesNet,
 )
-from stemvla.modules.video_former import VideoFormer, VideoFormerConfig, VideoFormerModule
+from stemvla.modules.video_former import VideoFormer, VideoFormerConfig, VideoFormerNet
 
 __all__ = [
     "ByteTokenizer",
@@ -33,9 +33,9 @@ __all__ = [
     "ImageEncoder",
     "ImageEncoderConfig",
     "ImageEncoderNet",
-    "PerceiverResampler",
+    "PerceiverResamplerNet",
     "PerceiverResamplerConfig",
-    "PerceiverResamplerModule",
+    "PerceiverResampler",
     "StateEncoder",
     "StateEncoderConfig",
     "StateEncoderNet",
@@ -47,9 +47,9 @@ __all__ = [
     "TextEncoderNet",
     "VGGTAggregator",
     "VGGTAggregatorConfig",
-    "VGGTFeatureEncoder",
+    "VGGTFeaturesNet",
     "VGGTFeatures",
-    "VideoFormer",
+    "VideoFormerNet",
     "VideoFormerConfig",
-    "VideoFormerModule",
+    "VideoFormer",
 ]

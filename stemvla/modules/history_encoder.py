@@ -1,4 +1,4 @@
-"""History encoder: a frozen per-frame feature encoder (VGGT) followed by a :class:`VideoFormer`.
+"""History encoder: a frozen per-frame feature encoder (VGGT) followed by a :class:`VideoFormerNet`.
 
 It reads either raw history frames ``HISTORY_IMAGE [..., T, 3, H, W]`` (uint8, or float in
 ``[0, 1]``) and runs the frozen feature encoder on each frame, or cached features
@@ -8,7 +8,7 @@ plus the optional ``HISTORY_MASK [..., T]`` (True = real frame). It writes
 
 The feature encoder is any ``nn.Module`` mapping frames ``[N, 3, H, W]`` to ``[N, P, Cg]`` with
 attributes ``out_dim`` (``Cg``) and ``num_tokens`` (``P``), e.g.
-:class:`stemvla.modules.vggt.VGGTFeatureEncoder`. With ``feature_encoder=None`` the block is
+:class:`stemvla.modules.vggt.VGGTFeaturesNet`. With ``feature_encoder=None`` the block is
 cache-only. The feature encoder is frozen by default: ``requires_grad=False``, kept in eval mode by
 ``train()`` and run under ``torch.no_grad()``.
 
@@ -34,7 +34,7 @@ from torch import nn
 
 from stemvla import keys
 from stemvla._checks import NestedKey, StemVLAInputError, check_tensor, check_value
-from stemvla.modules.video_former import VideoFormer, VideoFormerConfig, read_history_mask
+from stemvla.modules.video_former import VideoFormerConfig, VideoFormerNet, read_history_mask
 
 _FRAME_DTYPES = (torch.uint8, torch.float32, torch.float16, torch.bfloat16)
 
@@ -51,15 +51,15 @@ class HistoryEncoderNet(nn.Module):
 
     def __init__(
         self,
-        video_former: VideoFormer | VideoFormerConfig | None = None,
+        video_former: VideoFormerNet | VideoFormerConfig | None = None,
         feature_encoder: nn.Module | None = None,
         *,
         freeze_feature_encoder: bool = True,
         frames_per_chunk: int | None = None,
     ) -> None:
         super().__init__()
-        if not isinstance(video_former, VideoFormer):
-            video_former = VideoFormer(video_former)
+        if not isinstance(video_former, VideoFormerNet):
+            video_former = VideoFormerNet(video_former)
         self.video_former = video_former
         self.feature_encoder = feature_encoder
         self.freeze_feature_encoder = freeze_feature_encoder
@@ -113,8 +113,8 @@ class HistoryEncoder(TensorDictModuleBase):
     """TensorDict history encoder: ``HISTORY_GEOMETRY`` or ``HISTORY_IMAGE`` (+ ``HISTORY_MASK``) -> ``TOKENS_HISTORY``.
 
     Args:
-        video_former: a :class:`VideoFormer` or its config.
-        feature_encoder: frozen per-frame encoder (e.g. ``VGGTFeatureEncoder``); ``None`` = cache-only.
+        video_former: a :class:`VideoFormerNet` or its config.
+        feature_encoder: frozen per-frame encoder (e.g. ``VGGTFeaturesNet``); ``None`` = cache-only.
 
     Keyword Args:
         freeze_feature_encoder: freeze it (default ``True``).
@@ -137,7 +137,7 @@ class HistoryEncoder(TensorDictModuleBase):
 
     def __init__(
         self,
-        video_former: VideoFormer | VideoFormerConfig | None = None,
+        video_former: VideoFormerNet | VideoFormerConfig | None = None,
         feature_encoder: nn.Module | None = None,
         *,
         freeze_feature_encoder: bool = True,

@@ -43,7 +43,7 @@ from transformers import ViTMAEConfig, ViTMAEModel
 from stemvla import keys
 from stemvla._checks import NestedKey, StemVLAInputError, check_tensor
 from stemvla.modules.attention import HF_ATTENTION
-from stemvla.modules.resampler import PerceiverResampler, PerceiverResamplerConfig
+from stemvla.modules.resampler import PerceiverResamplerConfig, PerceiverResamplerNet
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -174,7 +174,7 @@ class ImageEncoderNet(nn.Module):
             self.vit.requires_grad_(False)
             self.vit.eval()
         width = vit_cfg.hidden_size
-        self.resampler = PerceiverResampler(
+        self.resampler = PerceiverResamplerNet(
             PerceiverResamplerConfig(
                 dim=width,
                 depth=config.resampler_depth,

@@ -7,9 +7,9 @@ pre-norm residual updates. A final LayerNorm closes the stack. The output always
 
 Example:
     >>> import torch
-    >>> from stemvla.modules.resampler import PerceiverResampler, PerceiverResamplerConfig
+    >>> from stemvla.modules.resampler import PerceiverResamplerNet, PerceiverResamplerConfig
     >>> cfg = PerceiverResamplerConfig(dim=32, depth=2, num_latents=4, heads=2, dim_head=16)
-    >>> PerceiverResampler(cfg)(torch.randn(2, 3, 50, 32)).shape
+    >>> PerceiverResamplerNet(cfg)(torch.randn(2, 3, 50, 32)).shape
     torch.Size([2, 3, 4, 32])
 """
 
@@ -28,7 +28,7 @@ from stemvla.modules.attention import attention
 
 @dataclass
 class PerceiverResamplerConfig:
-    """Sizes of a :class:`PerceiverResampler`.
+    """Sizes of a :class:`PerceiverResamplerNet`.
 
     Attributes:
         dim: token width of inputs, latents and outputs.
@@ -107,7 +107,7 @@ class PerceiverAttention(nn.Module):
         return self.to_out(out.transpose(1, 2).reshape(b, n, self.heads * self.dim_head))
 
 
-class PerceiverResampler(nn.Module):
+class PerceiverResamplerNet(nn.Module):
     """Resample ``[..., N, dim]`` tokens to ``[..., num_latents, dim]`` with learned latents.
 
     Any number of leading dims (including none); an optional bool ``mask [..., N]`` (True = real
@@ -115,7 +115,7 @@ class PerceiverResampler(nn.Module):
 
     Example:
         >>> cfg = PerceiverResamplerConfig(dim=16, depth=1, num_latents=3, heads=2, dim_head=8)
-        >>> PerceiverResampler(cfg)(torch.randn(7, 16)).shape
+        >>> PerceiverResamplerNet(cfg)(torch.randn(7, 16)).shape
         torch.Size([3, 16])
     """
 
@@ -139,11 +139,11 @@ class PerceiverResampler(nn.Module):
         return self.config.num_latents
 
     def forward(self, tokens: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
-        check_value(tokens, "tokens", trailing_shape=(None, self.config.dim), module="PerceiverResampler")
+        check_value(tokens, "tokens", trailing_shape=(None, self.config.dim), module="PerceiverResamplerNet")
         lead, (n, d) = tokens.shape[:-2], tokens.shape[-2:]
         x = tokens.reshape(-1, n, d)
         if mask is not None:
-            check_value(mask, "mask", trailing_shape=(n,), dtype=torch.bool, module="PerceiverResampler")
+            check_value(mask, "mask", trailing_shape=(n,), dtype=torch.bool, module="PerceiverResamplerNet")
             mask = mask.reshape(-1, n)
         latents = self.latents.to(x.dtype).expand(x.shape[0], -1, -1)
         for attn, ff in self.layers:
@@ -152,13 +152,13 @@ class PerceiverResampler(nn.Module):
         return self.norm(latents).reshape(*lead, self.num_latents, d)
 
 
-class PerceiverResamplerModule(TensorDictModuleBase):
+class PerceiverResampler(TensorDictModuleBase):
     """TensorDict wrapper: reads ``in_key`` ``[..., N, dim]``, writes ``out_key`` ``[..., L, dim]``.
 
     Example:
         >>> from tensordict import TensorDict
         >>> cfg = PerceiverResamplerConfig(dim=16, depth=1, num_latents=3, heads=2, dim_head=8)
-        >>> mod = PerceiverResamplerModule(cfg, in_key="x", out_key="y")
+        >>> mod = PerceiverResampler(cfg, in_key="x", out_key="y")
         >>> mod(TensorDict({"x": torch.randn(2, 9, 16)}, [2]))["y"].shape
         torch.Size([2, 3, 16])
     """
@@ -167,7 +167,7 @@ class PerceiverResamplerModule(TensorDictModuleBase):
         self, config: PerceiverResamplerConfig | None = None, *, in_key: NestedKey, out_key: NestedKey
     ) -> None:
         super().__init__()
-        self.resampler = PerceiverResampler(config)
+        self.resampler = PerceiverResamplerNet(config)
         self.in_keys = [in_key]
         self.out_keys = [out_key]
 

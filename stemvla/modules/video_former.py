@@ -18,8 +18,8 @@ content of padded frames never changes any output.
 
 Example:
     >>> import torch
-    >>> from stemvla.modules.video_former import VideoFormer, VideoFormerConfig
-    >>> vf = VideoFormer(VideoFormerConfig(in_dim=12, dim=16, depth=1, heads=2, dim_head=8,
+    >>> from stemvla.modules.video_former import VideoFormerNet, VideoFormerConfig
+    >>> vf = VideoFormerNet(VideoFormerConfig(in_dim=12, dim=16, depth=1, heads=2, dim_head=8,
     ...                                    latents_per_frame=3, max_frames=4))
     >>> vf(torch.randn(2, 4, 5, 12)).shape
     torch.Size([2, 12, 16])
@@ -42,7 +42,7 @@ from stemvla.modules.resampler import PerceiverAttention, feed_forward
 
 @dataclass
 class VideoFormerConfig:
-    """Sizes of a :class:`VideoFormer`.
+    """Sizes of a :class:`VideoFormerNet`.
 
     Attributes:
         in_dim: per-token feature width ``Cg`` of the input.
@@ -100,11 +100,11 @@ class TemporalAttention(nn.Module):
         return self.to_out(out.transpose(1, 2).reshape(b, t, self.heads * self.dim_head))
 
 
-class VideoFormer(nn.Module):
-    """Tensor-level VideoFormer: ``[..., T, P, Cg]`` (+ mask ``[..., T]``) -> ``[..., T*q, D]``.
+class VideoFormerNet(nn.Module):
+    """Tensor-level VideoFormerNet: ``[..., T, P, Cg]`` (+ mask ``[..., T]``) -> ``[..., T*q, D]``.
 
     Example:
-        >>> vf = VideoFormer(VideoFormerConfig(in_dim=6, dim=8, depth=1, heads=2, dim_head=4,
+        >>> vf = VideoFormerNet(VideoFormerConfig(in_dim=6, dim=8, depth=1, heads=2, dim_head=4,
         ...                                    latents_per_frame=2, max_frames=3))
         >>> vf(torch.randn(3, 7, 6), mask=torch.tensor([False, True, True])).shape
         torch.Size([6, 8])
@@ -136,7 +136,7 @@ class VideoFormer(nn.Module):
 
     def forward(self, features: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
         cfg = self.config
-        name = "VideoFormer"
+        name = "VideoFormerNet"
         check_value(features, "features", trailing_shape=(None, None, cfg.in_dim), floating=True, module=name)
         lead, (t, p, c) = features.shape[:-3], features.shape[-3:]
         if t > cfg.max_frames:
@@ -162,13 +162,13 @@ class VideoFormer(nn.Module):
         return self.norm(lat).reshape(*lead, t * q, cfg.dim)
 
 
-class VideoFormerModule(TensorDictModuleBase):
-    """TensorDict VideoFormer: ``HISTORY_GEOMETRY [..., T, P, Cg]`` (+ ``HISTORY_MASK``) -> ``TOKENS_HISTORY``.
+class VideoFormer(TensorDictModuleBase):
+    """TensorDict VideoFormerNet: ``HISTORY_GEOMETRY [..., T, P, Cg]`` (+ ``HISTORY_MASK``) -> ``TOKENS_HISTORY``.
 
     Example:
         >>> from tensordict import TensorDict
         >>> from stemvla import keys
-        >>> mod = VideoFormerModule(VideoFormerConfig(in_dim=6, dim=8, depth=1, heads=2, dim_head=4,
+        >>> mod = VideoFormer(VideoFormerConfig(in_dim=6, dim=8, depth=1, heads=2, dim_head=4,
         ...                                           latents_per_frame=2, max_frames=3))
         >>> mod(TensorDict({keys.HISTORY_GEOMETRY: torch.randn(4, 3, 5, 6)}, [4]))[keys.TOKENS_HISTORY].shape
         torch.Size([4, 6, 8])
@@ -183,7 +183,7 @@ class VideoFormerModule(TensorDictModuleBase):
         out_key: NestedKey = keys.TOKENS_HISTORY,
     ) -> None:
         super().__init__()
-        self.former = VideoFormer(config)
+        self.former = VideoFormerNet(config)
         self.config = self.former.config
         self.in_keys = [features_key, mask_key]
         self.out_keys = [out_key]

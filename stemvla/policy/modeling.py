@@ -46,7 +46,7 @@ from stemvla.modules.history_encoder import HistoryEncoder
 from stemvla.modules.image_encoder import ImageEncoder
 from stemvla.modules.state_encoder import StateEncoder
 from stemvla.modules.text_encoder import TextEncoder
-from stemvla.modules.vggt import VGGTAggregator, VGGTFeatureEncoder
+from stemvla.modules.vggt import VGGTAggregator, VGGTFeaturesNet
 from stemvla.normalize import Normalizer, identity_normalizer
 from stemvla.policy.config import StemVLAConfig, resolve_config
 from stemvla.policy.pretrained import (
@@ -330,7 +330,7 @@ def _block_name(mod: nn.Module) -> str:
 
 def build_geometry_encoder(
     cfg: StemVLAConfig, *, device: torch.device | str | None = None, load_pretrained: bool = True
-) -> VGGTFeatureEncoder:
+) -> VGGTFeaturesNet:
     """The frozen VGGT feature encoder of a config: pretrained weights when ``geometry.pretrained``
     (unless ``load_pretrained=False``: random init of the same architecture)."""
     g = cfg.geometry
@@ -339,7 +339,7 @@ def build_geometry_encoder(
     else:
         with torch.device(device or "cpu"):
             aggregator = VGGTAggregator(g.aggregator)
-    return VGGTFeatureEncoder(
+    return VGGTFeaturesNet(
         aggregator, image_size=g.image_size, layers=g.layers, reduce=g.reduce, pool=g.pool
     )
 

@@ -103,7 +103,7 @@ class TinyConvEncoder(nn.Module):
         super().__init__()
         torch.manual_seed(0)
         self.conv = nn.Conv2d(3, channels, kernel_size=4, stride=4)
-        self.scale = 1.0  # a setting outside the state_dict, like VGGTFeatureEncoder's image_size
+        self.scale = 1.0  # a setting outside the state_dict, like VGGTFeaturesNet's image_size
         self._calls = 0  # private: public attributes are part of the fingerprint
         self._frames = 0
 

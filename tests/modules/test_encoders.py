@@ -13,7 +13,7 @@ from transformers import CLIPTextConfig, CLIPTextModel, CLIPTokenizer
 from stemvla import keys
 from stemvla._checks import StemVLAInputError
 from stemvla.modules.image_encoder import ImageEncoder, ImageEncoderConfig
-from stemvla.modules.resampler import PerceiverResampler, PerceiverResamplerConfig, PerceiverResamplerModule
+from stemvla.modules.resampler import PerceiverResampler, PerceiverResamplerConfig, PerceiverResamplerNet
 from stemvla.modules.state_encoder import StateEncoder, StateEncoderConfig
 from stemvla.modules.text_encoder import ByteTokenizer, TextEncoder, TextEncoderConfig
 
@@ -80,12 +80,12 @@ class TestPerceiverResampler:
     @pytest.mark.parametrize("batch", BATCH_SHAPES)
     def test_shapes(self, batch):
         cfg = PerceiverResamplerConfig(dim=16, depth=2, num_latents=3, heads=2, dim_head=8)
-        out = PerceiverResampler(cfg)(torch.randn(*batch, 10, 16))
+        out = PerceiverResamplerNet(cfg)(torch.randn(*batch, 10, 16))
         assert out.shape == (*batch, 3, 16)
 
     def test_mask_hides_tokens(self):
         cfg = PerceiverResamplerConfig(dim=16, depth=2, num_latents=3, heads=2, dim_head=8)
-        res = PerceiverResampler(cfg)
+        res = PerceiverResamplerNet(cfg)
         x = torch.randn(2, 10, 16)
         mask = torch.ones(2, 10, dtype=torch.bool)
         mask[:, 7:] = False
@@ -96,7 +96,7 @@ class TestPerceiverResampler:
 
     def test_module_keys(self):
         cfg = PerceiverResamplerConfig(dim=16, depth=1, num_latents=3, heads=2, dim_head=8)
-        mod = PerceiverResamplerModule(cfg, in_key=("a", "x"), out_key="y")
+        mod = PerceiverResampler(cfg, in_key=("a", "x"), out_key="y")
         assert mod.in_keys == [("a", "x")] and mod.out_keys == ["y"]
         td = mod(TensorDict({("a", "x"): torch.randn(2, 5, 16)}, [2]))
         assert td["y"].shape == (2, 3, 16)

@@ -22,7 +22,7 @@ _has_vggt = importlib.util.find_spec("stemvla.modules.vggt") is not None
 
 
 class ConvFeatures(nn.Module):
-    """Stand-in for VGGTFeatureEncoder: a patchify conv, ``[N, 3, H, W]`` -> ``[N, P, CG]``."""
+    """Stand-in for VGGTFeaturesNet: a patchify conv, ``[N, 3, H, W]`` -> ``[N, P, CG]``."""
 
     out_dim = CG
     num_tokens = (H // PATCH) * (W // PATCH)
@@ -142,9 +142,9 @@ class TestHistoryEncoder:
 @pytest.mark.skipif(not _has_vggt, reason="stemvla.modules.vggt not available")
 class TestHistoryEncoderVGGT:
     def test_tiny_vggt_raw_equals_cached(self):
-        from stemvla.modules.vggt import VGGTAggregator, VGGTAggregatorConfig, VGGTFeatureEncoder
+        from stemvla.modules.vggt import VGGTAggregator, VGGTAggregatorConfig, VGGTFeaturesNet
 
-        vggt = VGGTFeatureEncoder(VGGTAggregator(VGGTAggregatorConfig.tiny()), image_size=28)
+        vggt = VGGTFeaturesNet(VGGTAggregator(VGGTAggregatorConfig.tiny()), image_size=28)
         cfg = VideoFormerConfig(
             in_dim=vggt.out_dim, dim=16, depth=1, heads=2, dim_head=8, latents_per_frame=2, max_frames=4
         )

@@ -17,8 +17,8 @@ from stemvla.modules.vggt import (
     VGGTAggregator,
     VGGTAggregatorConfig,
     VGGTCheckpointError,
-    VGGTFeatureEncoder,
     VGGTFeatures,
+    VGGTFeaturesNet,
     rope_positions,
 )
 
@@ -272,7 +272,7 @@ def test_config_from_fixture_rejects_unsupported():
 @pytest.mark.parametrize("reduce", ["concat", "mean", "last"])
 def test_feature_encoder_shapes(reduce):
     agg = _randomize(_tiny(depth=3))
-    enc = VGGTFeatureEncoder(agg, image_size=42, layers=(0, 2), reduce=reduce)
+    enc = VGGTFeaturesNet(agg, image_size=42, layers=(0, 2), reduce=reduce)
     frames = torch.randint(0, 256, (2, 3, 3, 128, 128), dtype=torch.uint8)
     with torch.no_grad():
         out = enc(frames)
@@ -293,7 +293,7 @@ def test_feature_encoder_shapes(reduce):
 def test_feature_encoder_float_pool_and_chunks():
     agg = _randomize(_tiny())
     frames = torch.randint(0, 256, (5, 3, 128, 128), dtype=torch.uint8)
-    enc = VGGTFeatureEncoder(agg, image_size=56, pool=2, chunk_size=2)
+    enc = VGGTFeaturesNet(agg, image_size=56, pool=2, chunk_size=2)
     with torch.no_grad():
         a = enc(frames)
         b = enc(frames.float() / 255)
@@ -302,15 +302,15 @@ def test_feature_encoder_float_pool_and_chunks():
     assert not enc.train().training and not agg.training
     torch.testing.assert_close(a, b, atol=0, rtol=0)
     with pytest.raises(ValueError, match="pool"):
-        VGGTFeatureEncoder(agg, image_size=42, pool=2)
+        VGGTFeaturesNet(agg, image_size=42, pool=2)
     with pytest.raises(ValueError, match="multiples of 14"):
-        VGGTFeatureEncoder(agg, image_size=50)
+        VGGTFeaturesNet(agg, image_size=50)
     with pytest.raises(ValueError, match="reduce"):
-        VGGTFeatureEncoder(agg, reduce="max")
+        VGGTFeaturesNet(agg, reduce="max")
 
 
 def test_feature_encoder_bad_inputs():
-    enc = VGGTFeatureEncoder(_tiny(), image_size=28)
+    enc = VGGTFeaturesNet(_tiny(), image_size=28)
     with pytest.raises(StemVLAInputError, match="shape"):
         enc(torch.zeros(2, 4, 32, 32, dtype=torch.uint8))
     with pytest.raises(StemVLAInputError, match="dtype"):
@@ -322,7 +322,7 @@ def test_feature_encoder_bad_inputs():
 
 
 def test_vggt_features_tensordict():
-    enc = VGGTFeatureEncoder(_tiny(), image_size=28, reduce="last")
+    enc = VGGTFeaturesNet(_tiny(), image_size=28, reduce="last")
     module = VGGTFeatures(enc)
     assert module.in_keys == [keys.HISTORY_IMAGE] and module.out_keys == [keys.HISTORY_GEOMETRY]
     td = TensorDict({keys.HISTORY_IMAGE: torch.zeros(2, 4, 3, 64, 64, dtype=torch.uint8)}, batch_size=[2])

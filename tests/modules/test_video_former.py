@@ -1,4 +1,4 @@
-"""VideoFormer: shapes, per-frame latents, temporal mixing, padding masks, keys and errors."""
+"""VideoFormerNet: shapes, per-frame latents, temporal mixing, padding masks, keys and errors."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ from tensordict import TensorDict
 
 from stemvla import keys
 from stemvla._checks import StemVLAInputError
-from stemvla.modules.video_former import TemporalAttention, VideoFormer, VideoFormerConfig, VideoFormerModule
+from stemvla.modules.video_former import TemporalAttention, VideoFormer, VideoFormerConfig, VideoFormerNet
 
 CFG = VideoFormerConfig(in_dim=12, dim=16, depth=2, heads=2, dim_head=8, latents_per_frame=3, max_frames=5)
 T, P = 4, 6
@@ -22,8 +22,8 @@ def _seed():
 
 
 @pytest.fixture
-def former() -> VideoFormer:
-    return VideoFormer(CFG).eval()
+def former() -> VideoFormerNet:
+    return VideoFormerNet(CFG).eval()
 
 
 class TestVideoFormer:
@@ -72,7 +72,7 @@ class TestVideoFormer:
         torch.testing.assert_close(out_x[:, mask[0]], out_y[:, mask[0]])
 
     def test_gradients_reach_all_parameters(self):
-        vf = VideoFormer(CFG)
+        vf = VideoFormerNet(CFG)
         vf(torch.randn(2, T, P, CFG.in_dim)).sum().backward()
         assert all(p.grad is not None for p in vf.parameters())
         unused = vf.latents.grad[T:]  # latents of frame indices beyond T get no gradient signal
@@ -87,10 +87,10 @@ class TestVideoFormer:
             former(torch.randn(2, T, P, CFG.in_dim), torch.ones(2, T))
 
 
-class TestVideoFormerModule:
+class TestVideoFormer:
     @pytest.mark.parametrize("batch", [(), (2,), (2, 3)])
     def test_keys_and_shapes(self, batch):
-        mod = VideoFormerModule(CFG)
+        mod = VideoFormer(CFG)
         assert mod.in_keys == [keys.HISTORY_GEOMETRY, keys.HISTORY_MASK]
         assert mod.out_keys == [keys.TOKENS_HISTORY]
         td = TensorDict(
@@ -103,7 +103,7 @@ class TestVideoFormerModule:
         assert mod(td)[keys.TOKENS_HISTORY].shape == (*batch, T * 3, 16)
 
     def test_bad_inputs_name_the_key(self):
-        mod = VideoFormerModule(CFG)
+        mod = VideoFormer(CFG)
         with pytest.raises(StemVLAInputError, match="missing input key.*'geometry'"):
             mod(TensorDict(batch_size=[2]))
         nan = torch.randn(2, T, P, CFG.in_dim)

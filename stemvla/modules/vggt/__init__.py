@@ -15,7 +15,7 @@ attention blocks with QK-norm and 2-D RoPE. Layer ``i`` of the output is
 ``cat(frame_block_i output, global_block_i output)`` as ``[B, S, P, 2C]``; only the layers asked for
 are kept and the forward stops after the last of them.
 
-:class:`VGGTFeatureEncoder` turns frames ``[..., 3, H, W]`` into per-frame patch features (each frame
+:class:`VGGTFeaturesNet` turns frames ``[..., 3, H, W]`` into per-frame patch features (each frame
 is its own one-frame scene, so features can be cached), and :class:`VGGTFeatures` wraps it as a
 TensorDict module (``("history","image")`` -> ``("history","geometry")``).
 
@@ -41,7 +41,7 @@ from stemvla.modules.vggt.checkpoint import (
     resolve_checkpoint,
 )
 from stemvla.modules.vggt.config import DPT_LAYERS, DinoV2Config, VGGTAggregatorConfig
-from stemvla.modules.vggt.encoder import VGGTFeatureEncoder, VGGTFeatures, check_frames
+from stemvla.modules.vggt.encoder import VGGTFeatures, VGGTFeaturesNet, check_frames
 from stemvla.modules.vggt.layers import (
     Block,
     LayerScale,
@@ -70,7 +70,7 @@ __all__ = [
     "VGGTAggregator",
     "VGGTAggregatorConfig",
     "VGGTCheckpointError",
-    "VGGTFeatureEncoder",
+    "VGGTFeaturesNet",
     "VGGTFeatures",
     "apply_rope",
     "check_frames",

@@ -1,4 +1,4 @@
-"""Per-frame VGGT features: :class:`VGGTFeatureEncoder` (tensors) and :class:`VGGTFeatures` (its
+"""Per-frame VGGT features: :class:`VGGTFeaturesNet` (tensors) and :class:`VGGTFeatures` (its
 TensorDict wrapper, ``("history","image")`` -> ``("history","geometry")``).
 
 Each frame is its own one-frame scene, so features can be computed once and cached per frame.
@@ -24,7 +24,7 @@ _FRAME_DTYPES = (torch.uint8, torch.float32, torch.float16, torch.bfloat16, torc
 _REDUCE_MODES = ("concat", "mean", "last")
 
 
-class VGGTFeatureEncoder(nn.Module):
+class VGGTFeaturesNet(nn.Module):
     """Per-frame VGGT patch features: ``frames [..., 3, H, W]`` -> ``[..., num_tokens, out_dim]``.
 
     Each frame is its own one-frame scene (S = 1), so features are cacheable per frame. Frames are
@@ -35,7 +35,7 @@ class VGGTFeatureEncoder(nn.Module):
     Example:
         >>> import torch
         >>> from stemvla.modules.vggt import VGGTAggregatorConfig
-        >>> enc = VGGTFeatureEncoder(VGGTAggregator(VGGTAggregatorConfig.tiny()), image_size=56, pool=2)
+        >>> enc = VGGTFeaturesNet(VGGTAggregator(VGGTAggregatorConfig.tiny()), image_size=56, pool=2)
         >>> enc(torch.zeros(4, 3, 128, 128, dtype=torch.uint8)).shape
         torch.Size([4, 4, 64])
     """
@@ -53,7 +53,7 @@ class VGGTFeatureEncoder(nn.Module):
     ) -> None:
         super().__init__()
         if reduce not in _REDUCE_MODES:
-            raise ValueError(f"VGGTFeatureEncoder: reduce must be one of {_REDUCE_MODES}, got {reduce!r}")
+            raise ValueError(f"VGGTFeaturesNet: reduce must be one of {_REDUCE_MODES}, got {reduce!r}")
         self.aggregator = aggregator
         self.image_size = _pair(image_size)
         self.layers = aggregator.resolve_layers(layers)
@@ -66,10 +66,10 @@ class VGGTFeatureEncoder(nn.Module):
     def _check_geometry(self) -> None:
         p = self.aggregator.config.patch_size
         if any(s % p or s <= 0 for s in self.image_size):
-            raise ValueError(f"VGGTFeatureEncoder: image_size {self.image_size} must be multiples of {p}")
+            raise ValueError(f"VGGTFeaturesNet: image_size {self.image_size} must be multiples of {p}")
         if self.pool < 1 or any((s // p) % self.pool for s in self.image_size):
             raise ValueError(
-                f"VGGTFeatureEncoder: pool {self.pool} must divide the patch grid "
+                f"VGGTFeaturesNet: pool {self.pool} must divide the patch grid "
                 f"{tuple(s // p for s in self.image_size)}"
             )
 
@@ -88,7 +88,7 @@ class VGGTFeatureEncoder(nn.Module):
         per_layer = self.aggregator.out_dim
         return per_layer * len(self.layers) if self.reduce == "concat" else per_layer
 
-    def train(self, mode: bool = True) -> VGGTFeatureEncoder:
+    def train(self, mode: bool = True) -> VGGTFeaturesNet:
         """Stays in eval mode while the aggregator is frozen."""
         return super().train(mode and not self.aggregator.frozen)
 
@@ -166,14 +166,14 @@ def check_frames(frames: torch.Tensor, key: NestedKey, *, module: str) -> torch.
 
 
 class VGGTFeatures(TensorDictModuleBase):
-    """TensorDict wrapper of :class:`VGGTFeatureEncoder`: ``in_key`` frames -> ``out_key`` features.
+    """TensorDict wrapper of :class:`VGGTFeaturesNet`: ``in_key`` frames -> ``out_key`` features.
 
     Example:
         >>> import torch
         >>> from tensordict import TensorDict
         >>> from stemvla import keys
         >>> from stemvla.modules.vggt import VGGTAggregatorConfig
-        >>> enc = VGGTFeatureEncoder(VGGTAggregator(VGGTAggregatorConfig.tiny()), image_size=28)
+        >>> enc = VGGTFeaturesNet(VGGTAggregator(VGGTAggregatorConfig.tiny()), image_size=28)
         >>> td = TensorDict({keys.HISTORY_IMAGE: torch.zeros(2, 3, 3, 64, 64, dtype=torch.uint8)}, [2])
         >>> VGGTFeatures(enc)(td)[keys.HISTORY_GEOMETRY].shape
         torch.Size([2, 3, 4, 64])
@@ -181,7 +181,7 @@ class VGGTFeatures(TensorDictModuleBase):
 
     def __init__(
         self,
-        encoder: VGGTFeatureEncoder,
+        encoder: VGGTFeaturesNet,
         in_key: NestedKey = keys.HISTORY_IMAGE,
         out_key: NestedKey = keys.HISTORY_GEOMETRY,
     ) -> None:
