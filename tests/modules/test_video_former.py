@@ -26,7 +26,7 @@ def former() -> VideoFormerNet:
     return VideoFormerNet(CFG).eval()
 
 
-class TestVideoFormer:
+class TestVideoFormerNet:
     @pytest.mark.parametrize("batch", [(), (2,), (2, 3)])
     def test_shapes(self, former, batch):
         out = former(torch.randn(*batch, T, P, CFG.in_dim))
