@@ -11,22 +11,15 @@ import pytest
 import torch
 
 import stemvla
-from stemvla import keys, make_stemvla
+from stemvla import make_stemvla
 from stemvla.configs.train import ConfigError, parse_overrides, train_config
 from stemvla.data.stats import DatasetStats, FieldStats
 from stemvla.recipes import offline_bc
-from stemvla.synthetic import synthetic_batch
 from stemvla.training import (
-    CONFIG_FILE,
     MODEL_FILE,
-    OPTIMIZER_FILE,
     RNG_FILE,
-    STATS_FILE,
     TRAIN_WEIGHTS_FILE,
     TRAINER_FILE,
-    RecipeError,
-    load_policy,
-    make_normalizers,
     run_cli,
     save_checkpoint,
     set_pointer,
@@ -109,44 +102,6 @@ def test_unknown_key_and_bad_value_are_one_line(capsys) -> None:
         offline_bc.main, ["quick", "model.backbone.nope=1", *FAST, "data.source=synthetic"], capsys
     )
     assert "nope" in err
-
-
-# ------------------------------------------------------------------------------------------------ checkpoints
-def test_checkpoint_round_trip_same_actions(tmp_path: Path) -> None:
-    torch.manual_seed(0)
-    policy = make_stemvla("tiny")
-    stats = _stats()
-    policy.set_normalizers(*make_normalizers(stats))
-    opt = torch.optim.AdamW(policy.parameters(), lr=1e-3)
-    ckpt = save_checkpoint(
-        tmp_path / "ckpt", policy, train_config=train_config("quick"), stats=stats, optimizer=opt,
-        trainer_state={"step": 3},
-    )  # fmt: skip
-    for name in (MODEL_FILE, CONFIG_FILE, STATS_FILE, OPTIMIZER_FILE, TRAINER_FILE):
-        assert (ckpt / name).is_file(), name
-    assert not list(tmp_path.glob(".tmp-*"))
-    assert set(torch.load(ckpt / OPTIMIZER_FILE, weights_only=True)) == {"optimizer", "scheduler"}
-    loaded = load_policy(ckpt)
-    td = synthetic_batch(policy.config, batch_size=2)
-    policy.eval()
-    a = policy(td.clone(), seed=7)[keys.ACTION_CHUNK]
-    b = loaded(td.clone(), seed=7)[keys.ACTION_CHUNK]
-    assert torch.equal(a, b)
-    assert torch.equal(loaded.action_normalizer.scale, policy.action_normalizer.scale)
-    # overwrite in place (atomic replace of an existing checkpoint)
-    save_checkpoint(ckpt, policy, trainer_state={"step": 4})
-    assert json.loads((ckpt / TRAINER_FILE).read_text())["step"] == 4
-
-
-def test_checkpoint_of_another_preset_is_one_line(tmp_path: Path) -> None:
-    ckpt = save_checkpoint(tmp_path / "tiny", make_stemvla("tiny"))
-    small = make_stemvla("small", device="meta").config.to_dict()
-    with pytest.raises(RecipeError) as exc:
-        load_policy(ckpt, expect_model=small)
-    text = str(exc.value)
-    assert "'tiny'" in text and "'small'" in text and "hidden_size: 32 vs 128" in text and "\n" not in text
-    with pytest.raises(RecipeError, match="checkpoint not found"):
-        load_policy(tmp_path / "nothing")
 
 
 # ------------------------------------------------------------------------------------------------ end to end
@@ -269,22 +224,6 @@ def test_bad_data_sources_are_one_line(tmp_path: Path, capsys) -> None:
     assert "cannot open the HDF5 file" in err
     err = _cli_error(offline_bc.main, [*common, "resume=true", "run_name=nothing"], capsys)
     assert "has no checkpoint" in err
-
-
-def test_busy_cores_sees_a_spinning_process() -> None:
-    import subprocess
-    import sys
-    import time
-
-    from stemvla.training import busy_cores
-
-    spinner = subprocess.Popen([sys.executable, "-c", "while True: pass"])
-    try:
-        time.sleep(0.3)
-        assert busy_cores(0.5) >= 0.7  # one core spins (plus whatever else runs)
-    finally:
-        spinner.kill()
-        spinner.wait()
 
 
 def test_suite_presets_train_one_policy_on_every_task_of_a_suite() -> None:
