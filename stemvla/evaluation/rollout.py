@@ -125,7 +125,7 @@ def rollout_task(
                 in_a_row = 0 if fault.steps > 0 else in_a_row + 1
                 lost = [r.init_state_id for r in fault.results if r.fault is not None]
                 print(
-                    f"[evaluate] {cfg.suite} task {task_id}: simulator fault ({fault.reason}); init state(s) "
+                    f"[stemvla] {cfg.suite} task {task_id}: simulator fault ({fault.reason}); init state(s) "
                     f"{lost} recorded as failed, rebuilding the env for the {len(fault.remaining)} left",
                     flush=True,
                 )

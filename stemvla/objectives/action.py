@@ -43,7 +43,6 @@ from stemvla.modules.actors import ChunkActor, DiTActor, FlowMatchingActor
 __all__ = ["DiffusionActionLoss", "FlowMatchingActionLoss", "default_action_loss", "hold_last_valid"]
 
 
-
 def hold_last_valid(chunk: torch.Tensor, pad: torch.Tensor) -> torch.Tensor:
     """Replace padded steps of ``chunk [..., n, A]`` (``pad [..., n]`` True) by the last valid step.
 

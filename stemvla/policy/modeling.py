@@ -339,9 +339,7 @@ def build_geometry_encoder(
     else:
         with torch.device(device or "cpu"):
             aggregator = VGGTAggregator(g.aggregator)
-    return VGGTFeaturesNet(
-        aggregator, image_size=g.image_size, layers=g.layers, reduce=g.reduce, pool=g.pool
-    )
+    return VGGTFeaturesNet(aggregator, image_size=g.image_size, layers=g.layers, reduce=g.reduce, pool=g.pool)
 
 
 def build_stemvla(

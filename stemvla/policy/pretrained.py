@@ -68,9 +68,7 @@ policy = StemVLAPolicy.from_pretrained("<this directory or repo id>")
 """
 
 
-def save_encoder_parts(
-    directory: Path, text: TextEncoder | None, image: ImageEncoder | None
-) -> list[str]:
+def save_encoder_parts(directory: Path, text: TextEncoder | None, image: ImageEncoder | None) -> list[str]:
     """Write what rebuilding the pretrained encoders needs besides their weights; returns the folders.
 
     The CLIP text config when ``text`` is pretrained, its tokenizer whenever it is a ``transformers``

@@ -140,5 +140,5 @@ def restore_checkpoint(
         restore_rng(load_state_file(ckpt / RNG_FILE), {"minibatch": learner.generator})
     elif "rng" in trainer:  # written before RNG_FILE: the CPU generators only
         set_rng_state(trainer["rng"])
-    print(f"[online_finetune] resumed from {ckpt} at iteration {trainer['iteration']}", flush=True)
+    print(f"[stemvla] resumed from {ckpt} at iteration {trainer['iteration']}", flush=True)
     return int(trainer["iteration"]), dict(trainer.get("history", {}))

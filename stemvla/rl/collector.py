@@ -225,7 +225,7 @@ class SeededCollection:
                 fault.attempts.append(reason)
                 fault.episodes += self.running_episodes
                 self.log(
-                    f"[online_finetune] iteration {iteration}: collection failed ({reason}); its batch is "
+                    f"[stemvla] iteration {iteration}: collection failed ({reason}); its batch is "
                     f"discarded, {self.running_episodes} running episode(s) count as faulted; rebuilding "
                     "the collector"
                 )
@@ -244,7 +244,7 @@ class SeededCollection:
         try:
             self.collector.update_policy_weights_()
         except Exception as exc:
-            self.log(f"[online_finetune] weight push failed ({fault_reason(exc)}); rebuilding the collector")
+            self.log(f"[stemvla] weight push failed ({fault_reason(exc)}); rebuilding the collector")
             self.shutdown()
 
     def shutdown(self) -> None:

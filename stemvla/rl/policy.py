@@ -36,18 +36,19 @@ def configure_actor(actor: nn.Module, cfg: RLConfig) -> None:
         0.05
     """
     m = cfg.model
-    actor.min_std = float(m.min_std)
-    actor.noise_clip = m.noise_clip
+    settings: dict[str, object] = {"min_std": float(m.min_std), "noise_clip": m.noise_clip}
     if m.inference_steps is not None:
-        actor.num_inference_steps = int(m.inference_steps)
+        settings["num_inference_steps"] = int(m.inference_steps)
     if isinstance(actor, DiTActor):
-        actor.rl_eta = m.rl_eta
+        settings["rl_eta"] = m.rl_eta
     elif isinstance(actor, FlowMatchingActor):
-        actor.min_std = float(m.min_std if m.flow_min_std is None else m.flow_min_std)
-        actor.noise_method = m.flow_noise_method
-        actor.noise_std = float(m.flow_noise_std)
-        actor.noise_level = float(m.flow_noise_level)
-    actor._validate()
+        settings["min_std"] = float(m.min_std if m.flow_min_std is None else m.flow_min_std)
+        settings.update(
+            noise_method=m.flow_noise_method,
+            noise_std=float(m.flow_noise_std),
+            noise_level=float(m.flow_noise_level),
+        )
+    actor.set_runtime(**settings)
 
 
 def build_policy(cfg: RLConfig, *, pretrain: bool = True) -> nn.Module:

@@ -69,7 +69,7 @@ def generate_demos(cfg: TrainConfig, image_size: int, *, progress: bool = True) 
     ]  # fmt: skip
     if not progress:
         cmd.append("--no-progress")
-    print(f"[offline_bc] generating demos: {' '.join(cmd[1:])}", flush=True)
+    print(f"[stemvla] generating demos: {' '.join(cmd[1:])}", flush=True)
     done = subprocess.run(cmd, check=False)
     missing = [f for f in files if not f.is_file()]
     if done.returncode != 0 or missing:

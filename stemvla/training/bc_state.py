@@ -152,14 +152,14 @@ def restore_training(
         missing = restore_rng(load_state_file(ckpt / RNG_FILE), streams)
         if missing:
             print(
-                f"[offline_bc] resume: {ckpt / RNG_FILE} has no {missing} state; they restart from their seeds"
+                f"[stemvla] resume: {ckpt / RNG_FILE} has no {missing} state; they restart from their seeds"
             )
     else:  # written before RNG_FILE: the CPU generators only
         if "rng" in state:
             set_rng_state(state["rng"])
         if "sampler" in state:
             set_generator_state(streams["sampler"], state["sampler"])
-    print(f"[offline_bc] resumed from {ckpt} at step {state.get('step', 0)}")
+    print(f"[stemvla] resumed from {ckpt} at step {state.get('step', 0)}")
     return int(state.get("step", 0)), state.get("best")
 
 
@@ -203,7 +203,7 @@ def init_weights_from(policy: nn.Module, path: str) -> None:
         raise RecipeError(
             f"init_from={path}: weights do not match (missing {missing[:3]}, unexpected {unexpected[:3]})"
         )
-    print(f"[offline_bc] initialised from {ckpt}")
+    print(f"[stemvla] initialised from {ckpt}")
 
 
 def _storage(t: torch.Tensor) -> int:

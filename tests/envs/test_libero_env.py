@@ -122,7 +122,9 @@ def test_instruction_and_init_states_of_another_task():
         np.testing.assert_array_equal(goal.base_env.init_states[0], task_init_states("libero_goal", 1)[3])
     finally:
         goal.close()
-    with pytest.raises(ValueError, match=r"init_states_task=1: libero_object task 1 has another scene than task 0"):
+    with pytest.raises(
+        ValueError, match=r"init_states_task=1: libero_object task 1 has another scene than task 0"
+    ):
         make_libero_env("libero_object", 0, image_size=32, init_states_task=1)
 
 

@@ -259,6 +259,19 @@ class TestBadInputs:
         with pytest.raises(ValueError, match="min_std"):
             cls(cond_dim=D, chunk_len=N, min_std=0.0, **TINY)
 
+    def test_set_runtime_is_all_or_nothing(self, cls):
+        actor = cls(cond_dim=D, chunk_len=N, **TINY)
+        actor.set_runtime(min_std=0.07, return_chain=True)
+        assert actor.min_std == 0.07 and len(actor.out_keys) > 1
+        steps = actor.num_inference_steps
+        with pytest.raises(ValueError, match="min_std"):
+            actor.set_runtime(num_inference_steps=1, min_std=-1.0)
+        assert actor.min_std == 0.07 and actor.num_inference_steps == steps
+        with pytest.raises(ValueError, match=r"set_runtime: unknown settings \['hidden_dim'\]"):
+            actor.set_runtime(hidden_dim=4)
+        with pytest.raises(ValueError, match="set_runtime: unknown settings"):
+            actor.set_runtime(keys={"chunk": "c"})
+
 
 def test_bad_schedule_options():
     with pytest.raises(ValueError, match="beta_schedule"):

@@ -41,7 +41,9 @@ def test_round_trip_gives_identical_seeded_actions(actor, tmp_path):
     policy.set_normalizers(Normalizer(stats, mode="min_max"), Normalizer(FieldStats.compute(td[keys.STATE])))
     policy.save_pretrained(tmp_path)
     assert {p.name for p in tmp_path.iterdir()} == {"config.json", "model.safetensors", "README.md"}
-    assert json.loads((tmp_path / "config.json").read_text()) == json.loads(json.dumps(policy.config.to_dict()))
+    assert json.loads((tmp_path / "config.json").read_text()) == json.loads(
+        json.dumps(policy.config.to_dict())
+    )
 
     loaded = StemVLAPolicy.from_pretrained(tmp_path)
     assert type(loaded.actor) is type(policy.actor)

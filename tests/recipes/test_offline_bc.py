@@ -127,7 +127,9 @@ def test_end_to_end_writes_run_dir_then_resumes(demo_dir: Path, tmp_path: Path, 
     state = json.loads((run / "checkpoints" / latest / TRAINER_FILE).read_text())
     assert state["step"] == 4
     rng = torch.load(run / "checkpoints" / latest / RNG_FILE, weights_only=True)
-    assert {"python", "numpy", "torch_cpu"} <= set(rng["global"]) and {"sampler", "augment"} <= set(rng["streams"])
+    assert {"python", "numpy", "torch_cpu"} <= set(rng["global"]) and {"sampler", "augment"} <= set(
+        rng["streams"]
+    )
     summary = json.loads((run / "summary.json").read_text())  # provenance: which data, which code
     assert len(summary["data"]["fingerprint"]) >= 16 and summary["data"]["train_frames"] > 0
     assert summary["data"]["train_episodes"] < summary["data"]["episodes"]  # val_fraction=0.25
@@ -227,13 +229,19 @@ def test_bad_data_sources_are_one_line(tmp_path: Path, capsys) -> None:
 
 
 def test_suite_presets_train_one_policy_on_every_task_of_a_suite() -> None:
-    for name, suite in {"spatial": "libero_spatial", "object": "libero_object", "goal": "libero_goal"}.items():
+    for name, suite in {
+        "spatial": "libero_spatial",
+        "object": "libero_object",
+        "goal": "libero_goal",
+    }.items():
         cfg = train_config(f"{name}-suite")
         assert (cfg.data.suite, cfg.eval.suite) == (suite, suite)
         assert cfg.data.tasks == cfg.eval.tasks == tuple(range(10))
         assert cfg.eval.num_episodes == 50 and cfg.model == "small" and cfg.preset == f"{name}-suite"
     long = train_config("long-suite")
-    assert long.data.suite == "libero_10" and long.optim.max_steps > train_config("goal-suite").optim.max_steps
+    assert (
+        long.data.suite == "libero_10" and long.optim.max_steps > train_config("goal-suite").optim.max_steps
+    )
 
 
 @pytest.mark.libero

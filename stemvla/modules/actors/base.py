@@ -125,21 +125,51 @@ class ChunkActor(ChainLogProbs, TensorDictModuleBase):
             >>> rl.net is actor.net, len(rl.out_keys), len(actor.out_keys)
             (True, 4, 1)
         """
-        allowed = set(self._RUNTIME) | set(self._EXTRA_RUNTIME) | {"keys"}
-        bad = set(kwargs) - allowed
-        if bad:
-            raise ValueError(f"get_new_version: unknown settings {sorted(bad)}; accepted {sorted(allowed)}")
+        self._check_runtime_names(kwargs, "get_new_version", allow_keys=True)
         new = copy.copy(self)
         for attr in ("_modules", "_parameters", "_buffers", "_forward_hooks", "_forward_pre_hooks"):
             new.__dict__[attr] = copy.copy(self.__dict__[attr])
         new.keys = dataclasses.replace(self.keys)
-        for name, value in kwargs.items():
-            if name == "keys":
-                value = ActorKeys(**value) if isinstance(value, Mapping) else dataclasses.replace(value)
-            setattr(new, name, value)
-        new._validate()
-        new._update_keys()
+        keys = kwargs.pop("keys", None)
+        if keys is not None:
+            new.keys = ActorKeys(**keys) if isinstance(keys, Mapping) else dataclasses.replace(keys)
+        new.set_runtime(**kwargs)
         return new
+
+    def set_runtime(self, **settings: object) -> None:
+        """Change runtime settings in place (``min_std``, ``num_inference_steps``, the sampler's noise...).
+
+        All settings are checked together; on a bad value nothing is changed.
+
+        Example:
+            >>> from stemvla.modules.actors import FlowMatchingActor
+            >>> actor = FlowMatchingActor(cond_dim=8, chunk_len=2, hidden_dim=16, depth=1)
+            >>> actor.set_runtime(min_std=0.05, num_inference_steps=2); actor.num_inference_steps
+            2
+            >>> actor.set_runtime(min_std=0.0)
+            Traceback (most recent call last):
+            ...
+            ValueError: min_std must be > 0 (the RL std floor), got 0.0
+            >>> actor.min_std
+            0.05
+        """
+        self._check_runtime_names(settings, "set_runtime", allow_keys=False)
+        before = {name: getattr(self, name) for name in settings}
+        for name, value in settings.items():
+            setattr(self, name, value)
+        try:
+            self._validate()
+        except ValueError:
+            for name, value in before.items():
+                setattr(self, name, value)
+            raise
+        self._update_keys()
+
+    def _check_runtime_names(self, settings: Mapping[str, object], caller: str, *, allow_keys: bool) -> None:
+        allowed = set(self._RUNTIME) | set(self._EXTRA_RUNTIME) | ({"keys"} if allow_keys else set())
+        bad = set(settings) - allowed
+        if bad:
+            raise ValueError(f"{caller}: unknown settings {sorted(bad)}; accepted {sorted(allowed)}")
 
     _EXTRA_RUNTIME: tuple[str, ...] = ()
 
