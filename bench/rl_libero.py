@@ -101,17 +101,21 @@ def _ci(result: dict[str, Any]) -> str:
     return f"[{result['ci95'][0]:.2f}, {result['ci95'][1]:.2f}]"
 
 
+def _paired(p: dict[str, Any] | None) -> str:
+    return "n/a" if p is None else f"{p['before_only']} / {p['after_only']}, p = {p['p_value']:.3g}"
+
+
 def table(summary: dict[str, Any]) -> str:
     b, a, rows = summary["before"], summary["after"], summary["rollouts"]
     q = max(1, len(rows) // 4)
     return "\n".join(
         [
             "| held-out before [95% CI] | held-out after [95% CI] | rollout success, first / last quarter "
-            "| iterations | episodes | wall min |",
-            "|---|---|---|---|---|---|",
+            "| paired: before only / after only, McNemar p | iterations | episodes | wall min |",
+            "|---|---|---|---|---|---|---|",
             f"| {b['success']:.2f} ({b['successes']}/{b['n']}) {_ci(b)} | "
             f"{a['success']:.2f} ({a['successes']}/{a['n']}) {_ci(a)} | "
-            f"{_pooled(rows[:q])} / {_pooled(rows[-q:])} | {summary['iterations']} | "
+            f"{_pooled(rows[:q])} / {_pooled(rows[-q:])} | {_paired(summary.get('paired'))} | {summary['iterations']} | "
             f"{int(sum(e for _, e, _ in rows))} | {summary['wall_s'] / 60:.1f} |",
         ]
     )

@@ -191,7 +191,9 @@ class EvalConfig:
     """Held-out greedy evaluation."""
 
     episodes: int = 200
-    """Greedy episodes per evaluation (held-out init states / seeds)."""
+    """Greedy episodes per evaluation seed (LIBERO: one per held-out init state; toy: targets)."""
+    seeds: int = 1
+    """Evaluation seeds: each repeats the ``episodes`` with other policy noise (n = episodes x seeds)."""
     every: int = 10
     """Iterations between evaluations."""
     train_episodes: int = 0

@@ -35,7 +35,7 @@ from stemvla.evaluation.rollout import (
     run_episodes,
 )
 from stemvla.evaluation.runner import evaluate_policy
-from stemvla.evaluation.stats import wilson_interval
+from stemvla.evaluation.stats import mcnemar_exact, paired_test, wilson_interval
 from stemvla.evaluation.summary import markdown_table, summarize
 
 __all__ = [
@@ -51,7 +51,9 @@ __all__ = [
     "check_suite_tasks",
     "evaluate_policy",
     "markdown_table",
+    "mcnemar_exact",
     "max_steps_for",
+    "paired_test",
     "policy_variant",
     "rollout_task",
     "run_episodes",

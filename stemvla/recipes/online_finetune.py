@@ -48,7 +48,7 @@ from stemvla.rl.checkpoint import Learner, resolve_run_dir, restore_checkpoint, 
 from stemvla.rl.checks import check_rl_config
 from stemvla.rl.collector import SeededCollection, make_collector
 from stemvla.rl.envs import DECISION_COUNT
-from stemvla.rl.evaluation import evaluate
+from stemvla.rl.evaluation import evaluate, paired_change
 from stemvla.rl.metrics import RunMetrics, plot_metrics, rollout_stats
 from stemvla.rl.policy import build_policy, executed_prefix
 from stemvla.rl.update import ppo_update
@@ -220,6 +220,7 @@ def train(cfg: RLConfig, *, log_fn: Callable[[dict], None] | None = None) -> dic
         "train_time_s": time.time() - t0,
     }
     summary.update(history)
+    summary["paired"] = paired_change(history["before"], history["after"])
     atomic_write_text(run_dir / "summary.json", json.dumps(summary, indent=2))
     plot_metrics(run_dir)
     metrics.close()  # an error instead ends the process, and wandb finishes its run at exit
@@ -308,7 +309,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 0
     cfg = parse_args(argv)
     summary = train(cfg, log_fn=lambda row: print(json.dumps(row), flush=True))
-    print(json.dumps({k: summary[k] for k in ("run_dir", "before", "after")}, indent=2), flush=True)
+    print(json.dumps({k: summary[k] for k in ("run_dir", "before", "after", "paired")}, indent=2), flush=True)
     return 0
 
 

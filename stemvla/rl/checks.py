@@ -39,6 +39,7 @@ def check_rl_config(cfg: RLConfig) -> None:
         (cfg.train.iterations >= 0 and cfg.train.epochs >= 1, "train.iterations >= 0 and train.epochs >= 1"),
         (cfg.train.minibatch >= 1, f"train.minibatch must be >= 1, got {cfg.train.minibatch}"),
         (cfg.eval.episodes >= 1, f"eval.episodes must be >= 1, got {cfg.eval.episodes}"),
+        (cfg.eval.seeds >= 1, f"eval.seeds must be >= 1, got {cfg.eval.seeds}"),
         (cfg.eval.num_envs >= 1, f"eval.num_envs must be >= 1, got {cfg.eval.num_envs}"),
         (cfg.run.log in ("csv", "wandb", ""), f"run.log must be csv, wandb or '', got {cfg.run.log!r}"),
         (

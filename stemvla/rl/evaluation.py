@@ -47,7 +47,11 @@ def first_episode_success(rollout: TensorDictBase) -> torch.Tensor:
 
 @torch.no_grad()
 def evaluate(cfg: RLConfig, policy: nn.Module, *, split: str = "eval", episodes: int | None = None) -> dict:
-    """Greedy success on ``split`` (held-out by default): ``{"success", "n", "successes", "ci95"}``.
+    """Greedy success on ``split`` (held-out by default): ``{"success", "n", "successes", "ci95", "outcomes"}``.
+
+    ``outcomes`` is one ``"0"``/``"1"`` character per episode in a fixed order (seed-major), so two
+    evaluations of the same config pair episode by episode (:func:`stemvla.evaluation.paired_test`).
+    Each of the ``eval.seeds`` seeds runs the ``episodes`` again with other policy noise.
 
     ``policy`` is the greedy :class:`~stemvla.policy.StemVLAPolicy` (it writes whole chunks).
     The toy env runs all episodes as one batch with a fixed seed (the same targets and initial noises
@@ -72,27 +76,53 @@ def evaluate(cfg: RLConfig, policy: nn.Module, *, split: str = "eval", episodes:
     # ``import stemvla.rl`` stays without it
     from stemvla.evaluation import wilson_interval
 
-    n = cfg.eval.episodes if episodes is None else int(episodes)
+    per_seed = cfg.eval.episodes if episodes is None else int(episodes)
+    seeds = cfg.eval.seeds
     was_training = policy.training
     policy.eval()
     try:
         if cfg.env.kind == "toy":
             from stemvla.evaluation import InferencePolicy
 
-            env = make_env_factory(cfg, split=split, batch=n)()
-            with torch.random.fork_rng():  # the same initial noises x_K at every evaluation
-                torch.manual_seed(cfg.run.seed + 999)
-                # InferencePolicy moves the env's CPU inputs to the policy's device
-                actor = InferencePolicy(executed_prefix(policy, cfg), amp=False)
-                roll = env.rollout(cfg.env.max_decisions, actor, break_when_any_done=False)
-            succ = first_episode_success(roll)
+            env = make_env_factory(cfg, split=split, batch=per_seed)()
+            # InferencePolicy moves the env's CPU inputs to the policy's device
+            actor = InferencePolicy(executed_prefix(policy, cfg), amp=False)
+            succ = []
+            for s in range(seeds):
+                with torch.random.fork_rng():  # the same initial noises x_K at every evaluation
+                    torch.manual_seed(cfg.run.seed + 999 + s)
+                    roll = env.rollout(cfg.env.max_decisions, actor, break_when_any_done=False)
+                succ += first_episode_success(roll).tolist()
         else:
             with torch.random.fork_rng():
-                succ = torch.tensor([r.success for r in _libero_episodes(cfg, policy, split, n)])
+                succ = [
+                    r.success for s in range(seeds) for r in _libero_episodes(cfg, policy, split, per_seed, s)
+                ]
     finally:
         policy.train(was_training)
-    k = int(succ.sum())
-    return {"success": k / max(n, 1), "n": n, "successes": k, "ci95": list(wilson_interval(k, n))}
+    n, k = len(succ), int(sum(bool(x) for x in succ))
+    return {
+        "success": k / max(n, 1),
+        "n": n,
+        "successes": k,
+        "ci95": list(wilson_interval(k, n)),
+        "outcomes": "".join("1" if x else "0" for x in succ),
+    }
+
+
+def paired_change(before: dict, after: dict) -> dict | None:
+    """The exact McNemar test of two :func:`evaluate` results on the same episodes (``None`` when one
+    has no per-episode outcomes, as results saved before they existed).
+
+    Example:
+        >>> paired_change({"outcomes": "0011"}, {"outcomes": "1111"})["p_value"]
+        0.5
+    """
+    if "outcomes" not in before or "outcomes" not in after:
+        return None
+    from stemvla.evaluation import paired_test
+
+    return paired_test(before["outcomes"], after["outcomes"])
 
 
 def check_libero_episodes(cfg: RLConfig, split: str, n: int) -> list[int]:
@@ -108,7 +138,7 @@ def check_libero_episodes(cfg: RLConfig, split: str, n: int) -> list[int]:
     return ids
 
 
-def _libero_episodes(cfg: RLConfig, policy: nn.Module, split: str, n: int) -> list:
+def _libero_episodes(cfg: RLConfig, policy: nn.Module, split: str, n: int, seed_index: int = 0) -> list:
     from stemvla.configs.train import EvalConfig as Protocol
     from stemvla.evaluation import rollout_task
 
@@ -124,7 +154,7 @@ def _libero_episodes(cfg: RLConfig, policy: nn.Module, split: str, n: int) -> li
         render_mode=e.render_mode,
         replan_every=cfg.algo.num_exec_steps or policy.config.chunk_size,
         num_envs=cfg.eval.num_envs,
-        seed=cfg.run.seed,
+        seed=cfg.run.seed + 7919 * seed_index,  # seed 0 is the run's own: earlier numbers stay comparable
         num_videos=0,
     )
     return rollout_task(policy, protocol, e.task_id, progress=False)

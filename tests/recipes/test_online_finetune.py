@@ -84,6 +84,8 @@ class TestToyRun:
         run = tmp_path / "t"
         assert summary["iterations"] == 2 and len(rows) == 2
         assert {"before", "after"} <= set(summary) and 0 <= summary["after"]["success"] <= 1
+        paired = summary["paired"]  # before/after on the same held-out episodes
+        assert paired["n"] == summary["before"]["n"] and paired["after"] == summary["after"]["success"]
         assert float(rows[0]["train/ratio"]) == 1.0  # first update: on-policy, ratio exactly 1
         ckpt = common.resolve_checkpoint(run, prefer=common.LATEST)
         assert (ckpt / "rl_state.pt").is_file() and (ckpt / common.MODEL_FILE).is_file()
