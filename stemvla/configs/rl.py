@@ -154,6 +154,8 @@ class AlgoConfig:
     """Weight of the entropy bonus."""
     critic_coeff: float = 0.5
     """Weight of the critic loss."""
+    kl_coeff: float = 0.0
+    """Weight of the KL anchor to the starting policy's denoising transitions (``loss_kl_ref``; 0: off)."""
     normalize_advantage: bool = True
     """Normalize advantages per minibatch."""
     train_backbone: bool = False

@@ -44,6 +44,7 @@ Example:
 
 from __future__ import annotations
 
+import copy
 import math
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -206,6 +207,9 @@ class DenoisingPPOLoss(LossModule):
             actor (and critic) get gradients; if True, the latent is recomputed with grad.
         x0_clip: flow actor: clamp of the predicted action in each transition (see
             :meth:`~stemvla.modules.actors.FlowMatchingActor.transition`); must equal the :class:`ChainActor`'s.
+        kl_coeff: weight of ``loss_kl_ref``, the KL of each fine-tuned transition to the same
+            transition of a frozen copy of the actor taken at construction (the policy RL starts
+            from), averaged like the log-prob; 0 (default) adds no term.
 
     Example:
         >>> from stemvla import make_stemvla
@@ -256,6 +260,7 @@ class DenoisingPPOLoss(LossModule):
         normalize_advantage: bool = True,
         train_backbone: bool = False,
         x0_clip: float | None = None,
+        kl_coeff: float = 0.0,
     ) -> None:
         super().__init__()
         self.x0_clip = x0_clip
@@ -280,6 +285,8 @@ class DenoisingPPOLoss(LossModule):
             raise ValueError(f"loss_critic_type must be 'l2', 'smooth_l1' or 'l1', got {loss_critic_type!r}")
         if clip_epsilon <= 0:
             raise ValueError(f"clip_epsilon must be > 0, got {clip_epsilon}")
+        if kl_coeff < 0:
+            raise ValueError(f"kl_coeff must be >= 0, got {kl_coeff}")
         self.policy = policy
         self.actor = actor
         self.critic = critic
@@ -295,6 +302,9 @@ class DenoisingPPOLoss(LossModule):
         self.register_buffer("step_weights", weights)
         self.register_coeff_buffer("entropy_coeff", float(entropy_coeff))
         self.register_coeff_buffer("critic_coeff", float(critic_coeff))
+        self.register_coeff_buffer("kl_coeff", float(kl_coeff))
+        # the anchor is frozen at construction: build the loss before a resume loads the RL weights
+        self.reference_actor = copy.deepcopy(actor).requires_grad_(False) if kl_coeff > 0 else None
         self._set_in_keys()
 
     # ------------------------------------------------------------------ setup
@@ -317,7 +327,11 @@ class DenoisingPPOLoss(LossModule):
         if self.critic is not None:
             keys.append(tk.value_target)
         self._in_keys = keys
-        self.out_keys = ["loss_objective", "loss_entropy"] + (["loss_critic"] if self.critic else [])
+        self.out_keys = (
+            ["loss_objective", "loss_entropy"]
+            + (["loss_kl_ref"] if self.reference_actor is not None else [])
+            + (["loss_critic"] if self.critic else [])
+        )
 
     @property
     def in_keys(self) -> list[NestedKey]:
@@ -387,13 +401,31 @@ class DenoisingPPOLoss(LossModule):
 
     def log_prob(self, td: TensorDictBase) -> tuple[torch.Tensor, torch.distributions.Normal]:
         """Differentiable ``[..., K']`` log-probs of the stored chain under the current actor (and dist)."""
+        new_lp, dist, _ = self._log_prob_and_condition(td)
+        return new_lp, dist
+
+    def _log_prob_and_condition(
+        self, td: TensorDictBase
+    ) -> tuple[torch.Tensor, torch.distributions.Normal, torch.Tensor]:
         cond = self._condition(td)
         chain = check_tensor(td, self.tensor_keys.chain, floating=True, module=type(self).__name__)
         dist, x_out = self.actor.chain_dist_and_target(
             cond, chain, steps=self.fine_tuned_steps, x0_clip=self.x0_clip
         )
         lp = gaussian_log_prob(x_out, dist.loc, dist.scale).sum(-1)
-        return self.reduce_log_prob(lp, td), dist
+        return self.reduce_log_prob(lp, td), dist, cond
+
+    def reference_kl(
+        self, td: TensorDictBase, dist: torch.distributions.Normal, cond: torch.Tensor
+    ) -> torch.Tensor:
+        """``[..., K']`` KL of the current fine-tuned transitions to the frozen reference actor's."""
+        chain = td.get(self.tensor_keys.chain)
+        with torch.no_grad():
+            ref, _ = self.reference_actor.chain_dist_and_target(
+                cond.detach(), chain, steps=self.fine_tuned_steps, x0_clip=self.x0_clip
+            )
+        kl = torch.distributions.kl_divergence(dist, torch.distributions.Normal(ref.loc, ref.scale)).sum(-1)
+        return self.reduce_log_prob(kl, td)
 
     def old_log_prob(self, td: TensorDictBase) -> torch.Tensor:
         """The stored (rollout) log-probs, reduced like :meth:`log_prob`."""
@@ -419,7 +451,7 @@ class DenoisingPPOLoss(LossModule):
     # ------------------------------------------------------------- forward
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         td = tensordict
-        new_lp, dist = self.log_prob(td)
+        new_lp, dist, cond = self._log_prob_and_condition(td)
         old_lp = self.old_log_prob(td).detach()
         adv = self._advantage(td)  # [..., 1]
         clip = self.clip_coefs
@@ -452,6 +484,9 @@ class DenoisingPPOLoss(LossModule):
             },
             [],
         )
+        if self.reference_actor is not None:
+            kl_ref = self.reference_kl(td, dist, cond).mean()
+            out.update({"loss_kl_ref": self.kl_coeff * kl_ref, "kl_ref": kl_ref.detach()})
         if self.critic is not None:
             out.update(self._critic_loss(td))
         return out

@@ -103,6 +103,7 @@ def train(cfg: RLConfig, *, log_fn: Callable[[dict], None] | None = None) -> dic
         normalize_advantage=a.normalize_advantage,
         train_backbone=a.train_backbone,
         x0_clip=cfg.model.flow_x0_clip,
+        kl_coeff=a.kl_coeff,
     )
     loss.to(device)  # its own buffers (clip coefficients); the policy and critic are there already
     actor_params = list(loss.actor_parameters())

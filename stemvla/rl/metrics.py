@@ -31,7 +31,7 @@ CURVES = {
     "success.png": ("greedy and rollout success", "success rate", ("eval/success", "rollout/success")),
     "return.png": ("return per finished episode", "return", ("rollout/return",)),
     "ratio.png": ("PPO ratio", "ratio", ("train/ratio", "train/clip_fraction")),
-    "kl.png": ("approximate KL", "approx KL", ("train/approx_kl",)),
+    "kl.png": ("approximate KL, and KL to the starting policy", "KL", ("train/approx_kl", "train/kl_ref")),
     "value_loss.png": ("critic", "loss", ("train/loss_critic",)),
 }
 

@@ -48,7 +48,7 @@ def ppo_update(
 
     Args:
         loss: its outputs are ``loss_objective``, ``loss_entropy``, ``approx_kl`` and, with a critic,
-            ``loss_critic``; ``actor_parameters()`` (and ``critic_parameters()``) are what it trains.
+            ``loss_critic`` (any other ``loss_*`` term, e.g. ``loss_kl_ref``, trains the actor); ``actor_parameters()`` (and ``critic_parameters()``) are what it trains.
         data: ``[N]`` decisions; shuffled per epoch with ``generator`` (a resume restores its state).
         opt_actor, opt_critic: the optimizers (``opt_critic`` ``None``: critic-free, GRPO).
         cfg: ``train.epochs``, ``train.minibatch``, ``train.grad_clip`` and ``train.target_kl`` (the
@@ -67,8 +67,8 @@ def ppo_update(
             mb = data[perm[start : start + t.minibatch]]
             out = loss(mb)
             total = out["loss_critic"] if "loss_critic" in out.keys() else 0.0
-            if actor_step:
-                total = total + out["loss_objective"] + out["loss_entropy"]
+            if actor_step:  # every actor term: objective, entropy and, when on, the KL anchor
+                total = total + sum(v for k, v in out.items() if k.startswith("loss_") and k != "loss_critic")
             opt_actor.zero_grad(set_to_none=True)
             if opt_critic is not None:
                 opt_critic.zero_grad(set_to_none=True)

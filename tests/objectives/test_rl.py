@@ -220,6 +220,33 @@ class TestDenoisingPPOLoss:
         delta = (after - before).detach().mean(-1)
         assert float(delta[-4:].mean()) > float(delta[:4].mean())
 
+    @pytest.mark.parametrize("kind", ["dit", "flow"])
+    def test_kl_anchor_is_zero_at_the_start_and_pulls_back(self, kind):
+        """loss_kl_ref: 0 for the policy it was built from; after a step away it is > 0 and its
+        gradient moves the actor back; the frozen reference is not among the trained parameters."""
+        actor = _actor(kind)
+        ca = ChainActor(actor, ft_steps=4)
+        td = _batch(actor, ca, b=16)
+        loss = DenoisingPPOLoss(_Holder(actor), ft_steps=4, clip_epsilon=0.5, kl_coeff=2.0)
+        out = loss(td)
+        assert "loss_kl_ref" in loss.out_keys and float(out["loss_kl_ref"]) == 0.0
+        trained = {id(p) for p in loss.actor_parameters()}
+        assert not trained & {id(p) for p in loss.reference_actor.parameters()}
+        with torch.no_grad():
+            for p in actor.parameters():
+                p.add_(0.05 * torch.randn_like(p))
+        out = loss(td)
+        kl = float(out["kl_ref"])
+        assert kl > 0 and float(out["loss_kl_ref"]) == pytest.approx(2.0 * kl)
+        opt = torch.optim.SGD(actor.parameters(), lr=0.05)
+        opt.zero_grad()
+        out["loss_kl_ref"].backward()
+        opt.step()
+        assert float(loss(td)["kl_ref"]) < kl
+        assert "loss_kl_ref" not in DenoisingPPOLoss(_Holder(actor), ft_steps=4).out_keys
+        with pytest.raises(ValueError, match="kl_coeff must be >= 0, got -1.0"):
+            DenoisingPPOLoss(_Holder(actor), kl_coeff=-1.0)
+
     def test_clip_schedule_ratio_level_and_keys(self):
         actor = _actor("dit")
         loss = DenoisingPPOLoss(_Holder(actor), ft_steps=5, clip_epsilon=0.01, clip_epsilon_base=0.001)

@@ -165,16 +165,15 @@ class TestToyRun:
         assert bars[0].n == bars[0].total == 2
         assert "online_finetune: 100%" in capsys.readouterr().err
 
-    def test_grpo_run(self, tmp_path):
-        cfg = _tiny_cfg(
-            tmp_path,
-            **{"algo.advantage": "grpo", "algo.grpo_size": 2, "run.run_name": "g", "env.toy_envs": 4},
-        )
+    def test_grpo_run_with_kl_anchor(self, tmp_path):
+        over = {"algo.advantage": "grpo", "algo.grpo_size": 2, "algo.kl_coeff": 0.1, "run.run_name": "g"}
+        cfg = _tiny_cfg(tmp_path, **over, **{"env.toy_envs": 4})
         rows = []
         summary = train(cfg, log_fn=rows.append)
         assert summary["iterations"] == 2
         assert any("train/loss_objective" in r for r in rows)  # some group completed and was trained on
         assert not any("train/loss_critic" in r for r in rows)  # critic-free
+        assert any("train/loss_kl_ref" in r and r["train/kl_ref"] >= 0 for r in rows)
 
     @pytest.mark.parametrize(
         "backend",
