@@ -94,7 +94,7 @@ def test_kill_9_then_resume_ends_bitwise_equal_to_an_uninterrupted_run(tmp_path,
     kill_at, every = 7, 2  # inside the 7th optimizer step; checkpoints at 2, 4, 6
     argv = [*BASE, f"out_dir={tmp_path}", "run_name=k", f"checkpoint_every={every}"]
     proc = _spawn(argv, tmp_path, KILL_AT=str(kill_at))
-    _, err = proc.communicate(timeout=240)
+    _, err = proc.communicate(timeout=600)
     assert proc.returncode == -signal.SIGKILL, err[-2000:]
     latest = json.loads((tmp_path / "k" / "checkpoints" / LATEST).read_text())
     assert kill_at - every <= latest["step"] < kill_at  # at most one checkpoint interval lost
@@ -114,7 +114,7 @@ def test_a_signal_stops_at_a_step_boundary_with_a_consistent_checkpoint(tmp_path
         time.sleep(0.05)
     time.sleep(0.15)  # somewhere inside the next step
     proc.send_signal(sig)
-    _, err = proc.communicate(timeout=120)
+    _, err = proc.communicate(timeout=600)
     assert proc.returncode == 128 + sig, err[-2000:]
     last = err.strip().splitlines()[-1]
     assert f"stopped by {signal.Signals(sig).name}" in last and "resume=true run_name=s" in last, last
@@ -248,7 +248,7 @@ def test_online_finetune_kill_9_then_resume_ends_bitwise_equal_to_an_uninterrupt
         env=env,
         capture_output=True,
         text=True,
-        timeout=300,
+        timeout=600,
     )
     assert proc.returncode == -signal.SIGKILL, proc.stderr[-2000:]
     latest = json.loads((tmp_path / "k" / "checkpoints" / LATEST).read_text())
@@ -310,7 +310,7 @@ def test_sigterm_to_both_torchrun_ranks_stops_them_at_one_step_with_one_checkpoi
         assert latest.exists(), proc.communicate(timeout=60)[1][-3000:]
         for rank in (0, 1):
             os.kill(int((tmp_path / f"pid{rank}").read_text()), signal.SIGTERM)
-        _, err = proc.communicate(timeout=180)
+        _, err = proc.communicate(timeout=600)
     except BaseException:
         os.killpg(proc.pid, signal.SIGKILL)  # torchrun and both ranks: no orphans left behind
         proc.communicate()

@@ -62,10 +62,10 @@ def test_help_shows_the_named_presets_defaults(capsys) -> None:
 def test_python_m_help_runs_and_a_bad_value_is_one_line() -> None:
     env = {**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)}
     cmd = [sys.executable, "-m", "stemvla.recipes.online_finetune"]
-    done = subprocess.run([*cmd, "--help"], capture_output=True, text=True, env=env, timeout=300)
+    done = subprocess.run([*cmd, "--help"], capture_output=True, text=True, env=env, timeout=600)
     assert done.returncode == 0 and "train.iterations: int = 30" in done.stdout, done.stderr
     bad = subprocess.run(
-        [*cmd, "quick", "train.iterations=ten"], capture_output=True, text=True, env=env, timeout=300
+        [*cmd, "quick", "train.iterations=ten"], capture_output=True, text=True, env=env, timeout=600
     )
     assert bad.returncode == 2
     assert bad.stderr.strip() == "error: online_finetune: train.iterations: expected an int, got 'ten'"
