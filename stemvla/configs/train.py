@@ -46,6 +46,7 @@ __all__ = [
     "check_eval_config",
     "check_train_config",
     "geometry_coeff",
+    "model_overrides",
     "parse_overrides",
     "train_config",
     "valid_keys",
@@ -349,12 +350,27 @@ PRESETS = {
     "suite-quick": _suite_quick,
 }
 
-# The FSGWP loss weight each actor gets unless ``optim.geometry_coeff`` is set. The DiT keeps the
-# paper's 0.1. The flow head's velocity loss pulls on the backbone 2-3x harder than the DiT's
-# epsilon loss, so at 0.1 FSGWP keeps a third of its DiT share. On the default run neither weight
-# makes the intact flow policy reliable and on the same demos they are level, so 0.3 is kept, not
-# shown better (docs/results/flow-actor.md). The DiT at 0.3 is not measured.
-GEOMETRY_COEFF = {"dit": 0.1, "flow": 0.3}
+# The FSGWP loss weight each actor gets unless ``optim.geometry_coeff`` is set: the paper's 0.1 for
+# both. The flow actor's earlier 0.3 was chosen while an env bug made its evaluations seed-dependent;
+# with the fixed env 0.1 gives 94% over three seeds (docs/results/flow-actor.md).
+GEOMETRY_COEFF = {"dit": 0.1, "flow": 0.1}
+
+# Model settings each actor gets unless ``model.<key>`` is set: the flow actor samples with 2 Euler
+# steps, the setting of every measured flow run (as successful as 10 and faster, docs/results/flow-actor.md).
+ACTOR_MODEL_DEFAULTS: dict[str, dict[str, Any]] = {"flow": {"actor.num_inference_steps": 2}}
+
+
+def model_overrides(cfg: TrainConfig) -> dict[str, Any]:
+    """The ``make_stemvla`` overrides of a run: the actor's defaults, then ``model.<key>`` entries.
+
+    Example:
+        >>> model_overrides(train_config("quick", actor="flow"))["actor.num_inference_steps"]
+        2
+        >>> model_overrides(train_config("quick", actor="flow", **{"model.actor.num_inference_steps": "5"}))[
+        ...     "actor.num_inference_steps"]
+        5
+    """
+    return {**ACTOR_MODEL_DEFAULTS.get(cfg.actor, {}), **cfg.model_overrides}
 
 
 def geometry_coeff(cfg: TrainConfig) -> float:
@@ -362,9 +378,9 @@ def geometry_coeff(cfg: TrainConfig) -> float:
 
     Example:
         >>> geometry_coeff(train_config("default")), geometry_coeff(train_config("default", actor="flow"))
-        (0.1, 0.3)
-        >>> geometry_coeff(train_config("default", actor="flow", **{"optim.geometry_coeff": "0.1"}))
-        0.1
+        (0.1, 0.1)
+        >>> geometry_coeff(train_config("default", actor="flow", **{"optim.geometry_coeff": "0.3"}))
+        0.3
     """
     if cfg.optim.geometry_coeff is not None:
         return cfg.optim.geometry_coeff

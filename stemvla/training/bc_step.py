@@ -19,7 +19,7 @@ from tensordict import TensorDict
 from torch import nn
 
 from stemvla import make_stemvla
-from stemvla.configs.train import ConfigError, TrainConfig, geometry_coeff
+from stemvla.configs.train import ConfigError, TrainConfig, geometry_coeff, model_overrides
 from stemvla.modules.actors import FlowMatchingActor
 from stemvla.objectives import StemVLALoss, default_action_loss, total_loss
 from stemvla.training.distributed import DistInfo
@@ -31,7 +31,7 @@ def build_policy(cfg: TrainConfig) -> nn.Module:
     """The run's policy, seeded by ``cfg.seed``; a bad model key is a one-line :class:`ConfigError`."""
     seed_everything(cfg.seed)  # every rank builds identical weights (incl. the frozen geometry encoder)
     try:
-        return make_stemvla(cfg.model, actor=cfg.actor, **cfg.model_overrides)
+        return make_stemvla(cfg.model, actor=cfg.actor, **model_overrides(cfg))
     except (KeyError, ValueError) as exc:
         raise ConfigError(" ".join(str(exc).strip("'\"").split())) from exc
 

@@ -161,9 +161,9 @@ def test_end_to_end_writes_run_dir_then_resumes(demo_dir: Path, tmp_path: Path, 
 
 
 def test_resume_takes_the_runs_saved_config(tmp_path: Path, capsys) -> None:
-    """A flow run saved at FSGWP weight 0.1 resumes at 0.1, though the flow default is now 0.3."""
+    """A flow run saved at FSGWP weight 0.3 resumes at 0.3, though the flow default is now 0.1."""
     runs = tmp_path / "runs"
-    saved = train_config("quick", actor="flow", **{"optim.geometry_coeff": "0.1", "seed": "5"})
+    saved = train_config("quick", actor="flow", **{"optim.geometry_coeff": "0.3", "seed": "5"})
     run = runs / "old"
     ckpt = save_checkpoint(
         run / "checkpoints" / "step_0000002", make_stemvla("tiny", actor="flow"), train_config=saved
@@ -171,7 +171,7 @@ def test_resume_takes_the_runs_saved_config(tmp_path: Path, capsys) -> None:
     set_pointer(run, "LATEST", ckpt)
     cfg = offline_bc.parse_cli([f"out_dir={runs}", "resume=true", "optim.max_steps=9"])  # newest run
     assert (cfg.run_name, cfg.resume, cfg.actor, cfg.seed) == ("old", True, "flow", 5)
-    assert (cfg.optim.geometry_coeff, cfg.optim.max_steps, cfg.out_dir) == (0.1, 9, str(runs))
+    assert (cfg.optim.geometry_coeff, cfg.optim.max_steps, cfg.out_dir) == (0.3, 9, str(runs))
     err = _cli_error(offline_bc.main, ["default", f"out_dir={runs}", "run_name=old", "resume=true"], capsys)
     assert "preset 'quick', not 'default'" in err
 

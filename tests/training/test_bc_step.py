@@ -16,12 +16,17 @@ def test_loss_module_follows_optim() -> None:
     loss = make_loss_module(build_policy(flow), flow)
     assert (loss.action_loss.time_sampling, loss.action_loss.repeated_diffusion_steps) == ("beta", 4)
     assert loss.action_coeff == flow.optim.action_coeff
-    # FSGWP weight: the actor's own unless set (the flow actor needs 3x the DiT's, docs/presets.md)
-    assert flow.optim.geometry_coeff is None and loss.geometry_coeff.item() == pytest.approx(0.3)
-    set_flow = train_config("quick", actor="flow", **{"optim.geometry_coeff": "0.1"})
-    assert make_loss_module(build_policy(set_flow), set_flow).geometry_coeff.item() == (pytest.approx(0.1))
+    # FSGWP weight: the actor's own unless set (docs/presets.md)
+    assert flow.optim.geometry_coeff is None and loss.geometry_coeff.item() == pytest.approx(0.1)
+    set_flow = train_config("quick", actor="flow", **{"optim.geometry_coeff": "0.3"})
+    assert make_loss_module(build_policy(set_flow), set_flow).geometry_coeff.item() == (pytest.approx(0.3))
     bare = TrainConfig(model="tiny")  # built without train_config
     assert make_loss_module(build_policy(bare), bare).geometry_coeff.item() == (pytest.approx(0.1))
+    # the flow actor samples with 2 Euler steps unless model.actor.num_inference_steps says otherwise
+    assert build_policy(flow).actor.num_inference_steps == 2
+    assert build_policy(train_config("quick")).actor.num_inference_steps == 10
+    five = train_config("quick", actor="flow", **{"model.actor.num_inference_steps": "5"})
+    assert build_policy(five).actor.num_inference_steps == 5
     default = train_config("quick", actor="flow")
     assert make_loss_module(build_policy(default), default).action_loss.time_sampling == "uniform"
     dit = train_config("quick", **{"optim.flow_time": "beta"})
