@@ -10,16 +10,18 @@ Profiles (``--profile``), each a set of recipe overrides (more can follow as ``k
 
 - ``cpu``: the budget measured in docs/results/rl.md on the 2-core CI machine (16 iterations, 2 process
   workers, 20 held-out init states; about an hour);
+- ``cpu-paired``: the protocol of a 3-hour CPU run: 20 held-out init states x 5 evaluation seeds
+  = 100 paired episodes before and after (exact McNemar test in the table), 150 iterations;
 - ``gpu``: a longer run for a machine with a GPU and ~16 cores (learner and policy inference on
   ``cuda``, 14 simulator workers, 200 iterations, evaluation every 25). Untested: no GPU was
   available when it was written.
 
 Usage:
-    python bench/rl_libero.py --init-from runs/offline_bc/default [--profile cpu|gpu] [key=value ...]
+    python bench/rl_libero.py --init-from runs/offline_bc/default [--profile cpu|cpu-paired|gpu] [key=value ...]
 
 Example:
     >>> sorted(PROFILES)
-    ['cpu', 'gpu']
+    ['cpu', 'cpu-paired', 'gpu']
     >>> PROFILES["gpu"]["run.device"]
     'cuda'
 """
@@ -43,6 +45,13 @@ _COMMON: dict[str, Any] = {
 }
 PROFILES: dict[str, dict[str, Any]] = {
     "cpu": {**_COMMON, "train.iterations": 16, "train.save_every": 4, "eval.every": 0},
+    "cpu-paired": {
+        **_COMMON,
+        "eval.seeds": 5,
+        "train.iterations": 150,
+        "train.save_every": 5,
+        "eval.every": 0,
+    },
     "gpu": {
         **_COMMON,
         "run.device": "cuda",
