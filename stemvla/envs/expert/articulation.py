@@ -25,6 +25,11 @@ from stemvla.envs.expert.geometry import (
 )
 from stemvla.envs.expert.goals import JointGoal, PlaceGoal
 
+# The hand pushes a drawer shut with its fingers pitched this far from straight down toward the drawer:
+# top-down at a bottom drawer's front (z ~0.95), the forearm lands on the cabinet's top before the drawer
+# is in; pitched, the wrist and forearm stay behind the fingertips, in front of the cabinet.
+_CLOSE_PITCH = np.pi / 4
+
 
 @dataclass
 class _PushPlan:
@@ -88,7 +93,8 @@ class _ArticulationMixin:
         return _PushPlan(start, lambda: start, lambda: self._qpos(j) >= goal_q, yaw0, yaw, grasp=True)
 
     def _plan_close(self, goal: JointGoal) -> _PushPlan:
-        """Close a drawer (slide joint) by pushing its front face until the joint passes 0."""
+        """Close a drawer (slide joint) by pushing its front face with the closed fingertips, the hand
+        pitched toward the drawer (``_CLOSE_PITCH``), until the joint passes 0."""
         model, data = self._model, self._data
         j = self._joint_of(goal.target)
         if model.jnt_type[j] != 2:  # mjJNT_SLIDE
@@ -105,6 +111,12 @@ class _ArticulationMixin:
         z = float(0.5 * (front[:, 2].max() + front[:, 2].min()))
         start = np.array([face[0], face[1], z]) - push * 0.045
         done_at = 0.002 if q0 < 0 else -0.002
+        approach = push * np.sin(_CLOSE_PITCH) - np.array([0.0, 0.0, np.cos(_CLOSE_PITCH)])
+        # fingers side by side across the push: the hand's long side would hit the drawer's top edge
+        rot = self._hand_rot(approach, np.array([-push[1], push[0], 0.0]))
+        start = start - approach * _FINGER_BELOW_EEF  # the fingertips, not the eef, at the front's height
+        # straight up, the fingertips would catch the handle of the drawer above
+        back_off = -push * 0.06 + np.array([0.0, 0.0, 0.03])
 
         def target() -> np.ndarray:
             pos, _ = self._eef()
@@ -114,9 +126,8 @@ class _ArticulationMixin:
             q = self._qpos(j)
             return q > done_at if q0 < 0 else q < done_at
 
-        # fingers side by side across the push: the hand's long side would hit the drawer's top edge
         yaw = _yaw_for_closing_axis(np.array([-push[1], push[0]]), self._eef_yaw())
-        return _PushPlan(start, target, closed, yaw, lambda: yaw)
+        return _PushPlan(start, target, closed, yaw, lambda: yaw, rot=rot, back_off=back_off)
 
     def _plan_open(self, goal: JointGoal) -> _PushPlan:
         """Open a drawer (slide joint): grasp its handle bar from the front, the hand level and pointing
@@ -130,7 +141,10 @@ class _ArticulationMixin:
         lo, hi = model.jnt_range[j] if model.jnt_limited[j] else (-np.inf, np.inf)
         goal_q = threshold + 0.01 * sign if goal.room <= 0 else sign * goal.room  # closed at q = 0
         goal_q = float(np.clip(goal_q, lo + 0.004, hi - 0.004))
-        threshold = threshold if goal.room <= 0 else goal_q
+        if goal.room > 0:
+            # opened for an object: a drawer LIBERO already calls open is open enough (the level hand cannot
+            # reach a bottom drawer's handle: its 21 cm along the closing axis, vertical, hits the table)
+            threshold = sign * min(sign * threshold, sign * goal_q)
         out = self._drawer_out(goal.target)
         corners = self._body_corners(int(model.jnt_bodyid[j]))
         front = (corners @ out).max(1)
