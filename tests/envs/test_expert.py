@@ -260,6 +260,36 @@ def test_object_under_the_drawer_to_open_is_slid_out_of_its_way_first():
 
 
 @pytest.mark.libero
+def test_bottom_drawer_is_pushed_shut_with_the_hand_pitched():
+    """LIBERO-10 task 3, init state 0: the bowl goes into the open bottom drawer, which is then pushed shut.
+    Top-down at the bottom drawer's front, the forearm landed on the cabinet's top 5 cm short of closed; the
+    pitched hand keeps it in front of the cabinet and the drawer closes past LIBERO's check."""
+    from stemvla.envs.expert import ScriptedExpert, load_init_states, make_expert_env, settle
+
+    env = make_expert_env("libero_10", 3)
+    try:
+        np.random.seed(0)
+        settle(env, load_init_states("libero_10", 3)[0])
+        expert = ScriptedExpert(env)
+        expert.reset()
+        assert [g.predicate for g in expert.goals][-1] == "close"
+        joint = expert._joint_of("white_cabinet_1_bottom_region")
+        tilts, success = [], False
+        for _ in range(SUITE_MAX_STEPS["libero_10"]):
+            if expert.phase.value == "push":
+                tilts.append(expert._tilt())
+            env.step(expert.act())
+            if env.check_success():
+                success = True
+                break
+        q = expert._qpos(joint)
+    finally:
+        env.close()
+    assert success and q > 0.0, f"success {success}, drawer at {q:.3f}"
+    assert tilts and 0.6 < float(np.median(tilts)) < 1.0, "the hand did not push pitched (~45 degrees)"
+
+
+@pytest.mark.libero
 def test_basket_lifted_by_the_retreating_hand_is_put_down_and_left():
     """LIBERO-10 task 1, init state 9: the cream cheese goes to a spot off the basket's centre, the palm
     (21 cm, wider than the 17 cm basket) wedges between its walls and the retreat lifts the basket. The
