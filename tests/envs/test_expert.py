@@ -318,14 +318,45 @@ def test_basket_lifted_by_the_retreating_hand_is_put_down_and_left():
 
 
 @pytest.mark.libero
-def test_unsupported_push_goal_raises_naming_it():
-    """LIBERO-Goal task 5 (push the plate to the front of the stove) needs a push, which is not done."""
+def test_plate_is_dragged_into_the_region_in_front_of_the_stove():
+    """LIBERO-Goal task 5, init state 0: the plate (too wide for the fingers, too flat for a rim grasp) is
+    dragged over the table by the closed fingertips pressed on its floor, and ends in the region; the
+    task's own check holds within the step limit."""
     from stemvla.envs.expert import ScriptedExpert, load_init_states, make_expert_env, settle
 
     env = make_expert_env("libero_goal", 5)
     try:
+        np.random.seed(0)
         settle(env, load_init_states("libero_goal", 5)[0])
-        with pytest.raises(NotImplementedError, match="pushing 'plate_1'"):
+        expert = ScriptedExpert(env)
+        expert.reset()
+        assert [g.predicate for g in expert.goals] == ["drag"]
+        z0 = expert._body_pos("plate_1")[2]
+        success, phases, rise = False, set(), 0.0
+        for _ in range(SUITE_MAX_STEPS["libero_goal"]):
+            phases.add(expert.phase.value)
+            env.step(expert.act())
+            rise = max(rise, float(expert._body_pos("plate_1")[2] - z0))
+            if env.check_success():
+                success = True
+                break
+    finally:
+        env.close()
+    assert success, f"phases {sorted(phases)}"
+    assert "push" in phases and "approach" not in phases, "the plate was not dragged"
+    assert rise < 0.005, f"the plate tipped up {rise:.3f} m"
+
+
+@pytest.mark.libero
+def test_unsupported_hinged_door_close_raises_naming_it():
+    """LIBERO-10 task 9 closes the microwave's hinged door, which is not done: ``reset`` raises at once,
+    naming it, instead of failing halfway through the episode."""
+    from stemvla.envs.expert import ScriptedExpert, load_init_states, make_expert_env, settle
+
+    env = make_expert_env("libero_10", 9)
+    try:
+        settle(env, load_init_states("libero_10", 9)[0])
+        with pytest.raises(NotImplementedError, match="close 'microwave_1'"):
             ScriptedExpert(env).reset()
     finally:
         env.close()

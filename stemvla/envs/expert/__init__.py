@@ -12,7 +12,8 @@ Modules, by concern (like torchrl's ``envs/transforms``):
 - ``goals``: BDDL goal state -> ordered sub-goals;
 - ``config``: action convention, phases, :class:`ExpertConfig`;
 - ``scene``: simulator access, obstacles, ray casts and the servo shared by every skill;
-- ``pick_place`` and ``articulation``: the skills (pick-and-place; knobs and drawers);
+- ``pick_place``, ``articulation`` and ``drag``: the skills (pick-and-place; knobs and drawers; a plate
+  dragged over the table);
 - ``controller``: :class:`ScriptedExpert`, which sequences the sub-goals;
 - ``episode``: settling an init state, running an episode, fixture poses, correlated noise.
 

@@ -43,6 +43,7 @@ class _PushPlan:
     reach: np.ndarray | None = None  # where the hand moves in from `start` before it grasps (a handle)
     back_off: np.ndarray | None = None  # retreat displacement after the push (default: 8 cm up)
     holds: Callable[[], bool] | None = None  # the goal already holds: skip it (default: `done`)
+    replan: Callable[[], _PushPlan] | None = None  # a push that ended short is planned again (a drag)
 
 
 class _ArticulationMixin:
@@ -282,9 +283,15 @@ class _ArticulationMixin:
         return self._servo(pos, self._eef_yaw(), GRIPPER_OPEN, 0.0, self._push.rot)
 
     def _act_push_retreat(self, goal: JointGoal) -> np.ndarray:
-        if self._reached(self._retreat, tol=0.02) or self._timed_out():
-            self._tilted = self._push.rot is not None
-            self._goal_idx += 1
-            self._start_goal()
         p = self._push
+        if self._reached(self._retreat, tol=0.02) or self._timed_out():
+            self._tilted = p.rot is not None
+            if p.replan is not None and not (p.holds or p.done)() and self._retries < self.config.max_retries:
+                self._retries += 1  # the object slipped from the fingers: start again from where it is
+                self._push = p.replan()
+                self._set_phase(Phase.PUSH_APPROACH)
+            else:
+                self._goal_idx += 1
+                self._start_goal()
+            p = self._push
         return self._servo(self._retreat, self._eef_yaw(), self._push_gripper(), self.config.max_speed, p.rot)

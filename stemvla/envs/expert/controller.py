@@ -18,14 +18,15 @@ import numpy as np
 
 from stemvla.envs.expert.articulation import _ArticulationMixin
 from stemvla.envs.expert.config import SETTLE_ACTION, ExpertConfig, Phase
-from stemvla.envs.expert.geometry import _MAX_OPEN_WIDTH, _collision_geoms, _subtree_bodies
+from stemvla.envs.expert.drag import _DragMixin
+from stemvla.envs.expert.geometry import _collision_geoms, _subtree_bodies
 from stemvla.envs.expert.goals import _FIRST, Goal, JointGoal, PlaceGoal, parse_goals
 from stemvla.envs.expert.pick_place import _PickPlaceMixin
 from stemvla.envs.expert.scene import _SceneMixin
 
 
 @dataclass
-class ScriptedExpert(_PickPlaceMixin, _ArticulationMixin, _SceneMixin):
+class ScriptedExpert(_PickPlaceMixin, _DragMixin, _ArticulationMixin, _SceneMixin):
     """Privileged pick-and-place expert for a LIBERO ``OffScreenRenderEnv`` (or ``ControlEnv``).
 
     Call :meth:`reset` after the env's init state is set (and the settle steps run), then :meth:`act` each
@@ -96,7 +97,7 @@ class ScriptedExpert(_PickPlaceMixin, _ArticulationMixin, _SceneMixin):
         drawer is skipped when its turn comes). If that drawer, once open, would stand over the object, a
         ``clear`` goal first slides the object out of its way (:meth:`_plan_clearance`). An ``on`` goal
         whose object is a plate (too wide to grasp across, too flat for a rim grasp) going to a table
-        region needs a push: not done, it raises."""
+        region becomes a ``drag`` over the table (:meth:`_plan_drag`)."""
         out, opens, clears = [], [], []
         self._drawer_goals = set()
         self._clear_shift = {}
@@ -115,10 +116,8 @@ class ScriptedExpert(_PickPlaceMixin, _ArticulationMixin, _SceneMixin):
                     self._clear_shift[clear] = shift
                     clears.append(clear)
                 out.append(g)
-            elif g.predicate == "on" and self._is_pushed(g):
-                raise NotImplementedError(
-                    f"scripted expert: pushing {g.obj!r} over the table to {g.target!r} is not done"
-                )
+            elif g.predicate == "on" and self._is_dragged(g):
+                out.append(PlaceGoal("drag", g.obj, g.target))
             else:
                 out.append(g)
         opens = [g for g in dict.fromkeys(opens) if g not in out]
@@ -129,17 +128,6 @@ class ScriptedExpert(_PickPlaceMixin, _ArticulationMixin, _SceneMixin):
         """Whether ``target`` is a region site that moves with a slide joint (a drawer's inside)."""
         joints = getattr(self._base.object_sites_dict.get(target), "joints", None)
         return bool(joints) and int(self._model.jnt_type[self._model.joint(joints[0]).id]) == 2  # mjJNT_SLIDE
-
-    def _is_pushed(self, goal: PlaceGoal) -> bool:
-        """Whether ``goal`` (``on``) slides its object instead of carrying it: a flat object (under 3 cm)
-        wider than the open fingers both ways, going to a region on the surface it stands on."""
-        if goal.target not in self._base.object_sites_dict or not len(self._geoms.get(goal.obj, ())):
-            return False
-        pts = self._points(goal.obj).reshape(-1, 3)
-        width = float(np.ptp(pts[:, :2], axis=0).min())
-        region_z = float(self._base.sim.data.get_site_xpos(goal.target)[2])
-        flat = np.ptp(pts[:, 2]) < 0.03 and width > _MAX_OPEN_WIDTH
-        return bool(flat and abs(region_z - pts[:, 2].min()) < 0.03)
 
     def _spread_shared_targets(self) -> dict[PlaceGoal, np.ndarray]:
         """Side-by-side spots for objects that go to the same region (two moka pots on one stove
@@ -169,11 +157,14 @@ class ScriptedExpert(_PickPlaceMixin, _ArticulationMixin, _SceneMixin):
             self._set_phase(Phase.DONE)
             return
         goal = self.goals[self._goal_idx]
-        if isinstance(goal, PlaceGoal):
+        if isinstance(goal, PlaceGoal) and goal.predicate != "drag":
             self._set_phase(Phase.APPROACH)
             self._grasp = self._plan_grasp(goal.obj)
-        else:
-            plan = {"turnon": self._plan_knob, "open": self._plan_open, "close": self._plan_close}
+        else:  # the push phases: a knob, a drawer, or a plate dragged over the table
+            plan = {
+                "turnon": self._plan_knob, "open": self._plan_open, "close": self._plan_close,
+                "drag": self._plan_drag,
+            }  # fmt: skip
             self._push = plan[goal.predicate](goal)
             # already so (the stove starts on in some LIBERO-10 scenes, a drawer may start open)
             if (self._push.holds or self._push.done)():

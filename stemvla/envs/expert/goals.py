@@ -14,7 +14,8 @@ from dataclasses import dataclass, field
 @dataclass(frozen=True)
 class PlaceGoal:
     """One pick-and-place sub-goal parsed from the BDDL goal: put ``obj`` on / in ``target``. The expert
-    adds ``clear`` goals of its own: slide ``obj`` over the table out of the way of drawer ``target``.
+    adds ``clear`` goals of its own: slide ``obj`` over the table out of the way of drawer ``target``; and
+    turns an ``on`` of a plate into a table region into ``drag``: slide it there, pressed by the fingertips.
 
     Example:
         >>> PlaceGoal("on", "akita_black_bowl_1", "plate_1")
