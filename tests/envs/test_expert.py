@@ -164,6 +164,18 @@ def test_drop_placement_releases_above_the_basket_rim_and_succeeds():
     assert 0.005 < gap < 0.035, f"released {gap:.3f} m above the rim, asked 0.02"
 
 
+def _run_until_success(env, expert, max_steps: int, on_step=None) -> bool:
+    """Step ``expert`` in ``env`` until the task's own check holds (True) or ``max_steps`` pass;
+    ``on_step(expert)`` runs before each action, so a test can record phases or poses."""
+    for _ in range(max_steps):
+        if on_step is not None:
+            on_step(expert)
+        env.step(expert.act())
+        if env.check_success():
+            return True
+    return False
+
+
 @pytest.mark.libero
 def test_expert_opens_the_middle_drawer_past_the_open_check():
     """LIBERO-Goal task 0: the handle is grasped from the front and pulled; the joint ends past LIBERO's
@@ -177,13 +189,10 @@ def test_expert_opens_the_middle_drawer_past_the_open_check():
         expert.reset()
         joint = expert._joint_of("wooden_cabinet_1_middle_region")
         q0 = expert._qpos(joint)
-        success, phases = False, set()
-        for _ in range(SUITE_MAX_STEPS["libero_goal"]):
-            phases.add(expert.phase.value)
-            env.step(expert.act())
-            if env.check_success():
-                success = True
-                break
+        phases = set()
+        success = _run_until_success(
+            env, expert, SUITE_MAX_STEPS["libero_goal"], lambda e: phases.add(e.phase.value)
+        )
         q = expert._qpos(joint)
     finally:
         env.close()
@@ -274,14 +283,13 @@ def test_bottom_drawer_is_pushed_shut_with_the_hand_pitched():
         expert.reset()
         assert [g.predicate for g in expert.goals][-1] == "close"
         joint = expert._joint_of("white_cabinet_1_bottom_region")
-        tilts, success = [], False
-        for _ in range(SUITE_MAX_STEPS["libero_10"]):
-            if expert.phase.value == "push":
-                tilts.append(expert._tilt())
-            env.step(expert.act())
-            if env.check_success():
-                success = True
-                break
+        tilts = []
+
+        def record_tilt(e) -> None:
+            if e.phase.value == "push":
+                tilts.append(e._tilt())
+
+        success = _run_until_success(env, expert, SUITE_MAX_STEPS["libero_10"], record_tilt)
         q = expert._qpos(joint)
     finally:
         env.close()
@@ -332,14 +340,14 @@ def test_plate_is_dragged_into_the_region_in_front_of_the_stove():
         expert.reset()
         assert [g.predicate for g in expert.goals] == ["drag"]
         z0 = expert._body_pos("plate_1")[2]
-        success, phases, rise = False, set(), 0.0
-        for _ in range(SUITE_MAX_STEPS["libero_goal"]):
-            phases.add(expert.phase.value)
-            env.step(expert.act())
-            rise = max(rise, float(expert._body_pos("plate_1")[2] - z0))
-            if env.check_success():
-                success = True
-                break
+        phases, rises = set(), [0.0]
+
+        def record(e) -> None:
+            phases.add(e.phase.value)
+            rises.append(float(e._body_pos("plate_1")[2] - z0))
+
+        success = _run_until_success(env, expert, SUITE_MAX_STEPS["libero_goal"], record)
+        rise = max(rises)
     finally:
         env.close()
     assert success, f"phases {sorted(phases)}"
