@@ -43,7 +43,7 @@ from stemvla.configs.train import TrainConfig
 from stemvla.data.replay_buffer import make_train_val_buffers
 from stemvla.evaluation import actor_settings, still_history, with_actor_settings
 from stemvla.training import (
-    RecipeError,
+    RunError,
     configure_threads,
     init_distributed,
     load_policy,
@@ -59,14 +59,14 @@ def validation_batches(run: str | Path, *, num_batches: int, batch_size: int) ->
     checkpoint = resolve_checkpoint(run)
     saved = read_checkpoint_config(checkpoint)
     if "train" not in saved:
-        raise RecipeError(f"{checkpoint}: config.json has no 'train' section (not an offline_bc checkpoint)")
+        raise RunError(f"{checkpoint}: config.json has no 'train' section (not an offline_bc checkpoint)")
     cfg = TrainConfig.from_dict(saved["train"])
     policy = load_policy(checkpoint).eval()
     source = resolve_source(cfg, init_distributed("cpu"), policy.config.camera_size)
     kwargs = dict(batch_size=batch_size, history=policy.config.history_len, chunk=policy.config.chunk_size)
     split = make_train_val_buffers(source, val_fraction=cfg.data.val_fraction, seed=cfg.seed, **kwargs)
     if not len(split.split.val):
-        raise RecipeError(
+        raise RunError(
             f"{run}: its data has no validation episodes (data.val_fraction={cfg.data.val_fraction})"
         )
     features = frame_features(cfg, policy, split.store)
@@ -83,7 +83,7 @@ def sampled_chunks(policy: torch.nn.Module, batches: list, num_steps: int) -> li
         label = batch[keys.ACTION_CHUNK]
         predicted = sampler(batch.exclude(keys.ACTION_CHUNK), seed=seed)[keys.ACTION_CHUNK]
         if predicted.shape != label.shape:
-            raise RecipeError(
+            raise RunError(
                 f"sampled chunk {tuple(predicted.shape)} does not match the label {tuple(label.shape)}"
             )
         chunks.append(predicted)
@@ -130,7 +130,7 @@ def replace_instructions(batch: Any, mode: str) -> Any:
     if mode == "blank":
         new = [""] * len(texts)
     elif len(distinct) < 2:
-        raise RecipeError("--instruction swapped: the batch has one instruction, nothing to swap in")
+        raise RunError("--instruction swapped: the batch has one instruction, nothing to swap in")
     else:
         new = [distinct[(distinct.index(t) + 1) % len(distinct)] for t in texts]
     out = batch.clone(False)

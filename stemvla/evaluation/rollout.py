@@ -20,7 +20,7 @@ from stemvla import keys
 from stemvla.configs.train import EvalConfig
 from stemvla.evaluation.inference import InferencePolicy
 from stemvla.evaluation.protocol import max_steps_for, task_protocol
-from stemvla.training.errors import RecipeError
+from stemvla.training.errors import RunError
 
 __all__ = ["MAX_FAULTS_IN_A_ROW", "EpisodeResult", "SimulatorFault", "rollout_task", "run_episodes"]
 
@@ -130,7 +130,7 @@ def rollout_task(
                     flush=True,
                 )
                 if in_a_row >= MAX_FAULTS_IN_A_ROW:
-                    raise RecipeError(
+                    raise RunError(
                         f"{cfg.suite} task {task_id}: the simulator failed {in_a_row} times in a row right after "
                         f"being rebuilt ({fault.reason}); stopping the evaluation"
                     ) from fault

@@ -31,7 +31,7 @@ from typing import Any
 from stemvla.configs import cli
 from stemvla.configs.train import ConfigError, EvalConfig, check_eval_config
 from stemvla.evaluation import evaluate_policy, markdown_table, with_actor_settings
-from stemvla.recipes.common import RecipeError, run_cli
+from stemvla.recipes.common import RunError, run_cli
 from stemvla.training import (
     configure_threads,
     load_policy,
@@ -131,7 +131,7 @@ def main(argv: list[str]) -> int:
     try:
         summary = evaluate_policy(policy, cfg, out_dir=out, checkpoint=str(ckpt))
     except ImportError as exc:
-        raise RecipeError(f"LIBERO is not available: {exc}") from exc
+        raise RunError(f"LIBERO is not available: {exc}") from exc
     print(markdown_table(summary))
     print(f"wrote {out / 'results.json'} and {out / 'results.md'}")
     return 0

@@ -528,19 +528,17 @@ def generate(cfg: GenerateConfig) -> dict[int, Path | None]:
     """
     from tqdm import tqdm
 
-    from stemvla.recipes.common import RecipeError
+    from stemvla.recipes.common import RunError
 
     if cfg.init_states not in ("random", "benchmark"):
-        raise RecipeError(f"--init-states must be 'random' or 'benchmark', got {cfg.init_states!r}")
+        raise RunError(f"--init-states must be 'random' or 'benchmark', got {cfg.init_states!r}")
     if not 0.0 <= cfg.action_noise <= 1.0:
-        raise RecipeError(f"--action-noise must be in [0, 1] (action units), got {cfg.action_noise}")
+        raise RunError(f"--action-noise must be in [0, 1] (action units), got {cfg.action_noise}")
     check_render_mode(cfg.render_mode, "--render-mode")
     bench = get_benchmark(cfg.suite)
     task_ids = list(range(bench.n_tasks)) if cfg.tasks is None else list(cfg.tasks)
     if any(not 0 <= t < bench.n_tasks for t in task_ids):
-        raise RecipeError(
-            f"--tasks {task_ids}: {cfg.suite} has {bench.n_tasks} tasks (0..{bench.n_tasks - 1})"
-        )
+        raise RunError(f"--tasks {task_ids}: {cfg.suite} has {bench.n_tasks} tasks (0..{bench.n_tasks - 1})")
     results: dict[int, Path | None] = {}
     todo: list[_TaskState] = []
     for task_id in task_ids:

@@ -30,7 +30,7 @@ from stemvla._io import atomic_write_text
 from stemvla.configs import cli
 from stemvla.configs.cli import ConfigError
 from stemvla.evaluation import PERTURBATIONS, wilson_interval
-from stemvla.recipes.common import RecipeError, run_cli
+from stemvla.recipes.common import RunError, run_cli
 
 SUITE_COLUMNS = {
     "libero_spatial": "Spatial",
@@ -146,16 +146,16 @@ def find_results(paths: Iterable[str | Path]) -> list[Result]:
                 if "periodic_eval" not in p.parts
             )
         else:
-            raise RecipeError(f"report: {path} does not exist (give run directories or results.json files)")
+            raise RunError(f"report: {path} does not exist (give run directories or results.json files)")
     results = []
     for path in found:
         try:
             summary = json.loads(path.read_text())
             results.append(Result(path, summary))
         except (json.JSONDecodeError, KeyError, TypeError) as exc:
-            raise RecipeError(f"report: {path} is not an evaluation results file ({exc!r})") from exc
+            raise RunError(f"report: {path} is not an evaluation results file ({exc!r})") from exc
     if not results:
-        raise RecipeError(f"report: no results.json under {[str(p) for p in paths]}")
+        raise RunError(f"report: no results.json under {[str(p) for p in paths]}")
     return results
 
 

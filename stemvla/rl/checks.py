@@ -1,13 +1,13 @@
 """The checks an RL config passes before a run starts: value ranges and combinations the typed fields
 cannot express, and what needs the installed software (the LIBERO task, its init states, ray). Each
-failure is one :class:`~stemvla.training.RecipeError` line, raised before the run dir is made.
+failure is one :class:`~stemvla.training.RunError` line, raised before the run dir is made.
 
 Example:
     >>> from stemvla.configs.rl import rl_config
     >>> check_rl_config(rl_config("quick", **{"env.num_workers": 2}))
     Traceback (most recent call last):
     ...
-    stemvla.training.errors.RecipeError: env.backend=direct runs one worker; use process for more
+    stemvla.training.errors.RunError: env.backend=direct runs one worker; use process for more
 """
 
 from __future__ import annotations
@@ -16,13 +16,13 @@ import importlib.util
 
 from stemvla.configs.rl import RLConfig
 from stemvla.rl.evaluation import check_libero_episodes
-from stemvla.training import WANDB_MODES, RecipeError
+from stemvla.training import WANDB_MODES, RunError
 
 __all__ = ["check_rl_config"]
 
 
 def check_rl_config(cfg: RLConfig) -> None:
-    """Raise a one-line :class:`~stemvla.training.RecipeError` for the first problem of ``cfg``."""
+    """Raise a one-line :class:`~stemvla.training.RunError` for the first problem of ``cfg``."""
     a, e = cfg.algo, cfg.env
     checks = [
         (a.advantage in ("gae", "grpo"), f"algo.advantage must be 'gae' or 'grpo', got {a.advantage!r}"),
@@ -49,7 +49,7 @@ def check_rl_config(cfg: RLConfig) -> None:
     ]
     for ok, msg in checks:
         if not ok:
-            raise RecipeError(msg)
+            raise RunError(msg)
     if e.kind == "libero":  # before the run dir fills: both evaluations need one init state per episode
         from stemvla.evaluation import check_suite_tasks
 
@@ -57,4 +57,4 @@ def check_rl_config(cfg: RLConfig) -> None:
         check_libero_episodes(cfg, "eval", cfg.eval.episodes)
         check_libero_episodes(cfg, "train", cfg.eval.train_episodes)
     if e.backend == "ray" and importlib.util.find_spec("ray") is None:
-        raise RecipeError("env.backend=ray needs `pip install ray` and a running cluster (see docs/rl.md)")
+        raise RunError("env.backend=ray needs `pip install ray` and a running cluster (see docs/rl.md)")

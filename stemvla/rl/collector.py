@@ -28,7 +28,7 @@ from torch import nn
 
 from stemvla.configs.rl import RLConfig
 from stemvla.rl.envs import make_env_factory
-from stemvla.training import RecipeError, resolve_device
+from stemvla.training import RunError, resolve_device
 
 __all__ = [
     "MAX_FAULTS_IN_A_ROW",
@@ -168,7 +168,7 @@ class SeededCollection:
             before each batch (each batch starts new episodes).
             ``False`` (GRPO, whose groups span batches) collects as torchrl does.
         max_faults_in_a_row: consecutive faults after which :meth:`collect` raises a one-line
-            :class:`~stemvla.training.RecipeError`.
+            :class:`~stemvla.training.RunError`.
 
     Example:
         >>> from torchrl.collectors import Collector
@@ -230,7 +230,7 @@ class SeededCollection:
                     "the collector"
                 )
                 self.shutdown()
-        raise RecipeError(
+        raise RunError(
             f"iteration {iteration}: the collection failed {self.max_faults_in_a_row + 1} times in a row, "
             f"each on a rebuilt collector ({fault.reason if fault else 'unknown'}); stopping the run"
         )

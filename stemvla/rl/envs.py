@@ -19,7 +19,7 @@ from torchrl.envs import Compose, SerialEnv, StepCounter, SuccessReward, ToyVLAE
 from stemvla.configs.rl import RLConfig
 from stemvla.keys import DECISION_COUNT, ENV_STEPS
 from stemvla.rl.policy import policy_model_config
-from stemvla.training import RecipeError
+from stemvla.training import RunError
 
 __all__ = [
     "DECISION_COUNT",
@@ -56,7 +56,7 @@ def decision_transforms(cfg: RLConfig) -> list:
 
     counter = StepCounter(max_steps=cfg.env.max_decisions, step_count_key=DECISION_COUNT)
     if cfg.env.reward not in REWARDS:
-        raise RecipeError(f"env.reward must be one of {REWARDS}, got {cfg.env.reward!r}")
+        raise RunError(f"env.reward must be one of {REWARDS}, got {cfg.env.reward!r}")
     reward = [SuccessReward()] if cfg.env.reward == "success" else []  # "env": keep the env's reward
     return [macro_step(), *reward, counter]
 
@@ -71,7 +71,7 @@ def libero_init_ids(cfg: RLConfig, split: str) -> list[int]:
     """
     k, total = cfg.env.eval_init_states, 50
     if not 0 < k < total:
-        raise RecipeError(f"env.eval_init_states must be in [1, {total - 1}], got {k}")
+        raise RunError(f"env.eval_init_states must be in [1, {total - 1}], got {k}")
     return list(range(k)) if split == "eval" else list(range(k, total))
 
 

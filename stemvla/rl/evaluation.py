@@ -19,7 +19,7 @@ from stemvla import keys
 from stemvla.configs.rl import RLConfig
 from stemvla.rl.envs import libero_init_ids, make_env_factory
 from stemvla.rl.policy import executed_prefix
-from stemvla.training import RecipeError
+from stemvla.training import RunError
 
 __all__ = ["check_libero_episodes", "evaluate", "first_episode_success"]
 
@@ -126,11 +126,11 @@ def paired_change(before: dict, after: dict) -> dict | None:
 
 
 def check_libero_episodes(cfg: RLConfig, split: str, n: int) -> list[int]:
-    """The split's init-state ids; a :class:`~stemvla.training.RecipeError` if ``n`` episodes (one
+    """The split's init-state ids; a :class:`~stemvla.training.RunError` if ``n`` episodes (one
     per state) do not fit."""
     ids = libero_init_ids(cfg, split)
     if n > len(ids):
-        raise RecipeError(
+        raise RunError(
             f"eval: {n} episodes asked on the {split!r} init states, which are only {len(ids)} "
             f"(ids {ids[0]}..{ids[-1]}, env.eval_init_states={cfg.env.eval_init_states}); "
             "raise or lower env.eval_init_states, or lower the episodes"

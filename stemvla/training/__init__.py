@@ -39,7 +39,7 @@ from stemvla.training.checkpoint import (
 from stemvla.training.cli import run_cli
 from stemvla.training.curves import plot_curves, read_jsonl_scalars, read_scalars
 from stemvla.training.distributed import DistInfo, barrier, close_distributed, init_distributed
-from stemvla.training.errors import RecipeError
+from stemvla.training.errors import RunError
 from stemvla.training.json_values import config_as_dict, json_default
 from stemvla.training.loggers import (
     WANDB_MODES,
@@ -105,7 +105,7 @@ __all__ = [
     "ConfigT",
     "DistInfo",
     "FanoutLogger",
-    "RecipeError",
+    "RunError",
     "StopRequested",
     "atomic_write_text",
     "autocast",

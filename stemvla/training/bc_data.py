@@ -32,7 +32,7 @@ from stemvla.data.feature_cache import FeatureCache
 from stemvla.data.replay_buffer import make_replay_buffer, make_train_val_buffers
 from stemvla.data.stats import DatasetStats, load_or_compute_stats
 from stemvla.training.distributed import DistInfo, barrier
-from stemvla.training.errors import RecipeError
+from stemvla.training.errors import RunError
 from stemvla.training.features import feature_kwargs, frame_features
 from stemvla.training.policy_loading import make_normalizers
 
@@ -73,7 +73,7 @@ def generate_demos(cfg: TrainConfig, image_size: int, *, progress: bool = True) 
     done = subprocess.run(cmd, check=False)
     missing = [f for f in files if not f.is_file()]
     if done.returncode != 0 or missing:
-        raise RecipeError(
+        raise RunError(
             f"demo generation failed (exit {done.returncode}); missing {[str(m) for m in missing]}"
         )
     return files
@@ -126,7 +126,7 @@ def resolve_source(cfg: TrainConfig, info: DistInfo | None, image_size: int) -> 
         return _lerobot_source(cfg, source)
     path = Path(source).expanduser()
     if not path.exists():
-        raise RecipeError(
+        raise RunError(
             f"data.source: {path} does not exist (give a file or directory of LIBERO HDF5 files, "
             f"'generated', 'synthetic' or 'lerobot:<path>')"
         )
@@ -139,7 +139,7 @@ def _lerobot_source(cfg: TrainConfig, source: str) -> Any:
     target = source.removeprefix("lerobot:")
     path = Path(target).expanduser()
     if target.startswith(("/", ".", "~")) and not path.exists():
-        raise RecipeError(
+        raise RunError(
             f"data.source={source!r}: {path} does not exist (a LeRobot v3 dataset directory or a "
             f"torchrl LeRobot memmap dataset)"
         )
@@ -152,7 +152,7 @@ def _lerobot_source(cfg: TrainConfig, source: str) -> Any:
         return load_lerobot(target, key_map=key_map)  # a repo id already in torchrl's cache (no download)
     except Exception as exc:  # torchrl raises many types for a bad dataset
         first = " ".join(str(exc).split())[:300]
-        raise RecipeError(f"data.source={source!r}: cannot open the LeRobot dataset: {first}") from exc
+        raise RunError(f"data.source={source!r}: cannot open the LeRobot dataset: {first}") from exc
 
 
 @dataclasses.dataclass

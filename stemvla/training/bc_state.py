@@ -42,7 +42,7 @@ from stemvla.training.checkpoint import (
 )
 from stemvla.training.distributed import DistInfo, barrier
 from stemvla.training.ema import WeightEMA
-from stemvla.training.errors import RecipeError
+from stemvla.training.errors import RunError
 from stemvla.training.policy_loading import check_compatible, load_weights
 from stemvla.training.rng import capture_rng, restore_rng, set_generator_state, set_rng_state
 from stemvla.training.run_dir import report_config_changes, resume_run_name, resumed_train_config
@@ -138,7 +138,7 @@ def restore_training(
     raw_file = ckpt / TRAIN_WEIGHTS_FILE
     if ema is not None:
         if not raw_file.is_file():
-            raise RecipeError(
+            raise RunError(
                 f"resume: {ckpt} has no {TRAIN_WEIGHTS_FILE} (saved without EMA); resume with optim.ema_decay=0"
             )
         ema.load_state_dict(dict(policy.named_parameters()), state.get("ema_updates", 0))
@@ -200,7 +200,7 @@ def init_weights_from(policy: nn.Module, path: str) -> None:
         k for k in missing if "_normalizer." not in k and _storage(policy.state_dict()[k]) not in loaded
     ]
     if missing or unexpected:
-        raise RecipeError(
+        raise RunError(
             f"init_from={path}: weights do not match (missing {missing[:3]}, unexpected {unexpected[:3]})"
         )
     print(f"[stemvla] initialised from {ckpt}")

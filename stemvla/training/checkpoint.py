@@ -46,7 +46,7 @@ import torch
 from torch import nn
 
 from stemvla._io import atomic_write_text
-from stemvla.training.errors import RecipeError
+from stemvla.training.errors import RunError
 from stemvla.training.json_values import config_as_dict, json_default
 from stemvla.training.runtime import unwrap
 
@@ -81,7 +81,7 @@ def save_checkpoint(
     the file's path inside the temp directory (so they land with the rest, or not at all).
 
     A failed write (a full disk: ``OSError``) removes the temp directory and raises a one-line
-    :class:`RecipeError`; ``path`` as it was, and the pointers, are untouched."""
+    :class:`RunError`; ``path`` as it was, and the pointers, are untouched."""
     from safetensors.torch import save_file
 
     path = Path(path)
@@ -126,7 +126,7 @@ def save_checkpoint(
     except BaseException as exc:
         shutil.rmtree(tmp, ignore_errors=True)
         if isinstance(exc, OSError):
-            raise RecipeError(
+            raise RunError(
                 f"{path}: checkpoint not written ({exc.strerror or exc}); the previous checkpoints "
                 f"and the {LATEST}/{BEST} pointers are unchanged"
             ) from exc
@@ -191,7 +191,7 @@ def resolve_checkpoint(path: str | Path, *, prefer: str = BEST) -> Path:
         >>> resolve_checkpoint("/nonexistent")
         Traceback (most recent call last):
         ...
-        stemvla.training.errors.RecipeError: checkpoint not found: /nonexistent (give a run directory or a checkpoint directory with model.safetensors)
+        stemvla.training.errors.RunError: checkpoint not found: /nonexistent (give a run directory or a checkpoint directory with model.safetensors)
     """
     p = Path(path).expanduser()
     if (p / MODEL_FILE).is_file():
@@ -202,7 +202,7 @@ def resolve_checkpoint(path: str | Path, *, prefer: str = BEST) -> Path:
         pointer = read_pointer(p, which)
         if pointer is not None and (p / "checkpoints" / pointer["checkpoint"] / MODEL_FILE).is_file():
             return p / "checkpoints" / pointer["checkpoint"]
-    raise RecipeError(
+    raise RunError(
         f"checkpoint not found: {p} (give a run directory or a checkpoint directory with {MODEL_FILE})"
     )
 
@@ -218,7 +218,7 @@ def read_checkpoint_config(path: str | Path) -> dict[str, Any]:
         train_file = path / TRAIN_CONFIG_FILE
         train = json.loads(train_file.read_text()) if train_file.is_file() else {}
     except (OSError, json.JSONDecodeError) as exc:
-        raise RecipeError(f"{path}: cannot read the checkpoint config: {exc}") from exc
+        raise RunError(f"{path}: cannot read the checkpoint config: {exc}") from exc
     return {"format": train.get("format", FORMAT_VERSION), "model": config, "train": train.get("train")}
 
 
@@ -238,12 +238,12 @@ def trained_device(checkpoint: str | Path) -> str | None:
 
 def load_state_file(path: Path) -> Any:
     """``torch.load(path, weights_only=True)`` of a checkpoint's ``.pt`` file; a truncated or foreign
-    file is a one-line :class:`RecipeError` naming it."""
+    file is a one-line :class:`RunError` naming it."""
     try:
         return torch.load(path, weights_only=True, map_location="cpu")
     except Exception as exc:  # torch raises UnpicklingError, RuntimeError, EOFError ... for a bad file
         detail = " ".join(str(exc).split())[:160]
-        raise RecipeError(
+        raise RunError(
             f"{path}: cannot read this checkpoint file (truncated or not ours?): {detail}"
         ) from exc
 
@@ -261,7 +261,7 @@ def load_training_state(
     try:
         return json.loads(path.read_text()) if path.is_file() else {}
     except (OSError, json.JSONDecodeError) as exc:
-        raise RecipeError(f"{path}: cannot read the trainer state: {exc}") from exc
+        raise RunError(f"{path}: cannot read the trainer state: {exc}") from exc
 
 
 def prune_checkpoints(run_dir: Path, keep: int = 2) -> None:

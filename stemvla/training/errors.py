@@ -1,8 +1,8 @@
 """The one error type of a run's set-up and files: the recipes' CLI prints its message in one line.
 
 Example:
-    >>> from stemvla.training import RecipeError
-    >>> issubclass(RecipeError, ValueError)
+    >>> from stemvla.training import RunError
+    >>> issubclass(RunError, ValueError)
     True
 """
 
@@ -11,5 +11,5 @@ from __future__ import annotations
 from stemvla._checks import StemVLAInputError
 
 
-class RecipeError(StemVLAInputError):
-    """A user-facing recipe error; the CLI prints its one-line message and exits with status 2."""
+class RunError(StemVLAInputError):
+    """A bad run set-up, run directory, checkpoint or data file; a recipe CLI prints it in one line (exit 2)."""

@@ -9,7 +9,7 @@ from pathlib import Path
 from typing import Any
 
 from stemvla._io import atomic_write_text
-from stemvla.training.errors import RecipeError
+from stemvla.training.errors import RunError
 from stemvla.training.json_values import config_as_dict, json_default
 
 WANDB_MODES = ("auto", "online", "offline", "disabled")
@@ -37,7 +37,7 @@ def make_logger(log_cfg: Any, run_dir: Path, exp_name: str = "logs", *, config: 
 
     backend = log_cfg.backend
     if backend not in ("csv", "wandb"):
-        raise RecipeError(f"log.backend must be 'csv' or 'wandb', got {backend!r}")
+        raise RunError(f"log.backend must be 'csv' or 'wandb', got {backend!r}")
     csv = get_logger("csv", logger_name=str(run_dir), experiment_name=exp_name)
     mode = wandb_mode(log_cfg.wandb_mode)
     if backend == "csv" or mode == "disabled":
@@ -66,7 +66,7 @@ def wandb_mode(mode: str) -> str:
         ('disabled', 'offline')
     """
     if mode not in WANDB_MODES:
-        raise RecipeError(f"log.wandb_mode must be one of {', '.join(WANDB_MODES)}, got {mode!r}")
+        raise RunError(f"log.wandb_mode must be one of {', '.join(WANDB_MODES)}, got {mode!r}")
     if mode != "auto":
         return mode
     env = {"dryrun": "offline"}.get(os.environ.get("WANDB_MODE", ""), os.environ.get("WANDB_MODE", ""))

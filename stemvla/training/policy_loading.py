@@ -1,5 +1,5 @@
 """Rebuilding a policy from a checkpoint: its architecture checked, its normalizers and weights loaded
-strictly, each bad file a one-line :class:`~stemvla.training.errors.RecipeError`.
+strictly, each bad file a one-line :class:`~stemvla.training.errors.RunError`.
 
 Example:
     >>> import tempfile
@@ -27,17 +27,17 @@ from stemvla.training.checkpoint import (
     read_checkpoint_config,
     resolve_checkpoint,
 )
-from stemvla.training.errors import RecipeError
+from stemvla.training.errors import RunError
 from stemvla.training.run_dir import config_differences
 
 
 def check_compatible(checkpoint: Path, saved_model: dict[str, Any], current_model: dict[str, Any]) -> None:
-    """Raise a one-line :class:`RecipeError` when a checkpoint's architecture differs from this run's."""
+    """Raise a one-line :class:`RunError` when a checkpoint's architecture differs from this run's."""
     diffs = [d for d in config_differences(saved_model, current_model) if not d.startswith("preset:")]
     if not diffs:
         return
     shown = "; ".join(diffs[:4]) + (f"; and {len(diffs) - 4} more" if len(diffs) > 4 else "")
-    raise RecipeError(
+    raise RunError(
         f"checkpoint {checkpoint} was trained with model preset {saved_model.get('preset')!r} but this run "
         f"builds {current_model.get('preset')!r}; they differ in {shown} (checkpoint vs this run); "
         f"set model={saved_model.get('preset')} or use a matching checkpoint"
@@ -50,7 +50,7 @@ def load_policy(
     """Rebuild a :class:`~stemvla.policy.StemVLAPolicy` from ``config.json`` and load it strictly.
 
     ``path`` is a checkpoint or run directory. With ``expect_model`` (a model config dict), a
-    checkpoint of another architecture raises a one-line :class:`RecipeError`. A format-2 checkpoint
+    checkpoint of another architecture raises a one-line :class:`RunError`. A format-2 checkpoint
     loads through :meth:`~stemvla.policy.StemVLAPolicy.from_pretrained` (no pretrained weights are
     fetched); a format-1 one is built from its config, pretrained parts included, then overwritten.
     """
@@ -63,7 +63,7 @@ def load_policy(
     try:
         model_cfg = StemVLAConfig.from_dict(config["model"])
     except (KeyError, TypeError) as exc:
-        raise RecipeError(f"{ckpt / CONFIG_FILE}: not a StemVLA model config: {exc}") from exc
+        raise RunError(f"{ckpt / CONFIG_FILE}: not a StemVLA model config: {exc}") from exc
     if config.get("format", 1) >= 2:
         _checked_stats(ckpt, model_cfg)  # the normalizers load from the weights; the stats must agree
         with weights_file_errors(ckpt / MODEL_FILE):
@@ -75,7 +75,7 @@ def load_policy(
 
 
 def load_weights(module: nn.Module, path: Path, **kwargs: Any) -> None:
-    r"""``safetensors.torch.load_model(module, path, strict=True)`` with one-line :class:`RecipeError`\ s
+    r"""``safetensors.torch.load_model(module, path, strict=True)`` with one-line :class:`RunError`\ s
     for a file that is not (a whole) safetensors file or whose tensors do not fit ``module``."""
     from safetensors.torch import load_model
 
@@ -85,18 +85,18 @@ def load_weights(module: nn.Module, path: Path, **kwargs: Any) -> None:
 
 @contextmanager
 def weights_file_errors(path: Path) -> Iterator[None]:
-    """Turn safetensors' and torch's errors on loading ``path`` into one-line recipe errors."""
+    """Turn safetensors' and torch's errors on loading ``path`` into one-line run errors."""
     from safetensors import SafetensorError
 
     try:
         yield
     except SafetensorError as exc:
-        raise RecipeError(
+        raise RunError(
             f"{path}: not a complete safetensors file (truncated or another format?): {exc}"
         ) from exc
     except RuntimeError as exc:  # torch: "Error(s) in loading state_dict for X:\n\tsize mismatch for ..."
         lines = [line.strip() for line in str(exc).strip().splitlines()]
-        raise RecipeError(f"{path}: does not match its config.json: {' '.join(lines[:2])}") from exc
+        raise RunError(f"{path}: does not match its config.json: {' '.join(lines[:2])}") from exc
 
 
 def _checked_stats(ckpt: Path, config: Any) -> Any:
@@ -112,7 +112,7 @@ def _checked_stats(ckpt: Path, config: Any) -> Any:
         ("state", stats.state.mean.numel(), config.state_dim),
     ):
         if found != want:
-            raise RecipeError(
+            raise RunError(
                 f"{ckpt / STATS_FILE}: {name} statistics have {found} dims but the model of "
                 f"{CONFIG_FILE} has {name}_dim={want} (stats of other data?)"
             )

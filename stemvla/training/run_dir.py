@@ -17,7 +17,7 @@ from stemvla.training.checkpoint import (
     read_pointer,
     resolve_checkpoint,
 )
-from stemvla.training.errors import RecipeError
+from stemvla.training.errors import RunError
 from stemvla.training.json_values import json_default
 
 ConfigT = TypeVar("ConfigT")
@@ -40,24 +40,22 @@ def latest_run_dir(out_dir: str | Path) -> Path | None:
 
 def resume_run_name(out_dir: str | Path, run_name: str = "", *, name_key: str = "run_name") -> str:
     """The run ``resume=true`` continues: ``run_name``, else the newest run under ``out_dir`` with a
-    checkpoint; a one-line :class:`RecipeError` (naming ``name_key``) when there is none.
+    checkpoint; a one-line :class:`RunError` (naming ``name_key``) when there is none.
 
     Example:
         >>> resume_run_name("/nonexistent")
         Traceback (most recent call last):
         ...
-        stemvla.training.errors.RecipeError: resume=true but no run with a checkpoint under /nonexistent; pass run_name=<run>
+        stemvla.training.errors.RunError: resume=true but no run with a checkpoint under /nonexistent; pass run_name=<run>
     """
     name = run_name
     if not name:
         latest = latest_run_dir(out_dir)
         if latest is None:
-            raise RecipeError(
-                f"resume=true but no run with a checkpoint under {out_dir}; pass {name_key}=<run>"
-            )
+            raise RunError(f"resume=true but no run with a checkpoint under {out_dir}; pass {name_key}=<run>")
         name = latest.name
     if read_pointer(Path(out_dir).expanduser() / name, LATEST) is None:
-        raise RecipeError(f"resume=true but {Path(out_dir) / name} has no checkpoint (checkpoints/LATEST)")
+        raise RunError(f"resume=true but {Path(out_dir) / name} has no checkpoint (checkpoints/LATEST)")
     return name
 
 
@@ -139,15 +137,15 @@ def resumed_train_config(
         print(f"[{recipe}] resume: {ckpt / CONFIG_FILE} has no train config; using the command line's")
         return None
     if preset is not None and preset != saved.get("preset"):
-        raise RecipeError(
+        raise RunError(
             f"resume: run {run_dir.name!r} was trained with preset {saved.get('preset')!r}, not {preset!r}; "
             f"drop the preset to continue it, or pass another {run_name_key}=<run> to start a new run"
         )
     try:
         return rebuild(saved)
-    except (KeyError, ValueError) as exc:  # ConfigError / RecipeError are ValueErrors
+    except (KeyError, ValueError) as exc:  # ConfigError / RunError are ValueErrors
         detail = " ".join(str(exc).strip("'\"").split())
-        raise RecipeError(f"resume: {ckpt / CONFIG_FILE}: {detail}") from exc
+        raise RunError(f"resume: {ckpt / CONFIG_FILE}: {detail}") from exc
 
 
 def report_config_changes(

@@ -11,7 +11,7 @@ from typing import Any
 import torch
 from torch import nn
 
-from stemvla.training.errors import RecipeError
+from stemvla.training.errors import RunError
 
 
 def resolve_device(name: str = "auto") -> torch.device:
@@ -50,7 +50,7 @@ def resolve_eval_device(name: str, trained_on: str | None = None) -> torch.devic
         dev = torch.device(trained_on)
     except RuntimeError as exc:  # torch.device's own message is several lines long
         bad = trained_on if name == "auto" else name
-        raise RecipeError(
+        raise RunError(
             f"eval.device={name!r}: expected 'auto', 'cpu', 'cuda' or 'cuda:<index>', cannot read {bad!r}"
         ) from exc
     if dev.type == "cuda":

@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from stemvla import keys
-from stemvla.training import RecipeError
+from stemvla.training import RunError
 from tests._actors import condition_sensitive
 from tests.bench._load import load_bench
 from tests.bench._runs import train_flow_run
@@ -80,5 +80,5 @@ def test_main_prints_one_row_per_step_count(flow_run: Path, monkeypatch, capsys)
 
 
 def test_a_directory_without_a_checkpoint_is_a_clear_error(tmp_path: Path) -> None:
-    with pytest.raises(RecipeError, match=f"checkpoint not found: {tmp_path}"):
+    with pytest.raises(RunError, match=f"checkpoint not found: {tmp_path}"):
         load_bench("action_error").validation_batches(tmp_path, num_batches=1, batch_size=4)

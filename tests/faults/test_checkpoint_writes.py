@@ -16,7 +16,7 @@ import torch
 import stemvla._io
 from stemvla import make_stemvla, training
 from stemvla.recipes import offline_bc
-from stemvla.training import BEST, LATEST, MODEL_FILE, RecipeError, save_checkpoint, set_pointer
+from stemvla.training import BEST, LATEST, MODEL_FILE, RunError, save_checkpoint, set_pointer
 
 FAST = [
     "quick", "data.source=synthetic", "final_eval=false", "model.camera_size=32", "log.progress=false",
@@ -61,7 +61,7 @@ def test_full_disk_while_writing_a_new_checkpoint_keeps_the_previous_one(tmp_pat
     else:
         monkeypatch.setattr(safetensors.torch, writer, _disk_full_after(100))
     trained = make_stemvla("tiny")
-    with pytest.raises(RecipeError, match="No space left on device.*pointers are unchanged") as exc:
+    with pytest.raises(RunError, match="No space left on device.*pointers are unchanged") as exc:
         save_checkpoint(
             run / "checkpoints" / "step_2",
             trained,
@@ -76,7 +76,7 @@ def test_full_disk_while_writing_a_new_checkpoint_keeps_the_previous_one(tmp_pat
 def test_full_disk_while_overwriting_a_checkpoint_keeps_its_old_contents(tmp_path, monkeypatch):
     run, first, policy = _run(tmp_path)
     monkeypatch.setattr(safetensors.torch, "save_model", _disk_full_after(10))
-    with pytest.raises(RecipeError):
+    with pytest.raises(RunError):
         save_checkpoint(first, make_stemvla("tiny"), trainer_state={"step": 1})
     _intact(run, first, policy)
 

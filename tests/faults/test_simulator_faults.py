@@ -22,7 +22,7 @@ from stemvla import make_stemvla
 from stemvla.configs.train import EvalConfig
 from stemvla.evaluation import TaskProtocol, rollout, summarize
 from stemvla.recipes import evaluate
-from stemvla.training import RecipeError, load_policy, resolve_checkpoint, save_checkpoint
+from stemvla.training import RunError, load_policy, resolve_checkpoint, save_checkpoint
 
 ARGS = ["max_steps=5", "replan_every=2", "num_videos=0", "amp=false", "render_mode=lowpoly", "settle_steps=2"]
 UNSTABLE = "MuJoCo Warning: Nan, Inf or huge value in QACC at DOF 0. The simulation is unstable."
@@ -141,7 +141,7 @@ def test_a_simulator_that_keeps_failing_stops_the_evaluation_in_one_line(monkeyp
     # rollout_task looks task_protocol up in its own module
     monkeypatch.setattr(rollout, "task_protocol", lambda cfg, t: TaskProtocol("libero_object", t, "", t))
     cfg = EvalConfig(num_episodes=5, max_steps=5, num_videos=0)
-    with pytest.raises(RecipeError, match="failed 3 times in a row right after being rebuilt") as exc:
+    with pytest.raises(RunError, match="failed 3 times in a row right after being rebuilt") as exc:
         rollout.rollout_task(make_stemvla("tiny"), cfg, 0, progress=False)
     assert "\n" not in str(exc.value) and "worker 0 dead" in str(exc.value)
     assert Broken.built == rollout.MAX_FAULTS_IN_A_ROW
@@ -202,7 +202,7 @@ def test_a_collection_that_keeps_failing_stops_the_run_in_one_line(monkeypatch, 
         return env
 
     monkeypatch.setattr(stemvla.rl.envs, "_toy_env", broken)
-    with pytest.raises(RecipeError, match="failed 4 times in a row") as exc:
+    with pytest.raises(RunError, match="failed 4 times in a row") as exc:
         online_finetune.train(toy_rl_config("b"))
     assert "\n" not in str(exc.value) and UNSTABLE in str(exc.value)
     assert collector.MAX_FAULTS_IN_A_ROW == 3

@@ -96,7 +96,7 @@ class TestToyRun:
         # iteration count on top
         cfg2 = parse_args([f"run.out_dir={tmp_path}", "run.resume=true", "train.iterations=3"])
         assert cfg2 == _tiny_cfg(tmp_path, **{"train.iterations": 3, "run.resume": True})
-        with pytest.raises(common.RecipeError, match="preset 'quick', not 'toy'"):
+        with pytest.raises(common.RunError, match="preset 'quick', not 'toy'"):
             parse_args(["toy", f"run.out_dir={tmp_path}", "run.resume=true"])
         capsys.readouterr()
         out = train(cfg2)
@@ -223,7 +223,7 @@ class TestRefusals:
             "libero", **{"env.eval_init_states": 5, "eval.episodes": 6, "run.out_dir": str(tmp_path)}
         )
         with pytest.raises(
-            common.RecipeError, match="6 episodes asked on the 'eval' init states, which are only 5"
+            common.RunError, match="6 episodes asked on the 'eval' init states, which are only 5"
         ):
             train(cfg)
         assert not any(tmp_path.iterdir())  # refused before the run directory was made

@@ -12,7 +12,7 @@ from stemvla.configs.cli import ConfigError
 from stemvla.configs.train import EvalConfig
 from stemvla.evaluation import EpisodeResult, summarize
 from stemvla.recipes import report
-from stemvla.recipes.common import RecipeError
+from stemvla.recipes.common import RunError
 
 
 def _write(path: Path, suite: str, successes: int, episodes: int, **kw: object) -> Path:
@@ -85,14 +85,14 @@ def test_cli_writes_the_tables_and_names_bad_input(tmp_path: Path, capsys: pytes
     out = tmp_path / "tables.md"
     assert report.main([str(tmp_path / "run"), f"out={out}"]) == 0
     assert "96.0% [86.5, 98.9]" in out.read_text() and str(src) in out.read_text()
-    with pytest.raises(RecipeError, match=r"report: .*nope does not exist"):
+    with pytest.raises(RunError, match=r"report: .*nope does not exist"):
         report.main([str(tmp_path / "nope")])
     with pytest.raises(ConfigError, match=r"report: .* 'outt'; the closest valid key is 'out'"):
         report.main([str(tmp_path / "run"), "outt=x"])
     bad = tmp_path / "bad" / "results.json"
     bad.parent.mkdir()
     bad.write_text("{not json")
-    with pytest.raises(RecipeError, match=r"bad/results.json is not an evaluation results file"):
+    with pytest.raises(RunError, match=r"bad/results.json is not an evaluation results file"):
         report.main([str(bad)])
 
 

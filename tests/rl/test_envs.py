@@ -49,7 +49,7 @@ def test_reward_is_sparse_success_or_the_envs_own():
         rl_config("quick", **{"env.reward": "dense"})
     bad = rl_config("quick")
     bad.env.reward = "dense"  # set in code, past the typed overrides: the env factory refuses it
-    with pytest.raises(common.RecipeError, match="env.reward"):
+    with pytest.raises(common.RunError, match="env.reward"):
         make_env_factory(bad, batch=2)()
 
 

@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from stemvla.configs.train import ConfigError, train_config
-from stemvla.training import RecipeError, init_distributed
+from stemvla.training import RunError, init_distributed
 from stemvla.training.bc_data import (
     count_steps,
     demo_dir,
@@ -39,11 +39,11 @@ def test_synthetic_source_is_seeded() -> None:
 
 def test_a_missing_source_is_one_line(tmp_path: Path) -> None:
     cfg = train_config("quick", **{"data.source": str(tmp_path / "missing")})
-    with pytest.raises(RecipeError, match="does not exist") as exc:
+    with pytest.raises(RunError, match="does not exist") as exc:
         resolve_source(cfg, None, 32)
     assert "\n" not in str(exc.value)
     cfg = train_config("quick", **{"data.source": f"lerobot:{tmp_path / 'missing'}"})
-    with pytest.raises(RecipeError, match="LeRobot v3 dataset directory"):
+    with pytest.raises(RunError, match="LeRobot v3 dataset directory"):
         resolve_source(cfg, None, 32)
 
 

@@ -11,7 +11,7 @@ import torch
 from stemvla import make_stemvla
 from stemvla.configs.train import train_config
 from stemvla.data.stats import DatasetStats, FieldStats
-from stemvla.training import TRAIN_WEIGHTS_FILE, TRAINER_FILE, RecipeError, save_checkpoint
+from stemvla.training import TRAIN_WEIGHTS_FILE, TRAINER_FILE, RunError, save_checkpoint
 from stemvla.training.bc_state import BCCheckpointer, init_weights_from, restore_training, update_best
 from stemvla.training.ema import WeightEMA
 from stemvla.training.optim import make_optimizer, make_scheduler
@@ -72,7 +72,7 @@ def test_resuming_with_ema_from_a_checkpoint_without_it_is_one_line(tmp_path: Pa
     )
     saver.save(2, None, None)
     policy, optimizer, scheduler, streams, ema = _parts(cfg, ema_decay=0.5)
-    with pytest.raises(RecipeError, match="optim.ema_decay=0"):
+    with pytest.raises(RunError, match="optim.ema_decay=0"):
         restore_training(tmp_path, cfg, policy, optimizer, scheduler, streams, ema)
 
 
@@ -86,7 +86,7 @@ def test_init_from_loads_weights_but_keeps_this_runs_normalizers(tmp_path: Path)
     init_weights_from(policy, str(ckpt))
     assert all(torch.equal(a, b) for a, b in zip(source.parameters(), policy.parameters()))
     assert torch.equal(policy.action_normalizer.scale, scale)
-    with pytest.raises(RecipeError, match="hidden_size"):
+    with pytest.raises(RunError, match="hidden_size"):
         init_weights_from(make_stemvla("tiny", hidden_size=48), str(ckpt))
 
 

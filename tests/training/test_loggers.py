@@ -16,7 +16,7 @@ from stemvla.evaluation import EpisodeResult, summarize
 
 def test_bad_wandb_mode_is_one_line(tmp_path) -> None:
     with pytest.raises(
-        training.RecipeError, match="log.wandb_mode must be one of auto, online, offline, disabled"
+        training.RunError, match="log.wandb_mode must be one of auto, online, offline, disabled"
     ):
         training.make_logger(LogConfig(backend="wandb", wandb_mode="off"), tmp_path)
 

@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from stemvla.configs.train import EvalConfig
-from stemvla.training import RecipeError, busy_cores, fused_adamw_ok, resolve_eval_device
+from stemvla.training import RunError, busy_cores, fused_adamw_ok, resolve_eval_device
 
 
 def test_eval_device_defaults_to_the_training_device_when_available(monkeypatch) -> None:
@@ -26,7 +26,7 @@ def test_eval_device_defaults_to_the_training_device_when_available(monkeypatch)
     assert resolve_eval_device("auto", "cpu") == cpu  # trained on the CPU: stays there
     assert resolve_eval_device("cpu", "cuda:0") == cpu  # explicit wins
     assert resolve_eval_device("cuda:1") == torch.device("cuda", 1)
-    with pytest.raises(RecipeError, match=r"eval.device='gpu': expected 'auto', 'cpu', 'cuda'"):
+    with pytest.raises(RunError, match=r"eval.device='gpu': expected 'auto', 'cpu', 'cuda'"):
         resolve_eval_device("gpu")
 
 
