@@ -45,7 +45,17 @@ def evaluate_policy(
         video_dir = out_dir / "videos" if out_dir is not None and cfg.num_videos > 0 else None
         results += rollout_task(policy, cfg, int(task_id), video_dir=video_dir, progress=progress)
     extra = {"actor": actor_settings(policy), "policy": policy_variant(policy), **extra}
-    summary = summarize(results, cfg, protocols, wall_time_s=round(time.time() - start, 1), **extra)
+    wall = time.time() - start
+    env_steps = sum(r.steps for r in results)
+    summary = summarize(
+        results,
+        cfg,
+        protocols,
+        wall_time_s=round(wall, 1),
+        env_steps=env_steps,
+        env_steps_per_s=round(env_steps / max(wall, 1e-9), 2),  # end to end: resets, rendering, inference
+        **extra,
+    )
     if out_dir is not None:
         out_dir.mkdir(parents=True, exist_ok=True)
         atomic_write_text(out_dir / "results.json", json.dumps(summary, indent=1))

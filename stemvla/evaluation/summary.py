@@ -104,6 +104,14 @@ def markdown_table(summary: dict[str, Any]) -> str:
         *([f"LIBERO-PRO perturbation: {p['perturbation']}."] if p.get("perturbation") else []),
         *(
             [
+                f"Speed: {summary['env_steps']} env steps in {summary['wall_time_s']:.0f} s, "
+                f"{summary['env_steps_per_s']:.1f} env steps/s end to end ({p.get('num_envs', 1)} env(s))."
+            ]
+            if "env_steps_per_s" in summary
+            else []
+        ),
+        *(
+            [
                 f"{summary['faults']} episode(s) hit a simulator fault and count as failures (results.json: fault)."
             ]
             if summary.get("faults")

@@ -42,6 +42,8 @@ def test_evaluate_in_libero_is_reproducible(tmp_path: Path, tiny_checkpoint: Pat
     assert all(e["steps"] == 6 for e in first["episodes_detail"])
     assert len(list((tmp_path / "a" / "videos").glob("*.mp4"))) == 1
     assert (tmp_path / "a" / "results.md").read_text().startswith("Replan every 2 steps")
+    assert first["env_steps"] == 12 and first["env_steps_per_s"] > 0
+    assert "Speed: 12 env steps in" in (tmp_path / "a" / "results.md").read_text()
     assert evaluate.main([str(ckpt), "num_episodes=1", *args, f"out_dir={tmp_path / 'b'}"]) == 0
     again = json.loads((tmp_path / "b" / "results.json").read_text())
     assert again["episodes_detail"][0] == first["episodes_detail"][0]
