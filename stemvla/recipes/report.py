@@ -15,6 +15,11 @@ Example:
     >>> cell.add({"successes": 40, "episodes": 50})
     >>> cell.text()
     '85.0% [76.7, 90.7] (2 runs)'
+    >>> half = Cell()
+    >>> for k in (25, 20):  # one checkpoint evaluated in two halves of its init states
+    ...     half.add({"successes": k, "episodes": 25, "checkpoint": "runs/a/checkpoints/step_0005000"})
+    >>> half.text()
+    '90.0% [78.6, 95.7]'
     >>> # python -m stemvla.recipes.report runs/goal-suite runs/object-suite out=tables.md
 """
 
@@ -54,14 +59,21 @@ class Cell:
 
     successes: int = 0
     episodes: int = 0
-    runs: int = 0
     tasks: set[str] = field(default_factory=set)
+    checkpoints: list[str | None] = field(default_factory=list)
 
     def add(self, summary: dict[str, Any]) -> None:
         self.successes += int(summary["successes"])
         self.episodes += int(summary["episodes"])
-        self.runs += 1
         self.tasks |= set(summary.get("tasks", {}))
+        self.checkpoints.append(summary.get("checkpoint"))
+
+    @property
+    def runs(self) -> int:
+        """Distinct checkpoints: an evaluation split over several results files (init-state halves)
+        is one run; a file that names no checkpoint counts as its own."""
+        named = {c for c in self.checkpoints if c is not None}
+        return len(named) + sum(c is None for c in self.checkpoints)
 
     @property
     def rate(self) -> float:
