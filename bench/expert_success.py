@@ -26,8 +26,12 @@ from stemvla.envs.expert import (
 )
 
 
-def task_success(suite: str, task_id: int, num_inits: int, verbose: bool = False) -> dict:
-    """Run the expert on the first ``num_inits`` init states of one task; return counts and timings."""
+def task_success(
+    suite: str, task_id: int, num_inits: int, verbose: bool = False, action_noise: float = 0.0
+) -> dict:
+    """Run the expert on the first ``num_inits`` init states of one task; return counts and timings.
+    ``action_noise``: DART noise on the executed arm command (as ``generate_demos --action-noise``),
+    episode ``i`` seeded with ``i``."""
     t0 = time.time()
     try:
         env = make_expert_env(suite, task_id)
@@ -39,7 +43,9 @@ def task_success(suite: str, task_id: int, num_inits: int, verbose: bool = False
         for i, state in enumerate(inits):
             # reset() re-places fixtures (cabinet, stove) from np.random: seed it so each row is reproducible
             np.random.seed(i)
-            result = run_expert_episode(env, state, SUITE_MAX_STEPS[suite])
+            result = run_expert_episode(
+                env, state, SUITE_MAX_STEPS[suite], action_noise=action_noise, noise_seed=i
+            )
             successes += result.success
             if result.success:
                 lengths.append(result.num_steps)
@@ -70,6 +76,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--tasks", nargs="*", type=int, default=None, help="task ids (default: all)")
     parser.add_argument("--num-inits", type=int, default=50, help="init states per task (first N)")
     parser.add_argument("--verbose", action="store_true", help="print each failed episode to stderr")
+    parser.add_argument(
+        "--action-noise", type=float, default=0.0, help="DART noise std on the executed arm command"
+    )
     args = parser.parse_args(argv)
 
     print("| suite | task | name | success | mean steps (successes) | step limit | failed in |")
@@ -79,7 +88,7 @@ def main(argv: list[str] | None = None) -> None:
         total_s = total_n = 0
         for task_id in args.tasks if args.tasks is not None else range(bench.n_tasks):
             name = bench.get_task(task_id).name
-            r = task_success(suite, task_id, args.num_inits, args.verbose)
+            r = task_success(suite, task_id, args.num_inits, args.verbose, args.action_noise)
             if "error" in r:
                 print(f"| {suite} | {task_id} | {name} | n/a | | {SUITE_MAX_STEPS[suite]} | {r['error']} |")
                 continue

@@ -368,3 +368,26 @@ def test_unsupported_hinged_door_close_raises_naming_it():
             ScriptedExpert(env).reset()
     finally:
         env.close()
+
+
+@pytest.mark.libero
+def test_drawer_opens_under_dart_noise():
+    """LIBERO-Goal task 0 with DART noise 0.2 (``generate_demos --action-noise 0.2``): the drift must not
+    make the hand close on nothing in front of the handle and pull for the whole timeout. The reach goes
+    back onto its line first, and a hand that holds no handle lets go and grasps it again."""
+    from stemvla.envs.expert import load_init_states, make_expert_env, run_expert_episode
+
+    env = make_expert_env("libero_goal", 0)
+    try:
+        results = []
+        for i in (0, 1):
+            np.random.seed(i)
+            init = load_init_states("libero_goal", 0)[i]
+            results.append(
+                run_expert_episode(env, init, SUITE_MAX_STEPS["libero_goal"], action_noise=0.2, noise_seed=i)
+            )
+    finally:
+        env.close()
+    for r in results:
+        assert r.success, f"phases {sorted(set(r.phases))}"
+        assert r.phases.count("push") < 60  # no pull that times out holding nothing

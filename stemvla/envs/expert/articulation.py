@@ -29,6 +29,13 @@ from stemvla.envs.expert.goals import JointGoal, PlaceGoal
 # top-down at a bottom drawer's front (z ~0.95), the forearm lands on the cabinet's top before the drawer
 # is in; pitched, the wrist and forearm stay behind the fingertips, in front of the cabinet.
 _CLOSE_PITCH = np.pi / 4
+# A drawer handle between the fingers keeps them this far apart (the bar is ~1.7 cm; closed on nothing
+# they meet); an eef this far from the handle has slipped off it.
+_HANDLE_MIN_WIDTH = 0.008
+_HANDLE_SLIP = 0.03
+# The open fingers go in around a handle only once the eef is this close to the line it comes in on:
+# further off, a finger lands on the bar.
+_REACH_LINE_TOL = 0.01
 
 
 @dataclass
@@ -44,6 +51,7 @@ class _PushPlan:
     back_off: np.ndarray | None = None  # retreat displacement after the push (default: 8 cm up)
     holds: Callable[[], bool] | None = None  # the goal already holds: skip it (default: `done`)
     replan: Callable[[], _PushPlan] | None = None  # a push that ended short is planned again (a drag)
+    held: Callable[[], bool] | None = None  # the fingers still hold the handle (else: let go, grasp again)
 
 
 class _ArticulationMixin:
@@ -163,6 +171,15 @@ class _ArticulationMixin:
         def past(q_at: float) -> Callable[[], bool]:
             return lambda: (self._qpos(j) - q_at) * sign > 0
 
+        q_plan = self._qpos(j)
+
+        def held() -> bool:
+            # the handle moves with the drawer; fingers closed on nothing, or a hand that left the handle
+            # (it slipped off while pulling), hold nothing
+            handle = grip + out * ((self._qpos(j) - q_plan) * sign)
+            near = np.linalg.norm(self._eef()[0] - handle) < _HANDLE_SLIP
+            return near and self._gripper_width() > _HANDLE_MIN_WIDTH
+
         # back off out of the handle, and toward the robot: turning the hand down again where the handle
         # was can stretch the arm straight (the elbow at its limit, OSC then stalls)
         home = self._data.xpos[self._robot_root][:2] - grip[:2]
@@ -171,7 +188,7 @@ class _ArticulationMixin:
         yaw = self._eef_yaw()
         return _PushPlan(
             start, target, past(goal_q), yaw, lambda: yaw, grasp=True, rot=rot, reach=grip,
-            back_off=back_off, holds=past(threshold),
+            back_off=back_off, holds=past(threshold), replan=lambda: self._plan_open(goal), held=held,
         )  # fmt: skip
 
     def _drawer_out(self, target: str) -> np.ndarray:
@@ -248,25 +265,57 @@ class _ArticulationMixin:
         cfg, p = self.config, self._push
         pos, _ = self._eef()
         speed = cfg.fine_speed if pos[2] - p.start[2] < 0.03 else cfg.max_speed
-        stuck = self._z_stalled(pos[2]) and pos[2] - p.start[2] < 0.02
-        if self._reached(p.start, tol=0.006) or stuck or self._timed_out():
+        # backing out of a handle to grasp it again: the hand is at the start's height, nothing to stall on
+        stuck = self._z_stalled(pos[2]) and pos[2] - p.start[2] < 0.02 and not self._regrip
+        tol = 2.0 * _REACH_LINE_TOL if self._regrip else 0.006
+        if self._reached(p.start, tol=tol) or stuck or self._timed_out():
             nxt = Phase.PUSH_REACH if p.reach is not None else Phase.PUSH_GRASP if p.grasp else Phase.PUSH
             self._set_phase(nxt)
-        return self._servo(p.start, p.yaw, self._push_gripper(), speed, p.rot)
+            self._regrip = False
+        fine = cfg.carry_speed if speed == cfg.fine_speed else None
+        return self._servo(p.start, p.yaw, self._push_gripper(), speed, p.rot, xy_speed=fine)
+
+    def _reach_error(self) -> np.ndarray:
+        """The eef's offset from the handle in the hand's frame: along the closing axis, along the bar (the
+        fingers' width across it), along the fingers (the depth still to go in)."""
+        p = self._push
+        return p.rot.T @ (p.reach - self._eef()[0])
 
     def _act_push_reach(self, goal: JointGoal) -> np.ndarray:
-        """Move in from the start to the handle (the fingers open around it)."""
-        p = self._push
-        if self._reached(p.reach, tol=0.006) or self._phase_steps > self.config.phase_timeout // 2:
+        """Move in from the start to the handle (the fingers open around it). Off the line in along the
+        closing axis (pushed there, e.g. by action noise), it first goes back onto the line at its depth: a
+        finger would land on the bar. The bar is long, so an offset along it does not matter."""
+        cfg, p = self.config, self._push
+        err = self._reach_error()
+        close, bar, depth = np.abs(err)
+        gated = close > _REACH_LINE_TOL
+        there = close < 0.006 and depth < 0.008 and bar < 0.02
+        near = close < _REACH_LINE_TOL and depth < 0.012 and bar < 0.03
+        if there or (near and self._phase_steps > cfg.phase_timeout // 4) or self._timed_out():
             self._set_phase(Phase.PUSH_GRASP)
-        return self._servo(p.reach, p.yaw, GRIPPER_OPEN, self.config.fine_speed, p.rot)
+        step = err.copy()
+        if gated:
+            step[2] = min(step[2], 0.0)
+        target = self._eef()[0] + p.rot @ step
+        return self._servo(target, p.yaw, GRIPPER_OPEN, cfg.carry_speed, p.rot)
 
     def _act_push_grasp(self, goal: JointGoal) -> np.ndarray:
         p = self._push
         if self._phase_steps >= self.config.grasp_max_steps // 2:
-            self._set_phase(Phase.PUSH)
+            if p.held is not None and not p.held():
+                self._let_go_to_regrip()
+            else:
+                self._set_phase(Phase.PUSH)
         hold = p.start if p.reach is None else p.reach
-        return self._servo(hold, p.yaw, GRIPPER_CLOSE, self.config.fine_speed, p.rot)
+        return self._servo(hold, p.yaw, GRIPPER_CLOSE, self.config.carry_speed, p.rot)
+
+    def _let_go_to_regrip(self) -> None:
+        """Open the hand and, if retries are left, back out to the start and grasp the handle again."""
+        self._regrip = self._retries < self.config.max_retries
+        self._retries += self._regrip
+        self._set_phase(Phase.PUSH_RELEASE)
+        back_off = np.array([0.0, 0.0, 0.08]) if self._push.back_off is None else self._push.back_off
+        self._retreat = self._eef()[0] + back_off
 
     def _act_push(self, goal: JointGoal) -> np.ndarray:
         p = self._push
@@ -274,12 +323,19 @@ class _ArticulationMixin:
             self._set_phase(Phase.PUSH_RELEASE if p.grasp else Phase.PUSH_RETREAT)
             back_off = np.array([0.0, 0.0, 0.08]) if p.back_off is None else p.back_off
             self._retreat = self._eef()[0] + back_off
+        elif p.held is not None and self._phase_steps > 2 and not p.held():
+            self._let_go_to_regrip()
         return self._servo(p.target(), p.push_yaw(), GRIPPER_CLOSE, self.config.push_speed, p.rot)
 
     def _act_push_release(self, goal: JointGoal) -> np.ndarray:
         pos, _ = self._eef()
         if self._phase_steps >= self.config.release_steps:
-            self._set_phase(Phase.PUSH_RETREAT)
+            if self._regrip and self._push.replan is not None:
+                # planned again: the handle moved with what the drawer opened before the fingers slipped
+                self._push = self._push.replan()
+                self._set_phase(Phase.PUSH_DESCEND)
+            else:
+                self._set_phase(Phase.PUSH_RETREAT)
         return self._servo(pos, self._eef_yaw(), GRIPPER_OPEN, 0.0, self._push.rot)
 
     def _act_push_retreat(self, goal: JointGoal) -> np.ndarray:

@@ -51,6 +51,7 @@ class ScriptedExpert(_PickPlaceMixin, _DragMixin, _ArticulationMixin, _SceneMixi
         self._goal_idx = 0
         self._bad_grasps: list[np.ndarray] = []
         self._tilted = False  # the hand was turned sideways (a handle) and must be top-down again
+        self._regrip = False  # backing out of a drawer handle to grasp it again
         self._drawer_goals: set[PlaceGoal] = set()  # `in` an open drawer: placed where it sticks out
         self._clear_shift: dict[PlaceGoal, np.ndarray] = {}  # `clear`: the object's slide (xy) on the table
 
@@ -152,6 +153,7 @@ class ScriptedExpert(_PickPlaceMixin, _DragMixin, _ArticulationMixin, _SceneMixi
 
     def _start_goal(self) -> None:
         self._retries = 0
+        self._regrip = False  # backing out of a drawer handle to grasp it again
         self._bad_grasps = []
         if self._goal_idx >= len(self.goals):
             self._set_phase(Phase.DONE)

@@ -187,7 +187,10 @@ class _PickPlaceMixin:
         stuck = stalled and pos[2] - g.pos[2] < 0.02  # close enough: grasp a bit higher
         if self._reached(g.pos, tol=0.006) or stuck or self._timed_out():
             self._set_phase(Phase.GRASP)
-        return self._servo(g.pos, g.yaw, GRIPPER_OPEN, speed)
+        # sideways correction at its own speed only in the slow last centimetres: higher up, it would take
+        # the hand straight over the grasp, past the edge of an open drawer the proportional path misses
+        fine = cfg.carry_speed if speed == cfg.fine_speed else None
+        return self._servo(g.pos, g.yaw, GRIPPER_OPEN, speed, xy_speed=fine)
 
     def _act_grasp(self, goal: PlaceGoal) -> np.ndarray:
         g, cfg = self._grasp, self.config
@@ -200,7 +203,7 @@ class _PickPlaceMixin:
             self._lift_xy = g.pos[:2].copy()
             self._slide = self._plan_slide(goal)
             self._set_phase(Phase.LIFT if self._slide is None else Phase.SLIDE)
-        return self._servo(g.pos, g.yaw, GRIPPER_CLOSE, self.config.fine_speed)
+        return self._servo(g.pos, g.yaw, GRIPPER_CLOSE, cfg.fine_speed, xy_speed=cfg.carry_speed)
 
     def _plan_slide(self, goal: PlaceGoal) -> np.ndarray | None:
         """Where the eef drags the grasped object along the table before it lifts: out from under an
@@ -362,7 +365,8 @@ class _PickPlaceMixin:
         stalled = self._z_stalled(pos[2])  # blocked, e.g. the fingers on a basket rim
         if self._reached(target, tol=0.008) or touching or stalled or self._timed_out():
             self._set_phase(Phase.RELEASE)
-        return self._servo(target, g.yaw, GRIPPER_CLOSE, speed)
+        fine = cfg.carry_speed if speed == cfg.fine_speed else None
+        return self._servo(target, g.yaw, GRIPPER_CLOSE, speed, xy_speed=fine)
 
     def _act_release(self, goal: PlaceGoal) -> np.ndarray:
         pos, _ = self._eef()

@@ -136,13 +136,29 @@ class _SceneMixin:
 
     # ---- control ----
     def _servo(
-        self, target: np.ndarray, yaw: float, gripper: float, max_speed: float, rot: np.ndarray | None = None
+        self,
+        target: np.ndarray,
+        yaw: float,
+        gripper: float,
+        max_speed: float,
+        rot: np.ndarray | None = None,
+        xy_speed: float | None = None,
     ) -> np.ndarray:
         """Action that moves the eef toward ``target`` / ``yaw`` (top-down; or toward the orientation
-        ``rot`` when given, e.g. a hand held sideways at a drawer handle) by at most ``max_speed``."""
+        ``rot`` when given, e.g. a hand held sideways at a drawer handle) by at most ``max_speed``.
+
+        ``xy_speed``: clip the horizontal part on its own, to this, and only the vertical one to
+        ``max_speed``. A slow descent onto a grasp must still correct sideways drift (a perturbed arm):
+        clipped together, a steady push of 1-2 cm per step held the hand 3 cm off the grasp."""
         pos, eef_rot = self._eef()
         err = target - pos
         delta = self.config.pos_gain * err
+        if xy_speed is not None:
+            flat = float(np.linalg.norm(delta[:2]))
+            if flat > xy_speed:
+                delta[:2] *= xy_speed / flat
+            delta[2] = np.clip(delta[2], -max_speed, max_speed)
+            max_speed = max(max_speed, xy_speed)
         norm = np.linalg.norm(delta)
         if norm > max_speed:
             delta = delta * (max_speed / norm)
