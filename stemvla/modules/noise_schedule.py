@@ -89,8 +89,10 @@ def ddim_timesteps(num_train_steps: int, num_inference_steps: int, spacing: str 
     """The ``K`` training timesteps visited by DDIM, from the noisiest down.
 
     ``leading`` (default; the ``"ddimK"`` respacing of DiT/DreamVLA): ``[(K-1)r, ..., r, 0]`` with
-    ``r = T // K``. ``trailing`` starts at ``T-1`` (``[T-1, ..., T/K - 1]``): closer to pure noise but,
-    with the cosine schedule, ``abar_{T-1}`` is tiny and the first ``x0`` estimate amplifies errors.
+    ``r = T // K``: sampling starts from pure noise at a timestep whose marginal still holds signal
+    (cosine schedule, T = 100, K = 10: ``sqrt(abar_90) = 0.14``). ``trailing`` starts at ``T-1``
+    (``[T-1, ..., T/K - 1]``), where the marginal is pure noise too; it solved more LIBERO episodes
+    with the same DiT checkpoint (docs/results/suites.md).
 
     Example:
         >>> ddim_timesteps(100, 4, "trailing")
