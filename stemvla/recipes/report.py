@@ -6,8 +6,10 @@ instruction following and LIBERO-PRO robustness.
 periodic evaluations) and prints four markdown tables. A results file says which suite, policy
 variant (actor, 4D history, FSGWP), training seed and protocol (instruction mode, perturbation) it
 measured; runs of the same cell (seeds) are pooled: their successes and episodes add up, and the
-cell shows the pooled rate, its 95% Wilson interval and how many runs it holds. Cells nobody
-measured stay empty: nothing is filled in from the paper, whose numbers get their own row.
+cell shows the pooled rate, its 95% Wilson interval and how many runs it holds. Evaluations of one
+actor with different sampler settings (``actor.timestep_spacing=trailing``, fewer steps) get rows of
+their own, labelled by the settings that differ. Cells nobody measured stay empty: nothing is filled
+in from the paper, whose numbers get their own row.
 
 Example:
     >>> cell = Cell()
@@ -100,12 +102,14 @@ class Result:
     actor: str = field(init=False)
     instruction: str = field(init=False)
     perturbation: str = field(init=False)
+    sampler: dict[str, str] = field(init=False)
 
     def __post_init__(self) -> None:
         s, p = self.summary, self.summary.get("protocol", {})
         policy = s.get("policy") or _policy_from_run(self.path)
         self.suite = str(s["suite"])
         self.actor = str(policy.get("actor", "?"))
+        self.sampler = {k: str(v) for k, v in s.get("actor", {}).items() if k != "class"}
         history, fsgwp = policy.get("use_history"), policy.get("use_fsgwp")
         self.variant = {
             (True, True): "intact",
@@ -143,7 +147,7 @@ def _policy_from_run(results_file: Path) -> dict[str, Any]:
 
 
 def find_results(paths: Iterable[str | Path]) -> list[Result]:
-    """Every ``results.json`` (or ``*.eval.json``) under ``paths`` (files or directories), periodic
+    """Every ``results.json`` (or ``*.eval.json``, ``*.eval-<part>.json``) under ``paths`` (files or directories), periodic
     evaluations excluded."""
     found: list[Path] = []
     for raw in paths:
@@ -153,7 +157,11 @@ def find_results(paths: Iterable[str | Path]) -> list[Result]:
         elif path.is_dir():
             found += sorted(
                 p
-                for pattern in ("results.json", "*.eval.json")  # evaluate's name; docs/results' copies
+                for pattern in (
+                    "results.json",
+                    "*.eval.json",
+                    "*.eval-*.json",
+                )  # evaluate's; docs/results' copies
                 for p in path.rglob(pattern)
                 if "periodic_eval" not in p.parts
             )
@@ -168,7 +176,21 @@ def find_results(paths: Iterable[str | Path]) -> list[Result]:
             raise RunError(f"report: {path} is not an evaluation results file ({exc!r})") from exc
     if not results:
         raise RunError(f"report: no results.json under {[str(p) for p in paths]}")
+    _label_samplers(results)
     return results
+
+
+def _label_samplers(results: list[Result]) -> None:
+    """Append to each actor name the sampler settings that differ between that actor's results, so
+    that one checkpoint sampled two ways makes two rows instead of one pooled cell."""
+    by_actor: dict[str, list[Result]] = {}
+    for r in results:
+        by_actor.setdefault(r.actor, []).append(r)
+    for group in by_actor.values():
+        keys = sorted({k for r in group for k in r.sampler})
+        varying = [k for k in keys if len({r.sampler.get(k, "?") for r in group}) > 1]
+        for r in group:
+            r.actor += "".join(f", {k}={r.sampler.get(k, '?')}" for k in varying)
 
 
 def _table(header: list[str], rows: list[list[str]]) -> str:

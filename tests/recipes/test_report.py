@@ -22,6 +22,9 @@ def _write(path: Path, suite: str, successes: int, episodes: int, **kw: object) 
         "use_history": kw.pop("use_history", True),
         "use_fsgwp": kw.pop("use_fsgwp", True),
     }
+    sampler = kw.pop(
+        "sampler", {"class": "DiTActor", "num_inference_steps": 10, "timestep_spacing": "leading"}
+    )
     cfg = EvalConfig(suite=suite, num_episodes=episodes, **kw)
     results = [
         EpisodeResult(suite, t, i, i < successes, 10, 0.0)
@@ -29,7 +32,7 @@ def _write(path: Path, suite: str, successes: int, episodes: int, **kw: object) 
         for t in [tasks[i % len(tasks)]]
     ]
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(summarize(results, cfg, policy=policy)))
+    path.write_text(json.dumps(summarize(results, cfg, policy=policy, actor=sampler)))
     return path
 
 
@@ -112,3 +115,16 @@ def test_a_suite_cell_over_some_tasks_says_how_many(tmp_path: Path) -> None:
     _write(tmp_path / "r" / "results.json", "libero_goal", 30, 35, task_ids=[1, 2, 4, 6, 7, 8, 9])
     table = report.suite_table(report.find_results([tmp_path]))
     assert "| StemVLA (dit) |  |  | 85.7% [70.6, 93.7] (7 of 10 tasks) |  |  |" in table
+
+
+def test_one_checkpoint_sampled_two_ways_makes_two_rows(tmp_path: Path) -> None:
+    trailing = {"class": "DiTActor", "num_inference_steps": 10, "timestep_spacing": "trailing"}
+    # docs/results keeps evaluations split over init states as <run>.eval-<part>.json
+    _write(tmp_path / "object-dit.eval-0-4.json", "libero_object", 20, 50)
+    _write(tmp_path / "object-dit.eval-5-9.json", "libero_object", 15, 50)
+    _write(tmp_path / "object-dit.eval-trailing-0-9.json", "libero_object", 47, 100, sampler=trailing)
+    results = report.find_results([tmp_path])
+    assert len(results) == 3
+    table = report.suite_table(results)
+    assert "| StemVLA (dit, timestep_spacing=leading) |  | 35.0% [26.4, 44.7] (2 runs) |" in table
+    assert "| StemVLA (dit, timestep_spacing=trailing) |  | 47.0% [37.5, 56.7] |" in table
