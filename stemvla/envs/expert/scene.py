@@ -17,6 +17,8 @@ import numpy as np
 from stemvla.envs.expert.config import _POS_SCALE, _ROT_SCALE
 from stemvla.envs.expert.geometry import _R_DOWN, _geom_corners, _mat_to_axis_angle, _rot_z
 
+_MAX_RAY_HITS = 200  # geoms a support-height ray cast passes through at most
+
 
 class _SceneMixin:
     """Reads the simulator and servos the eef; mixed into :class:`ScriptedExpert`."""
@@ -92,7 +94,9 @@ class _SceneMixin:
         z = 2.5
         geomid = np.zeros(1, dtype=np.int32)
         groups = np.ones(6, dtype=np.uint8)
-        for _ in range(20):
+        # the ray passes every geom above the surface, visual ones included: with the hand over the target
+        # the arm, the hand and a tall carried object (an upright book) are some 20, so the cap is generous
+        for _ in range(_MAX_RAY_HITS):
             dist = mujoco.mj_ray(
                 model, data, np.array([xy[0], xy[1], z]), np.array([0.0, 0.0, -1.0]), groups, 1, -1, geomid
             )
