@@ -391,3 +391,33 @@ def test_drawer_opens_under_dart_noise():
     for r in results:
         assert r.success, f"phases {sorted(set(r.phases))}"
         assert r.phases.count("push") < 60  # no pull that times out holding nothing
+
+
+@pytest.mark.libero
+def test_book_goes_upright_into_the_narrow_front_compartment_of_the_caddy():
+    """LIBERO-90 task 73, init state 0: the book is lowered to the compartment's floor (the support ray
+    cast passes the arm's and the book's geoms above it), turned on the way so that its long side runs
+    along the compartment's, centred between the walls, and the task's own check holds."""
+    from stemvla.envs.expert import ScriptedExpert, load_init_states, make_expert_env, settle
+
+    env = make_expert_env("libero_90", 73)
+    try:
+        np.random.seed(0)
+        settle(env, load_init_states("libero_90", 73)[0])
+        expert = ScriptedExpert(env)
+        expert.reset()
+        (goal,) = expert.goals
+        assert goal.target == "desk_caddy_1_front_contain_region"
+        spans = []
+
+        def record(e) -> None:
+            if e.phase.value in ("lower", "release"):
+                pts = e._points("black_book_1").reshape(-1, 3)[:, :2]
+                spans.append(np.ptp(pts, axis=0))
+
+        success = _run_until_success(env, expert, SUITE_MAX_STEPS["libero_90"], record)
+    finally:
+        env.close()
+    assert success
+    span_x, span_y = spans[-1]  # the book's footprint as it went in
+    assert span_y > 2 * span_x, f"the book went in {span_x:.3f} m along x, {span_y:.3f} m along y"

@@ -75,6 +75,37 @@ def _yaw_for_closing_axis(axis_xy: np.ndarray, current_yaw: float) -> float:
     return min(candidates, key=lambda c: abs(c - current_yaw))
 
 
+def _footprint_long_axis(points_xy: np.ndarray) -> tuple[np.ndarray, float]:
+    """Unit xy direction of the long side of the points' footprint (perpendicular to its narrowest width
+    over 36 angles) and the footprint's elongation, long side / narrowest width.
+
+    Example:
+        >>> axis, ratio = _footprint_long_axis(np.array([[0.0, 0.0], [0.0, 0.1], [0.02, 0.0], [0.02, 0.1]]))
+        >>> np.round(np.abs(axis), 3).tolist(), round(ratio, 1)
+        ([0.0, 1.0], 5.0)
+    """
+    angles = np.linspace(0.0, np.pi, 36, endpoint=False)
+    dirs = np.stack([np.cos(angles), np.sin(angles)], 1)
+    proj = points_xy @ dirs.T
+    widths = proj.max(0) - proj.min(0)
+    k = int(np.argmin(widths))
+    axis = np.array([-dirs[k][1], dirs[k][0]])
+    along = points_xy @ axis
+    return axis, float((along.max() - along.min()) / max(widths[k], 1e-9))
+
+
+def _turn_onto(axis_xy: np.ndarray, onto_xy: np.ndarray) -> float:
+    """Smallest rotation about z (rad, in ``[-pi/2, pi/2)``) that lays the undirected line ``axis_xy`` on
+    ``onto_xy``.
+
+    Example:
+        >>> round(_turn_onto(np.array([1.0, 0.0]), np.array([0.0, -1.0])), 3)
+        -1.571
+    """
+    turn = float(np.arctan2(onto_xy[1], onto_xy[0]) - np.arctan2(axis_xy[1], axis_xy[0]))
+    return (turn + np.pi / 2) % np.pi - np.pi / 2
+
+
 def _rot_z(yaw: float) -> np.ndarray:
     c, s = np.cos(yaw), np.sin(yaw)
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])

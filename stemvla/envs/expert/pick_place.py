@@ -24,6 +24,8 @@ from stemvla.envs.expert.geometry import (
     _PALM_ABOVE_EEF,
     _RIM_DEPTH,
     _clearance,
+    _footprint_long_axis,
+    _turn_onto,
     _yaw_for_closing_axis,
 )
 from stemvla.envs.expert.goals import PlaceGoal
@@ -158,8 +160,80 @@ class _PickPlaceMixin:
         if goal in self._drawer_goals:
             return self._drawer_window_xy(goal)
         if goal.target in base.object_sites_dict:
-            return base.sim.data.get_site_xpos(goal.target)[:2] + self._offsets.get(goal, 0.0)
+            site = base.sim.data.get_site_xpos(goal.target)[:2] + self._offsets.get(goal, 0.0)
+            return self._centre_footprint(goal, site)
         return self._body_pos(goal.target)[:2]
+
+    def _region_half(self, goal: PlaceGoal) -> np.ndarray | None:
+        """World half-extents (x, y, z) of the box LIBERO's ``In`` check uses for region ``goal.target``
+        (``abs(site_xmat @ size)``, as ``SiteObject.in_box``); ``None`` for other goals and for a drawer,
+        whose placement is its own (:meth:`_drawer_window_xy`)."""
+        site = self._base.object_sites_dict.get(goal.target)
+        if goal.predicate != "in" or goal in self._drawer_goals or getattr(site, "size", None) is None:
+            return None
+        mat = self._base.sim.data.get_site_xmat(goal.target)
+        return np.abs(mat @ np.asarray(site.size, dtype=float))
+
+    def _centre_footprint(self, goal: PlaceGoal, site_xy: np.ndarray) -> np.ndarray:
+        """Where the object's body must go for its footprint, not its body origin, to be centred between
+        the walls around an ``in`` region: a caddy compartment is barely longer than a book, its region
+        site is not midway between its walls, and a book's origin is not in its middle; either puts the
+        book's end on a wall. The body, which is what ``In`` checks, stays 1 cm inside the region's box."""
+        half = self._region_half(goal)
+        if half is None:
+            return site_xy
+        pts = self._points(goal.obj).reshape(-1, 3)[:, :2]
+        shift = self._body_pos(goal.obj)[:2] - 0.5 * (pts.min(0) + pts.max(0))
+        room = np.maximum(half[:2] - 0.01, 0.0)
+        return site_xy + np.clip(self._between_walls(goal, site_xy) - site_xy + shift, -room, room)
+
+    def _between_walls(self, goal: PlaceGoal, site_xy: np.ndarray) -> np.ndarray:
+        """Midpoint, along x and along y, between the nearest walls on either side of ``site_xy`` of the
+        object or fixture that holds region ``goal.target`` (collision boxes that rise above the region's
+        floor and cross the line through the site); the site's coordinate where one side has none."""
+        holder = self._holder_of(goal.target)
+        if holder is None:
+            return site_xy
+        floor = float(self._base.sim.data.get_site_xpos(goal.target)[2] - self._region_half(goal)[2])
+        boxes = self._points(holder)
+        boxes = boxes[boxes[..., 2].max(1) > floor + 0.02]
+        lo, hi = boxes[..., :2].min(1), boxes[..., :2].max(1)
+        mid = site_xy.copy()
+        for axis, other in ((0, 1), (1, 0)):
+            crosses = (lo[:, other] < site_xy[other]) & (hi[:, other] > site_xy[other])
+            below = hi[crosses & (hi[:, axis] <= site_xy[axis]), axis]
+            above = lo[crosses & (lo[:, axis] >= site_xy[axis]), axis]
+            if below.size and above.size:
+                mid[axis] = 0.5 * (below.max() + above.min())
+        return mid
+
+    def _holder_of(self, region: str) -> str | None:
+        """The object or fixture whose body carries region site ``region`` (a caddy, a basket)."""
+        body = int(self._model.site_bodyid[self._model.site(region).id])
+        for name, bodies in self._body_sets.items():
+            if body in bodies and len(self._geoms[name]):
+                return name
+        return None
+
+    def _place_yaw(self, goal: PlaceGoal) -> float:
+        """Hand yaw to carry and place ``goal.obj`` with: turned so that an elongated object's long side
+        runs along an ``in`` region's long side (a book into a caddy compartment narrower than the book
+        is long), or along the nearer side of a square one (a slanted book takes more room than the
+        compartment has to spare); the grasp yaw otherwise. Of the two turns that do it, the one that
+        keeps the hand's yaw within ``[-pi/2, pi/2]`` (as every grasp yaw) and turns it least."""
+        yaw, half = self._grasp.yaw, self._region_half(goal)
+        if half is None:
+            return yaw
+        axis, elongation = _footprint_long_axis(self._points(goal.obj).reshape(-1, 3)[:, :2])
+        if elongation < 2.0:
+            return yaw
+        if max(half[:2]) < 1.5 * min(half[:2]):  # a square region: along the nearer of its sides
+            side = np.array([1.0, 0.0]) if abs(axis[0]) >= abs(axis[1]) else np.array([0.0, 1.0])
+        else:
+            side = np.array([1.0, 0.0]) if half[0] > half[1] else np.array([0.0, 1.0])
+        turn = _turn_onto(axis, side)
+        turns = [turn + k * np.pi for k in (-1, 0, 1) if abs(yaw + turn + k * np.pi) <= np.pi / 2 + 1e-6]
+        return yaw + min(turns or [turn], key=abs)
 
     def _act_approach(self, goal: PlaceGoal) -> np.ndarray:
         cfg, g = self.config, self._grasp
@@ -294,6 +368,7 @@ class _PickPlaceMixin:
             if obj_rise < 0.5 * lifted or self._gripper_width() < 0.002:
                 return self._regrasp(goal)
         if self._reached(target, tol=0.02) or self._timed_out():
+            self._grasp.yaw = self._place_yaw(goal)  # from here on the hand turns to the placing yaw
             self._set_phase(Phase.TRANSPORT)
         return self._servo(target, g.yaw, GRIPPER_CLOSE, cfg.carry_speed)
 
@@ -323,10 +398,20 @@ class _PickPlaceMixin:
         pos, _ = self._eef()
         if pos[2] < target[2] - 0.03:  # still too low: finish lifting before moving sideways
             target = np.array([pos[0], pos[1], target[2]])
-        elif self._reached(target, tol=0.01) or self._timed_out():
+        elif self._ready_to_lower(goal, target) or self._timed_out():
             self._place_z = self._plan_place_z(goal)
             self._set_phase(Phase.LOWER)
         return self._servo(target, g.yaw, GRIPPER_CLOSE, cfg.carry_speed)
+
+    def _ready_to_lower(self, goal: PlaceGoal, target: np.ndarray) -> bool:
+        """Whether the eef is over the carry target, at the placing yaw. Into an ``in`` region, where the
+        object comes down between walls with millimetres to spare (a book in a caddy compartment), it
+        must also be 4 mm close, not 1 cm, and have stopped: a hand that only passes the target runs on
+        by some millimetres as it starts lowering, and puts the book's end on a wall."""
+        moved = self._step_moved()
+        if self._region_half(goal) is None:  # the hand kept its grasp yaw
+            return self._reached(target, tol=0.01)
+        return self._reached(target, self._grasp.yaw, tol=0.004) and moved < 0.001
 
     def _plan_place_z(self, goal: PlaceGoal) -> float:
         """Eef height at which the carried object's bottom is ``place_clearance`` above the surface
@@ -365,7 +450,10 @@ class _PickPlaceMixin:
         stalled = self._z_stalled(pos[2])  # blocked, e.g. the fingers on a basket rim
         if self._reached(target, tol=0.008) or touching or stalled or self._timed_out():
             self._set_phase(Phase.RELEASE)
-        fine = cfg.carry_speed if speed == cfg.fine_speed else None
+        # into an `in` region the sideways correction keeps its own speed all the way down: the arm drifts
+        # sideways as it lowers fast, and a book between a compartment's walls has millimetres to spare
+        walled = self._region_half(goal) is not None
+        fine = cfg.carry_speed if speed == cfg.fine_speed or walled else None
         return self._servo(target, g.yaw, GRIPPER_CLOSE, speed, xy_speed=fine)
 
     def _act_release(self, goal: PlaceGoal) -> np.ndarray:

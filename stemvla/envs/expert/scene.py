@@ -65,6 +65,14 @@ class _SceneMixin:
         self._z_history.append(float(z))
         return len(self._z_history) > window and self._z_history[-window - 1] - z < eps
 
+    def _step_moved(self) -> float:
+        """How far (m) the eef moved since the previous call in this phase (``inf`` on the first)."""
+        pos = self._eef()[0]
+        prev, self._prev_eef = getattr(self, "_prev_eef", None), (self._phase_steps, pos)
+        if prev is None or prev[0] != self._phase_steps - 1:
+            return float("inf")
+        return float(np.linalg.norm(pos - prev[1]))
+
     def _obstacle_boxes(self, skip: str, z_low: float) -> np.ndarray:
         """World xy rectangles ``(K, 4)`` = ``[xmin, ymin, xmax, ymax]`` of what reaches above ``z_low``:
         one per movable object (its whole footprint: bowls and ramekins are hollow boxes of walls, and a
