@@ -185,15 +185,26 @@ class _PickPlaceMixin:
         pts = self._points(goal.obj).reshape(-1, 3)[:, :2]
         shift = self._body_pos(goal.obj)[:2] - 0.5 * (pts.min(0) + pts.max(0))
         room = np.maximum(half[:2] - 0.01, 0.0)
-        return site_xy + np.clip(self._between_walls(goal, site_xy) - site_xy + shift, -room, room)
+        return site_xy + np.clip(self._between_walls(goal, site_xy)[0] - site_xy + shift, -room, room)
 
-    def _between_walls(self, goal: PlaceGoal, site_xy: np.ndarray) -> np.ndarray:
-        """Midpoint, along x and along y, between the nearest walls on either side of ``site_xy`` of the
-        object or fixture that holds region ``goal.target`` (collision boxes that rise above the region's
-        floor and cross the line through the site); the site's coordinate where one side has none."""
+    def _tight_fit(self, goal: PlaceGoal) -> bool:
+        """Whether the carried object, as it is turned now, has less than 3 cm to spare along x or y
+        between the walls around an ``in`` region (a book in a caddy compartment; not a can in a basket)."""
+        if self._region_half(goal) is None:
+            return False
+        site = self._base.sim.data.get_site_xpos(goal.target)[:2]
+        gap = self._between_walls(goal, site)[1]
+        return bool(np.any(gap - np.ptp(self._points(goal.obj).reshape(-1, 3)[:, :2], axis=0) < 0.03))
+
+    def _between_walls(self, goal: PlaceGoal, site_xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Midpoint and distance, along x and along y, between the nearest walls on either side of
+        ``site_xy`` of the object or fixture that holds region ``goal.target`` (collision boxes that rise
+        above the region's floor and cross the line through the site); the site's coordinate and an
+        infinite distance where one side has none."""
         holder = self._holder_of(goal.target)
+        gap = np.full(2, np.inf)
         if holder is None:
-            return site_xy
+            return site_xy, gap
         floor = float(self._base.sim.data.get_site_xpos(goal.target)[2] - self._region_half(goal)[2])
         boxes = self._points(holder)
         boxes = boxes[boxes[..., 2].max(1) > floor + 0.02]
@@ -205,7 +216,8 @@ class _PickPlaceMixin:
             above = lo[crosses & (lo[:, axis] >= site_xy[axis]), axis]
             if below.size and above.size:
                 mid[axis] = 0.5 * (below.max() + above.min())
-        return mid
+                gap[axis] = above.min() - below.max()
+        return mid, gap
 
     def _holder_of(self, region: str) -> str | None:
         """The object or fixture whose body carries region site ``region`` (a caddy, a basket)."""
@@ -404,13 +416,15 @@ class _PickPlaceMixin:
         return self._servo(target, g.yaw, GRIPPER_CLOSE, cfg.carry_speed)
 
     def _ready_to_lower(self, goal: PlaceGoal, target: np.ndarray) -> bool:
-        """Whether the eef is over the carry target, at the placing yaw. Into an ``in`` region, where the
-        object comes down between walls with millimetres to spare (a book in a caddy compartment), it
-        must also be 4 mm close, not 1 cm, and have stopped: a hand that only passes the target runs on
+        """Whether the eef is over the carry target, at the placing yaw. Where the object comes down
+        between walls with little to spare (:meth:`_tight_fit`), it must also be 4 mm close, not 1 cm,
+        and have stopped: a hand that only passes the target runs on
         by some millimetres as it starts lowering, and puts the book's end on a wall."""
         moved = self._step_moved()
-        if self._region_half(goal) is None:  # the hand kept its grasp yaw
-            return self._reached(target, tol=0.01)
+        if not self._tight_fit(goal):  # the yaw only where the hand may have turned (an `in` region)
+            return self._reached(
+                target, None if self._region_half(goal) is None else self._grasp.yaw, tol=0.01
+            )
         return self._reached(target, self._grasp.yaw, tol=0.004) and moved < 0.001
 
     def _plan_place_z(self, goal: PlaceGoal) -> float:
@@ -450,10 +464,9 @@ class _PickPlaceMixin:
         stalled = self._z_stalled(pos[2])  # blocked, e.g. the fingers on a basket rim
         if self._reached(target, tol=0.008) or touching or stalled or self._timed_out():
             self._set_phase(Phase.RELEASE)
-        # into an `in` region the sideways correction keeps its own speed all the way down: the arm drifts
-        # sideways as it lowers fast, and a book between a compartment's walls has millimetres to spare
-        walled = self._region_half(goal) is not None
-        fine = cfg.carry_speed if speed == cfg.fine_speed or walled else None
+        # between close walls the sideways correction keeps its own speed all the way down: the arm drifts
+        # sideways as it lowers fast, and a book in a caddy compartment has millimetres to spare
+        fine = cfg.carry_speed if speed == cfg.fine_speed or self._tight_fit(goal) else None
         return self._servo(target, g.yaw, GRIPPER_CLOSE, speed, xy_speed=fine)
 
     def _act_release(self, goal: PlaceGoal) -> np.ndarray:
