@@ -298,10 +298,12 @@ def test_bottom_drawer_is_pushed_shut_with_the_hand_pitched():
 
 
 @pytest.mark.libero
-def test_basket_lifted_by_the_retreating_hand_is_put_down_and_left():
-    """LIBERO-10 task 1, init state 9: the cream cheese goes to a spot off the basket's centre, the palm
-    (21 cm, wider than the 17 cm basket) wedges between its walls and the retreat lifts the basket. The
-    expert puts it down, centres the hand and rises; both objects end in the basket."""
+def test_basket_stays_down_while_both_objects_go_in():
+    """LIBERO-10 task 1, init state 9: the init state where the palm (21 cm, wider than the 17 cm basket)
+    used to wedge between the walls and lift the basket on the retreat. Aimed at the middle between
+    the walls, the hand now clears them; both objects end in the basket and the basket never leaves
+    the table. (The unhook that put a lifted basket down stays in the expert as a fallback; no init
+    state known to trigger it is left to test it on.)"""
     from stemvla.envs.expert import ScriptedExpert, load_init_states, make_expert_env, settle
 
     env = make_expert_env("libero_10", 1)
@@ -311,18 +313,16 @@ def test_basket_lifted_by_the_retreating_hand_is_put_down_and_left():
         expert = ScriptedExpert(env)
         expert.reset()
         floor = expert._body_pos("basket_1")[2]
-        unhooked, success = False, False
+        rise, success = 0.0, False
         for _ in range(SUITE_MAX_STEPS["libero_10"]):
             env.step(expert.act())
-            unhooked = unhooked or bool(getattr(expert, "_unhooked", False))
+            rise = max(rise, expert._body_pos("basket_1")[2] - floor)
             if env.check_success():
                 success = True
                 break
-        basket_z = expert._body_pos("basket_1")[2]
     finally:
         env.close()
-    assert unhooked, "the basket never rose with the hand: this init state no longer tests the unhook"
-    assert success and abs(basket_z - floor) < 0.01, f"success {success}, basket at {basket_z - floor:+.3f}"
+    assert success and rise < 0.01, f"success {success}, basket rose {rise:+.3f} m"
 
 
 @pytest.mark.libero
