@@ -134,6 +134,9 @@ class AlgoConfig:
     """False: a time-out ends the return (failure), no V(s') bootstrap."""
     grpo_size: int = 8
     """GRPO: episodes per group."""
+    grpo_mixed_only: bool = False
+    """GRPO with the success reward: train only on groups with both successes and failures (DAPO's
+    dynamic sampling; a uniform group has zero advantage everywhere)."""
     ft_steps: int | None = None
     """Fine-tuned last denoising steps (none: all)."""
     explore_frozen: bool = True

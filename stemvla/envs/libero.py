@@ -435,6 +435,8 @@ def make_libero_env(
     init_states_task: int | None = None,
     record_size: int = 0,
     record_init_state_ids: Sequence[int] = (),
+    group_repeats: int | None = None,
+    group_id_offset: int = 0,
     env_kwargs: dict[str, Any] | None = None,
     transforms: Sequence[Transform] = (),
 ) -> TransformedEnv:
@@ -466,6 +468,9 @@ def make_libero_env(
     for episodes starting from an init state in ``record_init_state_ids`` the cameras are rendered a
     second time at ``S x S`` (the policy's images keep ``image_size``), for the others it is zeros
     (no render); :func:`stemvla.envs.video.write_episode_video` turns the frames into an MP4.
+    ``group_repeats=g`` replays each drawn init state for ``g`` consecutive episodes and writes an
+    int64 ``"group_id"`` ``[1]`` (torchrl's grouped rollouts, for GRPO's ``MCAdvantage``); worker ``w``
+    of a ``ParallelEnv`` numbers its groups from ``group_id_offset + w * 10**6``.
 
     Example:
         >>> env = make_libero_env("libero_object", 3, image_size=64, init_state_ids=range(40, 50))  # doctest: +SKIP
@@ -492,6 +497,8 @@ def make_libero_env(
         raise ValueError("feature_encoder needs history=T (the number of cached frames to stack)")
     if num_workers < 1:
         raise ValueError(f"num_workers must be >= 1, got {num_workers}")
+    if group_repeats is not None and int(group_repeats) < 1:
+        raise ValueError(f"group_repeats must be None or >= 1, got {group_repeats}")
 
     states = task_init_states(suite, task_id)
     if init_states_task is not None and int(init_states_task) != task_id:
@@ -532,6 +539,9 @@ def make_libero_env(
         dict(init_states=states[w], record_states=[j for j, i in enumerate(w) if i in recorded])
         for w in worker_ids
     ]
+    if group_repeats is not None:
+        for k, w in enumerate(per_worker):
+            w.update(group_repeats=int(group_repeats), group_id_offset=int(group_id_offset) + k * 10**6)
     common["record_size"] = int(record_size)
     stack: list[Transform] = []
     if num_workers == 1:

@@ -139,11 +139,15 @@ def group_advantage(
     *,
     done_key: NestedKey = ("next", "done"),
     step_key: NestedKey = "step_count",
+    tails: dict[int, TensorDictBase] | None = None,
 ) -> TensorDictBase | None:
     """Critic-free (GRPO) advantages: feed each **complete** trajectory of a ``[N, T]`` collector batch
     to a torchrl ``MCAdvantage`` (its group queues persist across calls); returns the flat ``[M]``
-    tensordict of the groups completed so far (``None`` if none). Unfinished tails are dropped, and
-    so are heads that started in an earlier batch (``step_key`` > 0 at their first step, if present).
+    tensordict of the groups completed so far (``None`` if none). Without ``tails`` unfinished tails
+    are dropped, and so are heads that started in an earlier batch (``step_key`` > 0 at their first
+    step, if present). With a ``tails`` dict (kept by the caller between batches) row ``i``'s unfinished
+    tail waits in ``tails[i]`` and is joined to the start of row ``i`` of the next batch, so episodes
+    longer than a batch are not lost (LIBERO: an episode is about one batch long).
 
     Example:
         >>> import torch
@@ -162,16 +166,23 @@ def group_advantage(
     done = rows.get(done_key).reshape(*rows.shape, -1).any(-1)
     out = []
     for i in range(rows.shape[0]):
-        ends = torch.nonzero(done[i]).flatten().tolist()
+        row, row_done = rows[i], done[i]
+        if tails is not None and i in tails:
+            head = tails.pop(i)
+            row = torch.cat([head, row], 0)
+            row_done = torch.cat([head.get(done_key).reshape(head.shape[0], -1).any(-1), row_done], 0)
+        ends = torch.nonzero(row_done).flatten().tolist()
         start = 0
         for end in ends:
-            traj = rows[i, start : end + 1]
+            traj = row[start : end + 1]
             start = end + 1
             if step_key in traj.keys(include_nested=True) and int(traj.get(step_key)[0].reshape(-1)[0]) > 0:
-                continue  # the episode began before this batch
+                continue  # the episode began before this batch (and before any kept tail)
             res = mc_advantage.inv(traj)
             if res is not None:
                 out.append(res)
+        if tails is not None and start < row.shape[0]:
+            tails[i] = row[start:]
     if not out:
         return None
     return torch.cat([o.reshape(-1) for o in out], 0)

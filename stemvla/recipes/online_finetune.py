@@ -130,11 +130,15 @@ def train(cfg: RLConfig, *, log_fn: Callable[[dict], None] | None = None) -> dic
 
     # advantages and the seeded collection
     gae = GAE(gamma=a.gamma, lmbda=a.lmbda, value_network=None)
-    mc = None
+    mc, tails = None, {}  # tails: GRPO episodes cut by a batch end, joined to the next batch
     if a.advantage == "grpo":
         from torchrl.objectives.llm import MCAdvantage
 
-        mc = MCAdvantage(a.grpo_size, prompt_key="group_id", trajectory_return="sum")
+        # a success episode returns 1, a failure 0: a group's mean in (0, 1) means both occurred
+        bounds = (0.0, 1.0) if a.grpo_mixed_only else None
+        mc = MCAdvantage(
+            a.grpo_size, prompt_key="group_id", trajectory_return="sum", keep_return_bounds=bounds
+        )
     t0 = time.time()
     collection = None
     if it < t.iterations:
@@ -171,7 +175,10 @@ def train(cfg: RLConfig, *, log_fn: Callable[[dict], None] | None = None) -> dic
                     stats["rollout/value_target_std"] = float(data.get("value_target").std())
                     stats["rollout/value_mean"] = float(data.get("state_value").mean())
                 else:
-                    data = group_advantage(batch, mc, step_key=DECISION_COUNT)
+                    data = group_advantage(batch, mc, step_key=DECISION_COUNT, tails=tails)
+                    groups = mc.get_stats()
+                    stats["rollout/groups_written"] = float(groups["written_groups"])  # cumulative
+                    stats["rollout/groups_dropped"] = float(groups["dropped_groups"])
                 if data is not None:
                     policy.train()
                     warm = it < t.critic_warmup

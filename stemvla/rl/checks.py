@@ -26,6 +26,11 @@ def check_rl_config(cfg: RLConfig) -> None:
     a, e = cfg.algo, cfg.env
     checks = [
         (a.advantage in ("gae", "grpo"), f"algo.advantage must be 'gae' or 'grpo', got {a.advantage!r}"),
+        (
+            not a.grpo_mixed_only or (a.advantage == "grpo" and e.reward == "success"),
+            "algo.grpo_mixed_only needs algo.advantage=grpo and env.reward=success, "
+            f"got algo.advantage={a.advantage!r}, env.reward={e.reward!r}",
+        ),
         (e.kind in ("toy", "libero"), f"env.kind must be 'toy' or 'libero', got {e.kind!r}"),
         (
             e.backend in ("direct", "process", "ray"),

@@ -105,6 +105,7 @@ def _libero_env(cfg: RLConfig, *, split: str, worker: int) -> TransformedEnv:
 
     e = cfg.env
     mcfg = policy_model_config(cfg)
+    grpo = cfg.algo.advantage == "grpo" and split == "train"
     return make_libero_env(
         e.task_suite,
         e.task_id,
@@ -118,6 +119,9 @@ def _libero_env(cfg: RLConfig, *, split: str, worker: int) -> TransformedEnv:
         seed=cfg.run.seed * 1000 + worker + (10**6 if split == "eval" else 0),
         render_mode=e.render_mode,
         wrist_every=cfg.algo.num_exec_steps or mcfg.chunk_size,  # the policy sees only decision frames
+        # GRPO groups: each drawn training init state is replayed grpo_size times, one group id each
+        group_repeats=cfg.algo.grpo_size if grpo else None,
+        group_id_offset=worker * 10**6,
         transforms=[inner_step_counter(), *decision_transforms(cfg)],
     )
 

@@ -314,6 +314,50 @@ class TestAdvantages:
         adv = out["advantage"].squeeze(-1)
         assert torch.allclose(adv.abs(), torch.full_like(adv, 0.7071), atol=1e-4)
 
+    def test_group_advantage_joins_episodes_cut_by_the_batch_end(self):
+        """Two batches of one env row, group size 2: episode A ends in batch 1, episode B runs from
+        the end of batch 1 into batch 2. With ``tails`` B completes the group (its 3 steps in order);
+        without, B's head is lost and its rest dropped (it began before batch 2)."""
+
+        def batch(steps, rew, done):
+            return TensorDict(
+                {
+                    "group_id": torch.full((1, len(steps), 1), 7),
+                    "decision_count": torch.tensor(steps)[None, :, None],
+                    "next": {
+                        "reward": torch.tensor(rew)[None, :, None],
+                        "done": torch.tensor(done)[None, :, None],
+                    },
+                },
+                [1, len(steps)],
+            )
+
+        first = batch([0, 1, 0], [0.0, 1.0, 0.0], [False, True, False])
+        second = batch([1, 2, 0], [0.0, 0.0, 0.0], [False, True, False])
+        for tails, expect in (({}, 2 + 3), (None, None)):
+            mc = MCAdvantage(grpo_size=2, prompt_key="group_id", trajectory_return="sum")
+            assert group_advantage(first, mc, step_key="decision_count", tails=tails) is None
+            out = group_advantage(second, mc, step_key="decision_count", tails=tails)
+            if expect is None:
+                assert out is None
+                continue
+            assert out.shape[0] == expect
+            assert out["decision_count"].flatten().tolist() == [0, 1, 0, 1, 2]
+            adv = out["advantage"].flatten()
+            assert adv[:2].gt(0).all() and adv[2:].lt(0).all()  # A succeeded, B failed
+            assert tails[0]["decision_count"].flatten().tolist() == [0]  # the next episode's first step waits
+
+    def test_group_advantage_mixed_only_drops_uniform_groups(self):
+        gid = torch.tensor([[1, 1, 1, 1]])[..., None]
+        rew = torch.zeros(1, 4, 1)
+        done = torch.tensor([[False, True, False, True]])[..., None]
+        batch = TensorDict({"group_id": gid, "next": {"reward": rew, "done": done}}, [1, 4])
+        mc = MCAdvantage(
+            grpo_size=2, prompt_key="group_id", trajectory_return="sum", keep_return_bounds=(0.0, 1.0)
+        )
+        assert group_advantage(batch, mc) is None
+        assert mc.get_stats()["dropped_groups"] == 1
+
 
 def _bandit_greedy_success(ca, cond, target) -> float:
     chunk = ca.sample(cond, deterministic=True, seed=123)["chunk"]

@@ -97,3 +97,38 @@ def test_libero_episode_limit_counts_decisions_not_frames(tiny_checkpoint):
     greedy = policy.with_actor(ChainActor(policy.actor).greedy())
     result = evaluate(cfg, greedy)  # offline evaluation's protocol on held-out state 0
     assert result["n"] == 1 and result == evaluate(cfg, greedy)
+
+
+@pytest.mark.libero
+def test_libero_grpo_groups_replay_one_training_init_state(tiny_checkpoint):
+    """``algo.advantage=grpo``: the training env replays each drawn init state ``grpo_size`` times
+    under one ``group_id`` (worker 1 numbers from 10**6); the held-out env has no groups."""
+    over = {
+        "model.init_from": str(tiny_checkpoint),
+        "algo.advantage": "grpo",
+        "algo.grpo_size": 2,
+        "env.max_decisions": 1,
+        "algo.num_exec_steps": 2,
+        "env.eval_init_states": 2,
+    }
+    cfg = rl_config("libero", **over)
+    policy = build_policy(cfg)
+    actor = executed_prefix(policy.with_actor(ChainActor(policy.actor)), cfg)
+    env = make_env_factory(cfg, split="train", worker=1)()
+    try:
+        groups, states, start_state = [], [], []
+        for _ in range(4):  # 4 one-decision episodes = 2 groups
+            roll = env.rollout(1, actor, break_when_any_done=True)
+            groups.append(int(roll["next", "group_id"].item()))
+            states.append(env.base_env._current_init_state_index)
+            start_state.append(roll["observation", "state"][0].clone())
+        eval_env = make_env_factory(cfg, split="eval")()
+        try:
+            assert "group_id" not in eval_env.reset().keys()
+        finally:
+            eval_env.close()
+    finally:
+        env.close()
+    assert groups == [10**6, 10**6, 10**6 + 1, 10**6 + 1]
+    assert states[0] == states[1] and states[2] == states[3]
+    assert torch.allclose(start_state[0], start_state[1]) and torch.allclose(start_state[2], start_state[3])
