@@ -203,6 +203,8 @@ class EvalConfig:
     """Iterations between evaluations."""
     train_episodes: int = 0
     """Also evaluate on training init states (0: use the rollout success)."""
+    num_videos: int = 0
+    """LIBERO: MP4s of the first held-out episodes of the before and after evaluations (seed 0)."""
     num_envs: int = 1
     """LIBERO: parallel envs of the greedy evaluation (the toy env is batched anyway)."""
 

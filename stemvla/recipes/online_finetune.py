@@ -121,7 +121,7 @@ def train(cfg: RLConfig, *, log_fn: Callable[[dict], None] | None = None) -> dic
     if cfg.run.resume:
         it, history = restore_checkpoint(run_dir, cfg, learner, device)
     if "before" not in history:
-        history["before"] = evaluate(cfg, greedy_policy)
+        history["before"] = evaluate(cfg, greedy_policy, video_dir=run_dir / "videos" / "before")
         if cfg.eval.train_episodes:
             history["before_train"] = evaluate(
                 cfg, greedy_policy, split="train", episodes=cfg.eval.train_episodes
@@ -216,7 +216,7 @@ def train(cfg: RLConfig, *, log_fn: Callable[[dict], None] | None = None) -> dic
             f"run.run_name={run_dir.name} run.out_dir={cfg.run.out_dir}",
             stopped_by,
         )
-    history["after"] = evaluate(cfg, greedy_policy)
+    history["after"] = evaluate(cfg, greedy_policy, video_dir=run_dir / "videos" / "after")
     if cfg.eval.train_episodes:
         history["after_train"] = evaluate(cfg, greedy_policy, split="train", episodes=cfg.eval.train_episodes)
     metrics.log({f"eval/{k}": v for k, v in history["after"].items()}, it)

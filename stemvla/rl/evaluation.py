@@ -11,6 +11,8 @@ Example:
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import torch
 from tensordict import TensorDictBase
 from torch import nn
@@ -46,7 +48,14 @@ def first_episode_success(rollout: TensorDictBase) -> torch.Tensor:
 
 
 @torch.no_grad()
-def evaluate(cfg: RLConfig, policy: nn.Module, *, split: str = "eval", episodes: int | None = None) -> dict:
+def evaluate(
+    cfg: RLConfig,
+    policy: nn.Module,
+    *,
+    split: str = "eval",
+    episodes: int | None = None,
+    video_dir: Path | None = None,
+) -> dict:
     """Greedy success on ``split`` (held-out by default): ``{"success", "n", "successes", "ci95", "outcomes"}``.
 
     ``outcomes`` is one ``"0"``/``"1"`` character per episode in a fixed order (seed-major), so two
@@ -58,7 +67,8 @@ def evaluate(cfg: RLConfig, policy: nn.Module, *, split: str = "eval", episodes:
     every call, so before/after numbers are paired). LIBERO runs offline evaluation's protocol
     (:func:`stemvla.evaluation.rollout_task`: ``cycle`` over the split's init states from its
     first, replanning every ``algo.num_exec_steps`` steps, ``eval.num_envs`` parallel envs, seeded by
-    ``run.seed``), so the numbers compare with ``python -m stemvla.recipes.evaluate`` on those states.
+    ``run.seed``), so the numbers compare with ``python -m stemvla.recipes.evaluate`` on those states;
+    with ``video_dir`` the first ``eval.num_videos`` episodes of seed 0 are written there as MP4s.
 
     Example:
         >>> import warnings
@@ -96,7 +106,9 @@ def evaluate(cfg: RLConfig, policy: nn.Module, *, split: str = "eval", episodes:
         else:
             with torch.random.fork_rng():
                 succ = [
-                    r.success for s in range(seeds) for r in _libero_episodes(cfg, policy, split, per_seed, s)
+                    r.success
+                    for s in range(seeds)
+                    for r in _libero_episodes(cfg, policy, split, per_seed, s, video_dir if s == 0 else None)
                 ]
     finally:
         policy.train(was_training)
@@ -138,7 +150,9 @@ def check_libero_episodes(cfg: RLConfig, split: str, n: int) -> list[int]:
     return ids
 
 
-def _libero_episodes(cfg: RLConfig, policy: nn.Module, split: str, n: int, seed_index: int = 0) -> list:
+def _libero_episodes(
+    cfg: RLConfig, policy: nn.Module, split: str, n: int, seed_index: int = 0, video_dir: Path | None = None
+) -> list:
     from stemvla.configs.train import EvalConfig as Protocol
     from stemvla.evaluation import rollout_task
 
@@ -155,6 +169,6 @@ def _libero_episodes(cfg: RLConfig, policy: nn.Module, split: str, n: int, seed_
         replan_every=cfg.algo.num_exec_steps or policy.config.chunk_size,
         num_envs=cfg.eval.num_envs,
         seed=cfg.run.seed + 7919 * seed_index,  # seed 0 is the run's own: earlier numbers stay comparable
-        num_videos=0,
+        num_videos=cfg.eval.num_videos if video_dir is not None else 0,
     )
-    return rollout_task(policy, protocol, e.task_id, progress=False)
+    return rollout_task(policy, protocol, e.task_id, video_dir=video_dir, progress=False)

@@ -70,7 +70,7 @@ def test_a_decision_runs_the_executed_prefix_and_the_limit_counts_decisions():
 
 
 @pytest.mark.libero
-def test_libero_episode_limit_counts_decisions_not_frames(tiny_checkpoint):
+def test_libero_episode_limit_counts_decisions_not_frames(tiny_checkpoint, tmp_path):
     """LIBERO's frame history keeps its own per-step ``step_count``: the decision limit must not
     read it (it did, and ``max_decisions=35`` ended episodes after 35 simulator steps)."""
     over = {
@@ -96,7 +96,9 @@ def test_libero_episode_limit_counts_decisions_not_frames(tiny_checkpoint):
     assert roll["next", "done"].flatten().tolist() == [False, False, True]
     greedy = policy.with_actor(ChainActor(policy.actor).greedy())
     result = evaluate(cfg, greedy)  # offline evaluation's protocol on held-out state 0
-    assert result["n"] == 1 and result == evaluate(cfg, greedy)
+    filmed = rl_config(cfg, **{"eval.num_videos": 1})
+    assert result["n"] == 1 and result == evaluate(filmed, greedy, video_dir=tmp_path / "videos")
+    assert len(list((tmp_path / "videos").glob("*.mp4"))) == 1  # filming leaves the episode as it was
 
 
 @pytest.mark.libero
