@@ -12,16 +12,19 @@ Profiles (``--profile``), each a set of recipe overrides (more can follow as ``k
   workers, 20 held-out init states; about an hour);
 - ``cpu-paired``: the protocol of a 3-hour CPU run: 20 held-out init states x 5 evaluation seeds
   = 100 paired episodes before and after (exact McNemar test in the table), 150 iterations;
+- ``cpu-grpo``: the same protocol with GRPO instead of PPO+GAE (groups of 4 episodes from one
+  training init state, only groups with both outcomes trained on, no critic), 50 iterations, two
+  videos of the before and after evaluations;
 - ``gpu``: a longer run for a machine with a GPU and ~16 cores (learner and policy inference on
   ``cuda``, 14 simulator workers, 200 iterations, evaluation every 25). Untested: no GPU was
   available when it was written.
 
 Usage:
-    python bench/rl_libero.py --init-from runs/offline_bc/default [--profile cpu|cpu-paired|gpu] [key=value ...]
+    python bench/rl_libero.py --init-from runs/offline_bc/default [--profile cpu|cpu-paired|cpu-grpo|gpu] [key=value ...]
 
 Example:
     >>> sorted(PROFILES)
-    ['cpu', 'cpu-paired', 'gpu']
+    ['cpu', 'cpu-grpo', 'cpu-paired', 'gpu']
     >>> PROFILES["gpu"]["run.device"]
     'cuda'
 """
@@ -51,6 +54,18 @@ PROFILES: dict[str, dict[str, Any]] = {
         "train.iterations": 150,
         "train.save_every": 5,
         "eval.every": 0,
+    },
+    "cpu-grpo": {  # cpu-paired's protocol, critic-free: groups of 4 episodes on one training init state
+        **_COMMON,
+        "eval.seeds": 5,
+        "eval.every": 0,
+        "eval.num_videos": 2,
+        "algo.advantage": "grpo",
+        "algo.grpo_size": 4,
+        "algo.grpo_mixed_only": True,
+        "train.critic_warmup": 0,
+        "train.iterations": 50,
+        "train.save_every": 5,
     },
     "gpu": {
         **_COMMON,
