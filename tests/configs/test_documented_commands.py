@@ -19,7 +19,12 @@ BEFORE = json.loads((Path(__file__).parent / "documented_commands.json").read_te
 # fields added after the snapshot, with their defaults: a documented command must give exactly these
 ADDED_SINCE = {
     "offline_bc": {("data", "lerobot_key_map"): "", ("eval", "video_size"): 256, ("eval", "device"): "auto"},
-    "online_finetune": {("eval", "seeds"): 1, ("algo", "kl_coeff"): 0.0},
+    "online_finetune": {
+        ("eval", "seeds"): 1,
+        ("algo", "kl_coeff"): 0.0,
+        ("algo", "grpo_mixed_only"): False,
+        ("eval", "num_videos"): 0,
+    },
     "evaluate": {("video_size",): 256, ("device",): "auto"},
     "generate_demos": {},
 }
