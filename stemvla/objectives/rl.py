@@ -133,6 +133,13 @@ def add_values(
     return td
 
 
+def _continues(tail: TensorDictBase, row: TensorDictBase, step_key: NestedKey) -> bool:
+    """Whether ``row`` is the next part of the episode that ``tail`` cut off (by the step counter)."""
+    if step_key not in tail.keys(include_nested=True):
+        return True
+    return int(row.get(step_key)[0].reshape(-1)[0]) == int(tail.get(step_key)[-1].reshape(-1)[0]) + 1
+
+
 def group_advantage(
     batch: TensorDictBase,
     mc_advantage: nn.Module,
@@ -147,7 +154,8 @@ def group_advantage(
     are dropped, and so are heads that started in an earlier batch (``step_key`` > 0 at their first
     step, if present). With a ``tails`` dict (kept by the caller between batches) row ``i``'s unfinished
     tail waits in ``tails[i]`` and is joined to the start of row ``i`` of the next batch, so episodes
-    longer than a batch are not lost (LIBERO: an episode is about one batch long).
+    longer than a batch are not lost (LIBERO: an episode is about one batch long); a tail whose
+    ``step_key`` the next row does not continue (its env was rebuilt or reset) is dropped.
 
     Example:
         >>> import torch
@@ -167,8 +175,8 @@ def group_advantage(
     out = []
     for i in range(rows.shape[0]):
         row, row_done = rows[i], done[i]
-        if tails is not None and i in tails:
-            head = tails.pop(i)
+        head = tails.pop(i, None) if tails is not None else None
+        if head is not None and _continues(head, row, step_key):
             row = torch.cat([head, row], 0)
             row_done = torch.cat([head.get(done_key).reshape(head.shape[0], -1).any(-1), row_done], 0)
         ends = torch.nonzero(row_done).flatten().tolist()

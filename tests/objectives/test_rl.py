@@ -346,6 +346,13 @@ class TestAdvantages:
             adv = out["advantage"].flatten()
             assert adv[:2].gt(0).all() and adv[2:].lt(0).all()  # A succeeded, B failed
             assert tails[0]["decision_count"].flatten().tolist() == [0]  # the next episode's first step waits
+        # a row that does not continue the waiting tail (its env restarted) leaves the tail out
+        mc = MCAdvantage(grpo_size=2, prompt_key="group_id", trajectory_return="sum")
+        tails = {}
+        group_advantage(first, mc, step_key="decision_count", tails=tails)
+        restarted = batch([0, 1, 0], [0.0, 0.0, 0.0], [False, True, False])
+        out = group_advantage(restarted, mc, step_key="decision_count", tails=tails)
+        assert out["decision_count"].flatten().tolist() == [0, 1, 0, 1]  # A, then the fresh episode
 
     def test_group_advantage_mixed_only_drops_uniform_groups(self):
         gid = torch.tensor([[1, 1, 1, 1]])[..., None]
