@@ -46,26 +46,18 @@ _COMMON: dict[str, Any] = {
     "eval.episodes": 20,
     "train.critic_warmup": 2,
 }
+_PAIRED: dict[str, Any] = {**_COMMON, "eval.seeds": 5, "eval.every": 0, "train.save_every": 5}
 PROFILES: dict[str, dict[str, Any]] = {
     "cpu": {**_COMMON, "train.iterations": 16, "train.save_every": 4, "eval.every": 0},
-    "cpu-paired": {
-        **_COMMON,
-        "eval.seeds": 5,
-        "train.iterations": 150,
-        "train.save_every": 5,
-        "eval.every": 0,
-    },
-    "cpu-grpo": {  # cpu-paired's protocol, critic-free: groups of 4 episodes on one training init state
-        **_COMMON,
-        "eval.seeds": 5,
-        "eval.every": 0,
+    "cpu-paired": {**_PAIRED, "train.iterations": 150},
+    "cpu-grpo": {  # critic-free: groups of 4 episodes on one training init state, mixed groups only
+        **_PAIRED,
         "eval.num_videos": 2,
         "algo.advantage": "grpo",
         "algo.grpo_size": 4,
         "algo.grpo_mixed_only": True,
         "train.critic_warmup": 0,
         "train.iterations": 50,
-        "train.save_every": 5,
     },
     "gpu": {
         **_COMMON,
