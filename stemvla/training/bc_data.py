@@ -52,6 +52,19 @@ def demo_dir(cfg: TrainConfig, image_size: int) -> Path:
     return Path(d.cache_dir).expanduser() / "demos" / f"{d.suite}-n{d.num_demos}-{image_size}px{suffix}"
 
 
+def short_demo_files(files: list[Path], num_demos: int) -> list[Path]:
+    """The files that are missing or hold fewer than ``num_demos`` demos (a copied or older file is
+    extended by the generator, not trained on as if it were complete).
+
+    Example:
+        >>> short_demo_files([Path("/nonexistent_demo.hdf5")], 20)
+        [PosixPath('/nonexistent_demo.hdf5')]
+    """
+    from stemvla.data.hdf5_writer import count_demos
+
+    return [f for f in files if (count_demos(f) or 0) < num_demos]
+
+
 def generate_demos(cfg: TrainConfig, image_size: int, *, progress: bool = True) -> list[Path]:
     """Run ``stemvla.recipes.generate_demos`` (it skips finished tasks: a second run reuses the cache)."""
     from stemvla.envs.libero import task_names
@@ -59,7 +72,7 @@ def generate_demos(cfg: TrainConfig, image_size: int, *, progress: bool = True) 
     out = demo_dir(cfg, image_size)
     names = task_names(cfg.data.suite)
     files = [out / f"{names[t]}_demo.hdf5" for t in cfg.data.tasks]
-    if all(f.is_file() for f in files):
+    if not short_demo_files(files, cfg.data.num_demos):
         return files
     cmd = [
         sys.executable, "-m", "stemvla.recipes.generate_demos", "--suite", cfg.data.suite,
@@ -71,7 +84,7 @@ def generate_demos(cfg: TrainConfig, image_size: int, *, progress: bool = True) 
         cmd.append("--no-progress")
     print(f"[stemvla] generating demos: {' '.join(cmd[1:])}", flush=True)
     done = subprocess.run(cmd, check=False)
-    missing = [f for f in files if not f.is_file()]
+    missing = short_demo_files(files, cfg.data.num_demos)
     if done.returncode != 0 or missing:
         raise RunError(
             f"demo generation failed (exit {done.returncode}); missing {[str(m) for m in missing]}"

@@ -15,6 +15,7 @@ from stemvla.training.bc_data import (
     make_bc_buffers,
     prepare_data,
     resolve_source,
+    short_demo_files,
     synthetic_source,
 )
 from stemvla.training.bc_step import build_policy
@@ -26,6 +27,18 @@ def test_demo_dir_names_suite_count_size_and_rendering() -> None:
     drop = train_config("default", **{"data.drop_height": "0.02"})
     assert demo_dir(drop, 128).name == "libero_object-n50-128px-lowpoly-noise0.2-drop0.02"
     assert demo_dir(train_config("goal-suite"), 128).name == "libero_goal-n50-128px-lowpoly-noise0.2"
+
+
+def test_a_demo_file_with_fewer_demos_than_asked_is_short(tmp_path: Path) -> None:
+    # a cache directory copied from a smaller count must be extended, not trained on as it is
+    from stemvla.data.hdf5_writer import DemoData, FileAttrs, write_libero_hdf5
+
+    two, one = tmp_path / "two_demo.hdf5", tmp_path / "one_demo.hdf5"
+    write_libero_hdf5(two, [DemoData.dummy(3), DemoData.dummy(4)], FileAttrs.dummy())
+    write_libero_hdf5(one, [DemoData.dummy(3)], FileAttrs.dummy())
+    missing = tmp_path / "missing_demo.hdf5"
+    assert short_demo_files([two, one, missing], 2) == [one, missing]
+    assert short_demo_files([two, one], 1) == []
 
 
 def test_synthetic_source_is_seeded() -> None:
