@@ -184,7 +184,7 @@ class TrainConfig:
     grad_clip: float = 1.0
     """Gradient-norm clip."""
     critic_warmup: int = 2
-    """Iterations that train only the critic."""
+    """Iterations that train only the critic (GAE; GRPO has no critic and ignores it)."""
     target_kl: float | None = None
     """Stop an iteration's epochs early above this approximate KL (none: never)."""
     save_every: int = 10

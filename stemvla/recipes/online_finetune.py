@@ -181,7 +181,7 @@ def train(cfg: RLConfig, *, log_fn: Callable[[dict], None] | None = None) -> dic
                     stats["rollout/groups_dropped"] = float(groups["dropped_groups"])
                 if data is not None:
                     policy.train()
-                    warm = it < t.critic_warmup
+                    warm = opt_critic is not None and it < t.critic_warmup  # GRPO: no critic to warm up
                     stats.update(
                         ppo_update(loss, data, opt_actor, opt_critic, cfg, actor_step=not warm, generator=gen)
                     )

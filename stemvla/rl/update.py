@@ -44,7 +44,8 @@ def ppo_update(
     generator: torch.Generator,
 ) -> dict[str, float]:
     """Minimise ``loss`` (a :class:`~stemvla.objectives.rl.DenoisingPPOLoss`) over ``data`` (flat
-    decisions with advantages); returns the loss outputs averaged over the minibatches, as ``train/*``.
+    decisions with advantages); returns the loss outputs averaged over the minibatches, as ``train/*``,
+    and ``train/actor_step`` (1: the actor was trained, 0: critic warm-up).
 
     Args:
         loss: its outputs are ``loss_objective``, ``loss_entropy``, ``approx_kl`` and, with a critic,
@@ -88,4 +89,6 @@ def ppo_update(
                 break
         if kl_stop:
             break
-    return {f"train/{k}": v / max(count, 1) for k, v in sums.items()}
+    stats = {f"train/{k}": v / max(count, 1) for k, v in sums.items()}
+    stats["train/actor_step"] = float(actor_step)
+    return stats

@@ -167,12 +167,15 @@ class TestToyRun:
 
     def test_grpo_run_with_kl_anchor(self, tmp_path):
         over = {"algo.advantage": "grpo", "algo.grpo_size": 2, "algo.kl_coeff": 0.1, "run.run_name": "g"}
-        cfg = _tiny_cfg(tmp_path, **over, **{"env.toy_envs": 4})
+        more = {"env.toy_envs": 4, "train.iterations": 3, "train.critic_warmup": 2}
+        cfg = _tiny_cfg(tmp_path, **over, **more)
         rows = []
         summary = train(cfg, log_fn=rows.append)
-        assert summary["iterations"] == 2
+        assert summary["iterations"] == 3
         assert any("train/loss_objective" in r for r in rows)  # some group completed and was trained on
         assert not any("train/loss_critic" in r for r in rows)  # critic-free
+        # no critic, so train.critic_warmup=2 holds nothing back: the actor trains from the first update
+        assert all(r["train/actor_step"] == 1.0 for r in rows if "train/loss_objective" in r)
         assert any("train/loss_kl_ref" in r and r["train/kl_ref"] >= 0 for r in rows)
 
     @pytest.mark.parametrize(
