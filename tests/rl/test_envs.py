@@ -69,22 +69,23 @@ def test_a_decision_runs_the_executed_prefix_and_the_limit_counts_decisions():
     assert bool(roll["next", "done"][:, 2].all())  # the third decision ends every episode
 
 
+def _libero_sampling_actor(checkpoint, **over):
+    """A LIBERO RL config on the tiny checkpoint (2 held-out init states, 2 executed steps per
+    decision), its policy and the sampling actor the collector runs."""
+    base = {"model.init_from": str(checkpoint), "algo.num_exec_steps": 2, "env.eval_init_states": 2}
+    cfg = rl_config("libero", **{**base, **over})
+    policy = build_policy(cfg)
+    return cfg, policy, executed_prefix(policy.with_actor(ChainActor(policy.actor)), cfg)
+
+
 @pytest.mark.libero
 def test_libero_episode_limit_counts_decisions_not_frames(tiny_checkpoint, tmp_path):
     """LIBERO's frame history keeps its own per-step ``step_count``: the decision limit must not
     read it (it did, and ``max_decisions=35`` ended episodes after 35 simulator steps)."""
-    over = {
-        "model.init_from": str(tiny_checkpoint),
-        "env.max_decisions": 3,
-        "env.max_env_steps": 40,
-        "algo.num_exec_steps": 2,
-        "env.eval_init_states": 2,
-        "eval.episodes": 1,
-        "eval.num_envs": 1,
-    }
-    cfg = rl_config("libero", **over)
-    policy = build_policy(cfg)
-    actor = executed_prefix(policy.with_actor(ChainActor(policy.actor)), cfg)
+    cfg, policy, actor = _libero_sampling_actor(
+        tiny_checkpoint,
+        **{"env.max_decisions": 3, "env.max_env_steps": 40, "eval.episodes": 1, "eval.num_envs": 1},
+    )
     env = make_env_factory(cfg, split="train")()
     try:
         roll = env.rollout(5, actor, break_when_any_done=True)
@@ -105,17 +106,9 @@ def test_libero_episode_limit_counts_decisions_not_frames(tiny_checkpoint, tmp_p
 def test_libero_grpo_groups_replay_one_training_init_state(tiny_checkpoint):
     """``algo.advantage=grpo``: the training env replays each drawn init state ``grpo_size`` times
     under one ``group_id`` (worker 1 numbers from 10**6); the held-out env has no groups."""
-    over = {
-        "model.init_from": str(tiny_checkpoint),
-        "algo.advantage": "grpo",
-        "algo.grpo_size": 2,
-        "env.max_decisions": 1,
-        "algo.num_exec_steps": 2,
-        "env.eval_init_states": 2,
-    }
-    cfg = rl_config("libero", **over)
-    policy = build_policy(cfg)
-    actor = executed_prefix(policy.with_actor(ChainActor(policy.actor)), cfg)
+    cfg, _, actor = _libero_sampling_actor(
+        tiny_checkpoint, **{"algo.advantage": "grpo", "algo.grpo_size": 2, "env.max_decisions": 1}
+    )
     env = make_env_factory(cfg, split="train", worker=1)()
     try:
         groups, states, start_state = [], [], []
