@@ -6,9 +6,9 @@ instruction following and LIBERO-PRO robustness.
 periodic evaluations) and prints four markdown tables. A results file says which suite, policy
 variant (actor, 4D history, FSGWP), training seed and protocol (instruction mode, perturbation) it
 measured; runs of the same cell (seeds) are pooled: their successes and episodes add up, and the
-cell shows the pooled rate, its 95% Wilson interval and how many runs it holds. Evaluations of one
-actor with different sampler settings (``actor.timestep_spacing=trailing``, fewer steps) get rows of
-their own, labelled by the settings that differ. Cells nobody measured stay empty: nothing is filled
+cell shows the pooled rate, its 95% Wilson interval and how many runs it holds. Policies of one
+actor trained on different budgets (demos per task, steps) or sampled with different settings
+(``actor.timestep_spacing=trailing``, fewer steps) get rows of their own, labelled by what differs. Cells nobody measured stay empty: nothing is filled
 in from the paper, whose numbers get their own row.
 
 Example:
@@ -103,6 +103,7 @@ class Result:
     instruction: str = field(init=False)
     perturbation: str = field(init=False)
     sampler: dict[str, str] = field(init=False)
+    training: dict[str, str] = field(init=False)
 
     def __post_init__(self) -> None:
         s, p = self.summary, self.summary.get("protocol", {})
@@ -110,6 +111,7 @@ class Result:
         self.suite = str(s["suite"])
         self.actor = str(policy.get("actor", "?"))
         self.sampler = {k: str(v) for k, v in s.get("actor", {}).items() if k != "class"}
+        self.training = _training_from_run(self.path)
         history, fsgwp = policy.get("use_history"), policy.get("use_fsgwp")
         self.variant = {
             (True, True): "intact",
@@ -146,6 +148,26 @@ def _policy_from_run(results_file: Path) -> dict[str, Any]:
     return {}
 
 
+def _training_from_run(results_file: Path) -> dict[str, str]:
+    """The training budget of the policy a results file measured, e.g. ``{"demos": "20 demos",
+    "steps": "5000 steps"}`` (demos per task):
+    from ``<run>.config.json`` beside a ``<run>.eval-*.json`` copy (docs/results), else from the
+    ``config.json`` of the run directory above it; ``{}`` when neither is there."""
+    name = results_file.name
+    configs = [results_file.with_name(name.split(".eval")[0] + ".config.json")] if ".eval" in name else []
+    configs += [parent / "config.json" for parent in results_file.parents]
+    for config in configs:
+        if config.is_file():
+            train = json.loads(config.read_text()).get("train", {})
+            data, optim = train.get("data", {}), train.get("optim", {})
+            steps = optim.get("max_steps")
+            return {
+                "demos": f"{data.get('num_demos', '?')} demos",
+                "steps": f"{steps} steps" if steps else f"{optim.get('epochs', '?')} epochs",
+            }
+    return {}
+
+
 def find_results(paths: Iterable[str | Path]) -> list[Result]:
     """Every ``results.json`` (or ``*.eval.json``, ``*.eval-<part>.json``) under ``paths`` (files or directories), periodic
     evaluations excluded."""
@@ -176,21 +198,30 @@ def find_results(paths: Iterable[str | Path]) -> list[Result]:
             raise RunError(f"report: {path} is not an evaluation results file ({exc!r})") from exc
     if not results:
         raise RunError(f"report: no results.json under {[str(p) for p in paths]}")
-    _label_samplers(results)
+    _label_settings(results)
     return results
 
 
-def _label_samplers(results: list[Result]) -> None:
-    """Append to each actor name the sampler settings that differ between that actor's results, so
-    that one checkpoint sampled two ways makes two rows instead of one pooled cell."""
+def _label_settings(results: list[Result]) -> None:
+    """Append to each actor name the training budget (demos per task, steps) and the sampler
+    settings that differ between that actor's results, so that policies trained on different
+    budgets, or one checkpoint sampled two ways, make rows of their own instead of one pooled cell
+    (seeds still pool)."""
     by_actor: dict[str, list[Result]] = {}
     for r in results:
         by_actor.setdefault(r.actor, []).append(r)
     for group in by_actor.values():
+        label = {id(r): "" for r in group}
+        for key in ("demos", "steps"):
+            if len({r.training.get(key, f"? {key}") for r in group}) > 1:
+                for r in group:
+                    label[id(r)] += f", {r.training.get(key, f'? {key}')}"
         keys = sorted({k for r in group for k in r.sampler})
-        varying = [k for k in keys if len({r.sampler.get(k, "?") for r in group}) > 1]
+        for k in (k for k in keys if len({r.sampler.get(k, "?") for r in group}) > 1):
+            for r in group:
+                label[id(r)] += f", {k}={r.sampler.get(k, '?')}"
         for r in group:
-            r.actor += "".join(f", {k}={r.sampler.get(k, '?')}" for k in varying)
+            r.actor += label[id(r)]
 
 
 def _table(header: list[str], rows: list[list[str]]) -> str:

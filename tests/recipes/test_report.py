@@ -128,3 +128,25 @@ def test_one_checkpoint_sampled_two_ways_makes_two_rows(tmp_path: Path) -> None:
     table = report.suite_table(results)
     assert "| StemVLA (dit, timestep_spacing=leading) |  | 35.0% [26.4, 44.7] (2 runs) |" in table
     assert "| StemVLA (dit, timestep_spacing=trailing) |  | 47.0% [37.5, 56.7] |" in table
+
+
+def test_policies_trained_on_other_budgets_make_rows_of_their_own(tmp_path: Path) -> None:
+    def budget(demos: int, steps: int) -> str:
+        return json.dumps({"train": {"data": {"num_demos": demos}, "optim": {"max_steps": steps}}})
+
+    # a docs/results copy (<run>.eval-<part>.json beside <run>.config.json) and two run directories
+    # with the same budget and other seeds
+    _write(tmp_path / "spatial20.eval-0-4.json", "libero_spatial", 20, 50, actor="flow")
+    (tmp_path / "spatial20.config.json").write_text(budget(20, 5000))
+    for seed, wins in ((0, 29), (1, 31)):
+        _write(
+            tmp_path / f"spatial50-s{seed}" / "eval" / "results.json",
+            "libero_spatial",
+            wins,
+            50,
+            actor="flow",
+        )
+        (tmp_path / f"spatial50-s{seed}" / "config.json").write_text(budget(50, 5000))
+    table = report.suite_table(report.find_results([tmp_path]))
+    assert "| StemVLA (flow, 20 demos) | 40.0% [27.6, 53.8] |" in table
+    assert "| StemVLA (flow, 50 demos) | 60.0% [50.2, 69.1] (2 runs) |" in table
