@@ -19,7 +19,7 @@ Example:
     >>> data = TensorDict(x=torch.ones(4), batch_size=[4])
     >>> stats = ppo_update(loss, data, opt, None, cfg, actor_step=True, generator=torch.Generator())
     >>> sorted(stats), float(loss.w) < 1
-    (['train/approx_kl', 'train/loss_entropy', 'train/loss_objective'], True)
+    (['train/actor_step', 'train/approx_kl', 'train/loss_entropy', 'train/loss_objective'], True)
 """
 
 from __future__ import annotations
