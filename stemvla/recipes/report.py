@@ -107,11 +107,12 @@ class Result:
 
     def __post_init__(self) -> None:
         s, p = self.summary, self.summary.get("protocol", {})
-        policy = s.get("policy") or _policy_from_run(self.path)
+        config = _run_config(self.path)  # read once: the variant (old files) and the training budget
+        policy = s.get("policy") or _policy_from_run(config)
         self.suite = str(s["suite"])
         self.actor = str(policy.get("actor", "?"))
         self.sampler = {k: str(v) for k, v in s.get("actor", {}).items() if k != "class"}
-        self.training = _training_from_run(self.path)
+        self.training = _training_from_run(config)
         history, fsgwp = policy.get("use_history"), policy.get("use_fsgwp")
         self.variant = {
             (True, True): "intact",
@@ -131,41 +132,45 @@ class Result:
         )
 
 
-def _policy_from_run(results_file: Path) -> dict[str, Any]:
-    """The policy variant of a results file that does not record it (written before ``evaluate``
-    did): from the ``config.json`` of the run directory above it, else unknown."""
-    for parent in results_file.parents:
-        config = parent / "config.json"
-        if config.is_file():
-            model = json.loads(config.read_text()).get("model", {})
-            actor = model.get("actor", {})
-            kind = actor.get("kind") if isinstance(actor, dict) else None
-            return {
-                "actor": kind or "?",
-                "use_history": model.get("use_history"),
-                "use_fsgwp": model.get("use_fsgwp"),
-            }
-    return {}
-
-
-def _training_from_run(results_file: Path) -> dict[str, str]:
-    """The training budget of the policy a results file measured, e.g. ``{"demos": "20 demos",
-    "steps": "5000 steps"}`` (demos per task):
-    from ``<run>.config.json`` beside a ``<run>.eval-*.json`` copy (docs/results), else from the
-    ``config.json`` of the run directory above it; ``{}`` when neither is there."""
+def _run_config(results_file: Path) -> dict[str, Any]:
+    """The config of the run a results file measured: ``<run>.config.json`` beside a
+    ``<run>.eval-*.json`` copy (docs/results), else the run directory's ``config.json`` above it;
+    ``{}`` when neither is there."""
     name = results_file.name
     configs = [results_file.with_name(name.split(".eval")[0] + ".config.json")] if ".eval" in name else []
     configs += [parent / "config.json" for parent in results_file.parents]
     for config in configs:
         if config.is_file():
-            train = json.loads(config.read_text()).get("train", {})
-            data, optim = train.get("data", {}), train.get("optim", {})
-            steps = optim.get("max_steps")
-            return {
-                "demos": f"{data.get('num_demos', '?')} demos",
-                "steps": f"{steps} steps" if steps else f"{optim.get('epochs', '?')} epochs",
-            }
+            return json.loads(config.read_text())
     return {}
+
+
+def _policy_from_run(config: dict[str, Any]) -> dict[str, Any]:
+    """The policy variant of a results file that does not record it (written before ``evaluate``
+    did): from its run's config, else unknown."""
+    if not config:
+        return {}
+    model = config.get("model", {})
+    actor = model.get("actor", {})
+    kind = actor.get("kind") if isinstance(actor, dict) else None
+    return {
+        "actor": kind or "?",
+        "use_history": model.get("use_history"),
+        "use_fsgwp": model.get("use_fsgwp"),
+    }
+
+
+def _training_from_run(config: dict[str, Any]) -> dict[str, str]:
+    """The training budget in a run's config, e.g. ``{"demos": "20 demos", "steps": "5000 steps"}``
+    (demos per task); ``{}`` without a config."""
+    if "train" not in config:
+        return {}
+    data, optim = config["train"].get("data", {}), config["train"].get("optim", {})
+    steps = optim.get("max_steps")
+    return {
+        "demos": f"{data.get('num_demos', '?')} demos",
+        "steps": f"{steps} steps" if steps else f"{optim.get('epochs', '?')} epochs",
+    }
 
 
 def find_results(paths: Iterable[str | Path]) -> list[Result]:
