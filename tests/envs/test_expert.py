@@ -356,15 +356,40 @@ def test_plate_is_dragged_into_the_region_in_front_of_the_stove():
 
 
 @pytest.mark.libero
-def test_unsupported_hinged_door_close_raises_naming_it():
-    """LIBERO-10 task 9 closes the microwave's hinged door, which is not done: ``reset`` raises at once,
-    naming it, instead of failing halfway through the episode."""
+def test_microwave_door_is_pushed_shut_along_its_arc():
+    """LIBERO-90 task 33 (close the microwave), init states 0 and 1 under DART noise 0.2: the closed
+    fingertips push the hinged door's outer face along its arc until LIBERO's own check holds."""
+    from stemvla.envs.expert import load_init_states, make_expert_env, run_expert_episode
+
+    env = make_expert_env("libero_90", 33)
+    try:
+        results = [
+            run_expert_episode(
+                env,
+                load_init_states("libero_90", 33)[i],
+                SUITE_MAX_STEPS["libero_90"],
+                action_noise=0.2,
+                noise_seed=i,
+            )  # fmt: skip
+            for i in (0, 1)
+        ]
+    finally:
+        env.close()
+    for r in results:
+        assert r.success, f"phases {sorted(set(r.phases))}"
+        assert "push" in r.phases and len(r.actions) < 150
+
+
+@pytest.mark.libero
+def test_object_into_a_covered_cavity_raises_naming_it():
+    """LIBERO-10 task 9 puts the mug into the microwave, under its ceiling, where the top-down carry cannot
+    go: ``reset`` raises at once, naming the region, instead of leaving the mug on the microwave's top."""
     from stemvla.envs.expert import ScriptedExpert, load_init_states, make_expert_env, settle
 
     env = make_expert_env("libero_10", 9)
     try:
         settle(env, load_init_states("libero_10", 9)[0])
-        with pytest.raises(NotImplementedError, match="close 'microwave_1'"):
+        with pytest.raises(NotImplementedError, match="'microwave_1_heating_region' \\(under a ceiling"):
             ScriptedExpert(env).reset()
     finally:
         env.close()

@@ -21,6 +21,7 @@ from stemvla.envs.expert.geometry import (
     _collision_geoms,
     _geom_corners,
     _mat_to_axis_angle,
+    _subtree_bodies,
     _yaw_for_closing_axis,
 )
 from stemvla.envs.expert.goals import JointGoal, PlaceGoal
@@ -36,6 +37,10 @@ _HANDLE_SLIP = 0.03
 # The open fingers go in around a handle only once the eef is this close to the line it comes in on:
 # further off, a finger lands on the bar.
 _REACH_LINE_TOL = 0.01
+# A hinged door is pushed this far out along its width (the handle sits near the free edge), the target
+# turned this much further along the door's arc than the door is.
+_DOOR_PUSH_AT = 0.6
+_DOOR_LEAD = 0.15
 
 
 @dataclass
@@ -106,6 +111,8 @@ class _ArticulationMixin:
         pitched toward the drawer (``_CLOSE_PITCH``), until the joint passes 0."""
         model, data = self._model, self._data
         j = self._joint_of(goal.target)
+        if model.jnt_type[j] == 3:  # mjJNT_HINGE
+            return self._plan_close_door(goal)
         if model.jnt_type[j] != 2:  # mjJNT_SLIDE
             raise NotImplementedError(f"scripted expert: closing {goal.target!r} (not a drawer) is not done")
         q0 = self._qpos(j)
@@ -137,6 +144,53 @@ class _ArticulationMixin:
 
         yaw = _yaw_for_closing_axis(np.array([-push[1], push[0]]), self._eef_yaw())
         return _PushPlan(start, target, closed, yaw, lambda: yaw, rot=rot, back_off=back_off)
+
+    def _plan_close_door(self, goal: JointGoal) -> _PushPlan:
+        """Close a hinged door (a vertical hinge: the microwave) by pushing its outer face with the closed
+        fingertips, the hand top-down, at ``_DOOR_PUSH_AT`` of the door's width from the hinge. The push
+        follows the door's arc: the target is the contact point turned ``_DOOR_LEAD`` further on, and the
+        hand's yaw turns with the door (fingers side by side along it)."""
+        model, data = self._model, self._data
+        j = self._joint_of(goal.target)
+        anchor, axis = data.xanchor[j].copy(), data.xaxis[j].copy()
+        if abs(axis[2]) < 0.9:
+            raise NotImplementedError(f"scripted expert: {goal.target!r} does not turn about the vertical")
+        q0 = self._qpos(j)
+        closes_up = q0 < 0  # LIBERO's doors are closed at q = 0
+        spin = float(np.sign(axis[2]))  # the door's world yaw per unit of joint
+        turn = spin * (1.0 if closes_up else -1.0)  # the world yaw sign of the closing
+        corners = _geom_corners(
+            model, data, _collision_geoms(model, _subtree_bodies(model, int(model.jnt_bodyid[j])))
+        )
+        rel = corners[..., :2] - anchor[:2]
+        leaf = int(np.argmax(np.ptp(np.linalg.norm(rel, axis=-1), axis=1)))  # the widest geom: the door leaf
+        far = rel[leaf][np.argmax(np.linalg.norm(rel[leaf], axis=1))]
+        width = float(np.linalg.norm(far))
+        along = far / width
+        normal = turn * np.array([-along[1], along[0]])  # where the door's points move as it closes
+        face = float((rel[leaf] @ normal).min())  # the outer face, pushed from outside
+        z = float(0.5 * (corners[leaf, :, 2].max() + corners[leaf, :, 2].min()))
+        contact = along * width * _DOOR_PUSH_AT + normal * (face - 0.012)
+
+        def at(q: float, lead: float = 0.0, out: float = 0.0) -> np.ndarray:
+            c, s = np.cos(spin * (q - q0) + turn * lead), np.sin(spin * (q - q0) + turn * lead)
+            p = np.array([[c, -s], [s, c]]) @ (contact - normal * out)
+            return np.array([anchor[0] + p[0], anchor[1] + p[1], z + _FINGER_BELOW_EEF])
+
+        start = at(q0, out=0.03)
+        done_at = -0.002 if closes_up else 0.002
+        yaw0 = _yaw_for_closing_axis(along, self._eef_yaw())
+
+        def closed() -> bool:
+            return self._qpos(j) > done_at if closes_up else self._qpos(j) < done_at
+
+        def yaw() -> float:
+            return yaw0 + spin * (self._qpos(j) - q0)
+
+        back_off = at(0.0, out=0.06) - at(0.0) + np.array([0.0, 0.0, 0.03])  # off the closed door's face
+        return _PushPlan(
+            start, lambda: at(self._qpos(j), lead=_DOOR_LEAD), closed, yaw0, yaw, back_off=back_off
+        )
 
     def _plan_open(self, goal: JointGoal) -> _PushPlan:
         """Open a drawer (slide joint): grasp its handle bar from the front, the hand level and pointing

@@ -19,7 +19,7 @@ import numpy as np
 from stemvla.envs.expert.articulation import _ArticulationMixin
 from stemvla.envs.expert.config import SETTLE_ACTION, ExpertConfig, Phase
 from stemvla.envs.expert.drag import _DragMixin
-from stemvla.envs.expert.geometry import _collision_geoms, _subtree_bodies
+from stemvla.envs.expert.geometry import _collision_geoms, _geom_corners, _subtree_bodies
 from stemvla.envs.expert.goals import _FIRST, Goal, JointGoal, PlaceGoal, parse_goals
 from stemvla.envs.expert.pick_place import _PickPlaceMixin
 from stemvla.envs.expert.scene import _SceneMixin
@@ -82,9 +82,15 @@ class ScriptedExpert(_PickPlaceMixin, _DragMixin, _ArticulationMixin, _SceneMixi
         self.goals = self._expand_goals(self.goals)
         self._offsets = self._spread_shared_targets()
         for g in self.goals:  # fail now, not halfway through the episode
+            if isinstance(g, PlaceGoal) and g.predicate == "in" and self._is_covered(g.target):
+                raise NotImplementedError(
+                    f"scripted expert: putting {g.obj!r} in {g.target!r} (under a ceiling, where a top-down "
+                    "carry cannot reach) is not done"
+                )
             if isinstance(g, JointGoal):
                 j = self._joint_of(g.target)
-                if g.predicate in ("open", "close") and model.jnt_type[j] != 2:  # mjJNT_SLIDE
+                hinge_close = g.predicate == "close" and model.jnt_type[j] == 3  # mjJNT_HINGE: a door
+                if g.predicate in ("open", "close") and model.jnt_type[j] != 2 and not hinge_close:
                     raise NotImplementedError(
                         f"scripted expert: {g.predicate} {g.target!r} (not a drawer) is not done"
                     )
@@ -129,6 +135,26 @@ class ScriptedExpert(_PickPlaceMixin, _DragMixin, _ArticulationMixin, _SceneMixi
         """Whether ``target`` is a region site that moves with a slide joint (a drawer's inside)."""
         joints = getattr(self._base.object_sites_dict.get(target), "joints", None)
         return bool(joints) and int(self._model.jnt_type[self._model.joint(joints[0]).id]) == 2  # mjJNT_SLIDE
+
+    def _is_covered(self, target: str) -> bool:
+        """Whether region ``target`` (not a drawer's) has a ceiling of its own object over its centre (the
+        microwave's cavity), which a hand holding the object from above cannot go under."""
+        site = self._base.object_sites_dict.get(target)
+        if site is None or self._is_drawer(target):
+            return False
+        geoms = self._geoms.get(site.parent_name, np.zeros(0, dtype=int))
+        if not len(geoms):
+            return False
+        centre = self._base.sim.data.get_site_xpos(target)
+        corners = _geom_corners(self._model, self._data, geoms)
+        lo, hi = corners.min(1), corners.max(1)
+        over = (
+            (lo[:, 0] <= centre[0])
+            & (centre[0] <= hi[:, 0])
+            & (lo[:, 1] <= centre[1])
+            & (centre[1] <= hi[:, 1])
+        )
+        return bool((over & (lo[:, 2] > centre[2])).any())
 
     def _spread_shared_targets(self) -> dict[PlaceGoal, np.ndarray]:
         """Side-by-side spots for objects that go to the same region (two moka pots on one stove
