@@ -381,6 +381,22 @@ def test_microwave_door_is_pushed_shut_along_its_arc():
 
 
 @pytest.mark.libero
+def test_frying_pan_is_grasped_across_its_handle_beside_the_moka_pot():
+    """LIBERO-90 task 18, init state 3: the pan's top is its handle, a bar along the radius; closed along
+    it (as a rim wall is), the fingers met past its end. Grasped across, turned so that the palm misses
+    the moka pot standing by the handle, the pan is lifted and put on the stove."""
+    from stemvla.envs.expert import load_init_states, make_expert_env, run_expert_episode
+
+    env = make_expert_env("libero_90", 18)
+    try:
+        result = run_expert_episode(env, load_init_states("libero_90", 18)[3], SUITE_MAX_STEPS["libero_90"])
+    finally:
+        env.close()
+    assert result.success, f"phases {sorted(set(result.phases))}"
+    assert result.phases.count("grasp") < 30, "the pan was grasped more than once"
+
+
+@pytest.mark.libero
 def test_object_into_a_covered_cavity_raises_naming_it():
     """LIBERO-10 task 9 puts the mug into the microwave, under its ceiling, where the top-down carry cannot
     go: ``reset`` raises at once, naming the region, instead of leaving the mug on the microwave's top."""

@@ -10,6 +10,7 @@ Example:
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass
 
 import numpy as np
@@ -29,6 +30,9 @@ from stemvla.envs.expert.geometry import (
     _yaw_for_closing_axis,
 )
 from stemvla.envs.expert.goals import PlaceGoal
+
+# A rim geom this many times longer along the radius than across is a handle bar, grasped across.
+_HANDLE_ELONGATION = 3.0
 
 
 @dataclass
@@ -101,8 +105,8 @@ class _PickPlaceMixin:
         return hits
 
     def _plan_rim_grasp(self, corners: np.ndarray, top: float, eef_pos: np.ndarray, obj: str) -> _Grasp:
-        """Grasp a wide object by a rim geom, fingers closing radially: the nearest one to the hand whose
-        outer finger stays clear of other objects (else the clearest)."""
+        """Grasp a wide object by a rim geom, fingers closing radially (across a handle bar that sticks out):
+        the nearest one to the hand whose outer finger stays clear of other objects (else the clearest)."""
         pts = corners.reshape(-1, 3)
         center = 0.5 * (pts[:, :2].max(0) + pts[:, :2].min(0))
         geom_xy = corners[..., :2].mean(1)
@@ -113,15 +117,38 @@ class _PickPlaceMixin:
             return self._plan_part_grasp(corners, top, obj)
         idx = np.flatnonzero(rim)
         z = max(top - _RIM_DEPTH, pts[:, 2].min() + _FINGER_BELOW_EEF + 0.003)
-        radial = geom_xy[idx] - center
-        radial /= np.maximum(np.linalg.norm(radial, axis=1, keepdims=True), 1e-9)
         boxes = self._obstacle_boxes(obj, z - _FINGER_BELOW_EEF)
-        outer = geom_xy[idx] + radial * _FINGER_REACH
-        clearance = np.array([_clearance(p, boxes) for p in outer])
-        dist = np.linalg.norm(geom_xy[idx] - eef_pos[:2], axis=1)
+        spots, closings, outers, order = [], [], [], []
+        for i in idx:
+            radial = geom_xy[i] - center
+            radial /= max(float(np.linalg.norm(radial)), 1e-9)
+            across = np.array([-radial[1], radial[0]])
+            if not self._is_handle_bar(corners[i], radial):  # a wall: the outer finger goes outside it
+                spots.append(geom_xy[i])
+                outers.append([geom_xy[i] + radial * _FINGER_REACH])
+                closings.append(radial)
+                order.append(float(np.linalg.norm(geom_xy[i] - eef_pos[:2])))  # the nearest to the hand
+                continue
+            # a handle: closed along its length, the fingers meet past its end; grasped across, anywhere
+            # along it (another object may stand by its middle), both fingers beside it; the middle first,
+            # then nearer the object (the further out, the more the object turns in the fingers as it lifts)
+            half = 0.5 * float(np.ptp(corners[i][:, :2] @ radial)) - 0.015
+            # or turned by up to 45 degrees where the palm (21 cm along the closing axis) would land on
+            # another object beside the handle (a moka pot)
+            near = float(np.linalg.norm(geom_xy[i] - eef_pos[:2]))
+            offsets = [t for t in (0.0, -0.02, 0.02, -0.04, 0.04) if abs(t) <= max(half, 0.0)]
+            for rank, (t, turn) in enumerate(itertools.product(offsets, (0.0, 0.4, -0.4, 0.8, -0.8))):
+                c, s_ = np.cos(turn), np.sin(turn)
+                closing = np.array([c * across[0] - s_ * across[1], s_ * across[0] + c * across[1]])
+                order.append(near + 1e-3 * rank)
+                spots.append(geom_xy[i] + radial * t)
+                outers.append([spots[-1] + closing * _FINGER_REACH, spots[-1] - closing * _FINGER_REACH])
+                closings.append(closing)
+        clearance = np.array([min(_clearance(p, boxes) for p in o) for o in outers])
+        dist = np.asarray(order)
         grasps = [
-            _Grasp(np.array([*geom_xy[i], z]), _yaw_for_closing_axis(radial[n], self._eef_yaw()))
-            for n, i in enumerate(idx)
+            _Grasp(np.array([*xy, z]), _yaw_for_closing_axis(c, self._eef_yaw()))
+            for xy, c in zip(spots, closings)
         ]
         palm = np.array([self._hand_hits(g, obj) > 0 for g in grasps])
         tried = np.array(
@@ -135,6 +162,14 @@ class _PickPlaceMixin:
         if free.any():
             return grasps[int(np.argmin(np.where(free, dist, np.inf)))]
         return grasps[int(np.argmax(np.where(tried, -np.inf, clearance)))]
+
+    @staticmethod
+    def _is_handle_bar(geom: np.ndarray, radial: np.ndarray) -> bool:
+        """Whether a rim geom (its 8 corners) at ``radial`` from the object's centre is a bar that sticks out
+        along the radius (a frying pan's handle, the pan's top) rather than a wall."""
+        across = np.array([-radial[1], radial[0]])
+        length, width = np.ptp(geom[:, :2] @ radial), np.ptp(geom[:, :2] @ across)
+        return bool(length > _HANDLE_ELONGATION * width and width < _MAX_OPEN_WIDTH)
 
     def _plan_part_grasp(self, corners: np.ndarray, top: float, obj: str) -> _Grasp:
         """Grasp the topmost part of an object (e.g. a lid knob) across its narrowest axis, as low as the
