@@ -9,7 +9,8 @@ measured; runs of the same cell (seeds) are pooled: their successes and episodes
 cell shows the pooled rate, its 95% Wilson interval and how many runs it holds. Policies of one
 actor trained on different budgets (demos per task, steps) or sampled with different settings
 (``actor.timestep_spacing=trailing``, fewer steps) get rows of their own, labelled by what differs. Cells nobody measured stay empty: nothing is filled
-in from the paper, whose numbers get their own row.
+in from the paper, whose numbers get their own row. Where an instruction mode or a perturbation was
+evaluated on fewer init states, the standard cell also gives its score on those.
 
 Example:
     >>> cell = Cell()
@@ -63,12 +64,44 @@ class Cell:
     episodes: int = 0
     tasks: set[str] = field(default_factory=set)
     checkpoints: list[str | None] = field(default_factory=list)
+    detail: list[tuple[int, int, bool]] | None = field(default_factory=list)
+    """(task, init state, success) of every episode; ``None`` once a results file lacks them."""
 
     def add(self, summary: dict[str, Any]) -> None:
         self.successes += int(summary["successes"])
         self.episodes += int(summary["episodes"])
         self.tasks |= set(summary.get("tasks", {}))
         self.checkpoints.append(summary.get("checkpoint"))
+        episodes = summary.get("episodes_detail")
+        if episodes is None or self.detail is None:
+            self.detail = None
+        else:
+            self.detail += [
+                (int(e["task_id"]), int(e["init_state_id"]), bool(e["success"])) for e in episodes
+            ]
+
+    @property
+    def init_states(self) -> set[tuple[int, int]]:
+        """The (task, init state) pairs this cell's episodes started from (empty without the detail)."""
+        return {(t, i) for t, i, _ in self.detail or ()}
+
+    def on(self, pairs: set[tuple[int, int]]) -> str:
+        """This cell's successes / episodes on the given (task, init state) pairs only, so that a cell
+        measured on every init state can be read against one measured on a few; empty where the cell's
+        episodes are those pairs already, or its results files lack the episode detail.
+
+        Example:
+            >>> c = Cell()
+            >>> c.add({"successes": 1, "episodes": 2, "episodes_detail": [
+            ...     {"task_id": 0, "init_state_id": 0, "success": True},
+            ...     {"task_id": 0, "init_state_id": 1, "success": False}]})
+            >>> c.on({(0, 0)})
+            '1/1 on the init states'
+        """
+        if self.detail is None or not pairs or pairs == self.init_states:
+            return ""
+        same = [ok for t, i, ok in self.detail if (t, i) in pairs]
+        return f"{sum(same)}/{len(same)} on the init states" if same else ""
 
     @property
     def runs(self) -> int:
@@ -293,11 +326,26 @@ def instruction_table(results: list[Result]) -> str:
                 r.summary
             )
     rows = [
-        [suite, f"{variant} ({actor})", *(row[m].text() for m in modes)]
+        [suite, f"{variant} ({actor})", _against(row["own"], {m: row[m] for m in modes[1:]}), row["swapped"].text(),
+         row["blank"].text()]
         for (suite, variant, actor), row in sorted(cells.items())
         if any(row[m].runs for m in ("swapped", "blank"))
-    ]
+    ]  # fmt: skip
     return _table(["suite", "policy", "own instruction", "swapped instruction", "blank instruction"], rows)
+
+
+def _against(standard: Cell, others: dict[str, Cell]) -> str:
+    """The standard cell's text, and its score on the init states each other cell of the row used
+    where they differ from its own (a perturbation or an instruction mode is often measured on a few
+    init states only), e.g. ``86.0% [77.9, 91.5]; 18/20 on the init states of blank``."""
+    groups: dict[frozenset[tuple[int, int]], list[str]] = {}
+    for name, cell in others.items():
+        if cell.runs and cell.init_states:
+            groups.setdefault(frozenset(cell.init_states), []).append(name)
+    notes = [
+        f"{on} of {', '.join(names)}" for pairs, names in groups.items() if (on := standard.on(set(pairs)))
+    ]
+    return "; ".join([standard.text(), *notes]) if standard.runs else ""
 
 
 def robustness_table(results: list[Result]) -> str:
@@ -310,10 +358,11 @@ def robustness_table(results: list[Result]) -> str:
                 r.summary
             )
     rows = [
-        [suite, f"{variant} ({actor})", *(row[c].text() for c in columns)]
+        [suite, f"{variant} ({actor})", _against(row[""], {c: row[c] for c in PERTURBATIONS}),
+         *(row[c].text() for c in PERTURBATIONS)]
         for (suite, variant, actor), row in sorted(cells.items())
         if any(row[c].runs for c in PERTURBATIONS)
-    ]
+    ]  # fmt: skip
     header = ["suite", "policy", "standard", "swap (positions)", "lan (paraphrase)", "object", "task"]
     return _table(header, rows)
 

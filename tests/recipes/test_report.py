@@ -150,3 +150,18 @@ def test_policies_trained_on_other_budgets_make_rows_of_their_own(tmp_path: Path
     table = report.suite_table(report.find_results([tmp_path]))
     assert "| StemVLA (flow, 20 demos) | 40.0% [27.6, 53.8] |" in table
     assert "| StemVLA (flow, 50 demos) | 60.0% [50.2, 69.1] (2 runs) |" in table
+
+
+def test_the_standard_cell_is_also_scored_on_the_init_states_of_the_others(tmp_path: Path) -> None:
+    """A blank-instruction or perturbed run on the first 20 init states is read against the standard
+    run's score on those 20, not only against its score on all 50 (episode i starts from init state i
+    here, successes are the first ones)."""
+    _write(tmp_path / "a" / "eval" / "results.json", "libero_object", 30, 50)
+    _write(tmp_path / "a" / "eval-blank" / "results.json", "libero_object", 2, 20, instruction="blank")
+    _write(tmp_path / "a" / "eval-lan" / "results.json", "libero_object", 5, 20, perturbation="lan")
+    _write(tmp_path / "a" / "eval-swap" / "results.json", "libero_object", 0, 50, perturbation="swap")
+    results = report.find_results([tmp_path])
+    own = "60.0% [46.2, 72.4]; 20/20 on the init states of"
+    assert f"| {own} blank |  | 10.0%" in report.instruction_table(results)
+    # the swap run used the standard run's own 50 init states: nothing to add for it
+    assert f"| {own} lan | 0.0% [0.0, 7.1] | 25.0%" in report.robustness_table(results)
