@@ -397,6 +397,28 @@ def test_frying_pan_is_grasped_across_its_handle_beside_the_moka_pot():
 
 
 @pytest.mark.libero
+def test_microwave_door_is_pulled_open_by_its_handle():
+    """LIBERO-90 task 35 (open the microwave), init states 0 and 1 under DART noise 0.2: the top-down hand
+    grasps the handle bar's top and pulls it along the door's arc past LIBERO's "open" angle."""
+    from stemvla.envs.expert import load_init_states, make_expert_env, run_expert_episode
+
+    env = make_expert_env("libero_90", 35)
+    try:
+        results = [
+            run_expert_episode(
+                env, load_init_states("libero_90", 35)[i], SUITE_MAX_STEPS["libero_90"], action_noise=0.2,
+                noise_seed=i,
+            )  # fmt: skip
+            for i in (0, 1)
+        ]
+    finally:
+        env.close()
+    for r in results:
+        assert r.success, f"phases {sorted(set(r.phases))}"
+        assert "push_grasp" in r.phases and len(r.actions) < 150
+
+
+@pytest.mark.libero
 def test_object_into_a_covered_cavity_raises_naming_it():
     """LIBERO-10 task 9 puts the mug into the microwave, under its ceiling, where the top-down carry cannot
     go: ``reset`` raises at once, naming the region, instead of leaving the mug on the microwave's top."""

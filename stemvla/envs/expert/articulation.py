@@ -198,6 +198,8 @@ class _ArticulationMixin:
         is past LIBERO's "open" threshold."""
         model = self._model
         j = self._joint_of(goal.target)
+        if model.jnt_type[j] == 3:  # mjJNT_HINGE
+            return self._plan_open_door(goal)
         if model.jnt_type[j] != 2:  # mjJNT_SLIDE
             raise NotImplementedError(f"scripted expert: opening {goal.target!r} (not a drawer) is not done")
         sign, threshold = self._open_threshold(goal.target)
@@ -243,6 +245,59 @@ class _ArticulationMixin:
         return _PushPlan(
             start, target, past(goal_q), yaw, lambda: yaw, grasp=True, rot=rot, reach=grip,
             back_off=back_off, holds=past(threshold), replan=lambda: self._plan_open(goal), held=held,
+        )  # fmt: skip
+
+    def _plan_open_door(self, goal: JointGoal) -> _PushPlan:
+        """Open a hinged door (a vertical hinge: the microwave) by its handle: a vertical bar standing off
+        the door's outer face. The hand, top-down, its fingers closing across the bar (along the door),
+        grasps the bar's top, where the palm clears the bar's upper standoff, and pulls it along the
+        door's arc, the target turned ``_DOOR_LEAD`` further on, the yaw turning with the door, until the
+        joint is past LIBERO's "open" threshold."""
+        model, data = self._model, self._data
+        j = self._joint_of(goal.target)
+        anchor, axis = data.xanchor[j].copy(), data.xaxis[j].copy()
+        if abs(axis[2]) < 0.9:
+            raise NotImplementedError(f"scripted expert: {goal.target!r} does not turn about the vertical")
+        sign, threshold = self._open_threshold(goal.target)
+        goal_q = threshold + 0.1 * sign
+        q0 = self._qpos(j)
+        spin = float(np.sign(axis[2]))  # the door's world yaw per unit of joint
+        turn = spin * sign  # the world yaw sign of the opening
+        corners = _geom_corners(
+            model, data, _collision_geoms(model, _subtree_bodies(model, int(model.jnt_bodyid[j])))
+        )
+        rel = corners[..., :2] - anchor[:2]
+        reach = np.linalg.norm(rel, axis=-1)
+        leaf = int(np.argmax(np.ptp(reach, axis=1)))  # the widest geom: the door leaf
+        tall = np.ptp(corners[..., 2], axis=1) > 0.5 * np.ptp(corners[leaf, :, 2])
+        tall[leaf] = False
+        if not tall.any():
+            raise NotImplementedError(f"scripted expert: {goal.target!r} has no handle bar to pull")
+        bar = int(np.flatnonzero(tall)[np.argmax(reach[tall].mean(1))])  # the tall geom furthest out
+        grip = corners[bar].mean(0)
+        grip[2] = corners[bar, :, 2].max() - 0.02 + _FINGER_BELOW_EEF
+        along = rel[leaf][np.argmax(reach[leaf])]
+        along = along / np.linalg.norm(along)
+
+        def at(q: float, lead: float = 0.0) -> np.ndarray:
+            c, s = np.cos(spin * (q - q0) + turn * lead), np.sin(spin * (q - q0) + turn * lead)
+            p = np.array([[c, -s], [s, c]]) @ (grip[:2] - anchor[:2])
+            return np.array([anchor[0] + p[0], anchor[1] + p[1], grip[2]])
+
+        yaw0 = _yaw_for_closing_axis(along, self._eef_yaw())
+
+        def past() -> bool:
+            return (self._qpos(j) - goal_q) * sign > 0
+
+        def held() -> bool:
+            near = np.linalg.norm(self._eef()[0] - at(self._qpos(j))) < _HANDLE_SLIP
+            return near and self._gripper_width() > _HANDLE_MIN_WIDTH
+
+        return _PushPlan(
+            grip, lambda: at(self._qpos(j), lead=_DOOR_LEAD), past, yaw0,
+            lambda: yaw0 + spin * (self._qpos(j) - q0), grasp=True,
+            holds=lambda: (self._qpos(j) - threshold) * sign > 0, held=held,
+            replan=lambda: self._plan_open_door(goal),
         )  # fmt: skip
 
     def _drawer_out(self, target: str) -> np.ndarray:

@@ -89,8 +89,8 @@ class ScriptedExpert(_PickPlaceMixin, _DragMixin, _ArticulationMixin, _SceneMixi
                 )
             if isinstance(g, JointGoal):
                 j = self._joint_of(g.target)
-                hinge_close = g.predicate == "close" and model.jnt_type[j] == 3  # mjJNT_HINGE: a door
-                if g.predicate in ("open", "close") and model.jnt_type[j] != 2 and not hinge_close:
+                door = model.jnt_type[j] == 3  # mjJNT_HINGE
+                if g.predicate in ("open", "close") and model.jnt_type[j] != 2 and not door:
                     raise NotImplementedError(
                         f"scripted expert: {g.predicate} {g.target!r} (not a drawer) is not done"
                     )
