@@ -356,31 +356,6 @@ def test_plate_is_dragged_into_the_region_in_front_of_the_stove():
 
 
 @pytest.mark.libero
-def test_microwave_door_is_pushed_shut_along_its_arc():
-    """LIBERO-90 task 33 (close the microwave), init states 0 and 1 under DART noise 0.2: the closed
-    fingertips push the hinged door's outer face along its arc until LIBERO's own check holds."""
-    from stemvla.envs.expert import load_init_states, make_expert_env, run_expert_episode
-
-    env = make_expert_env("libero_90", 33)
-    try:
-        results = [
-            run_expert_episode(
-                env,
-                load_init_states("libero_90", 33)[i],
-                SUITE_MAX_STEPS["libero_90"],
-                action_noise=0.2,
-                noise_seed=i,
-            )  # fmt: skip
-            for i in (0, 1)
-        ]
-    finally:
-        env.close()
-    for r in results:
-        assert r.success, f"phases {sorted(set(r.phases))}"
-        assert "push" in r.phases and len(r.actions) < 150
-
-
-@pytest.mark.libero
 def test_frying_pan_is_grasped_across_its_handle_beside_the_moka_pot():
     """LIBERO-90 task 18, init state 3: the pan's top is its handle, a bar along the radius; closed along
     it (as a rim wall is), the fingers met past its end. Grasped across, turned so that the palm misses
@@ -389,6 +364,7 @@ def test_frying_pan_is_grasped_across_its_handle_beside_the_moka_pot():
 
     env = make_expert_env("libero_90", 18)
     try:
+        np.random.seed(3)  # the reset's fixture placement (the stove)
         result = run_expert_episode(env, load_init_states("libero_90", 18)[3], SUITE_MAX_STEPS["libero_90"])
     finally:
         env.close()
@@ -397,25 +373,27 @@ def test_frying_pan_is_grasped_across_its_handle_beside_the_moka_pot():
 
 
 @pytest.mark.libero
-def test_microwave_door_is_pulled_open_by_its_handle():
-    """LIBERO-90 task 35 (open the microwave), init states 0 and 1 under DART noise 0.2: the top-down hand
-    grasps the handle bar's top and pulls it along the door's arc past LIBERO's "open" angle."""
+@pytest.mark.parametrize(("task", "phase"), [(33, "push"), (35, "push_grasp")])
+def test_microwave_door_is_pushed_shut_and_pulled_open(task: int, phase: str):
+    """LIBERO-90 task 33 (close the microwave) and 35 (open it), init states 0 and 1 under DART noise
+    0.2: the closed fingertips push the hinged door's outer face along its arc; for the open, the
+    hand grasps the handle bar's top and pulls it along the arc, until LIBERO's own check holds."""
     from stemvla.envs.expert import load_init_states, make_expert_env, run_expert_episode
 
-    env = make_expert_env("libero_90", 35)
+    env = make_expert_env("libero_90", task)
     try:
-        results = [
-            run_expert_episode(
-                env, load_init_states("libero_90", 35)[i], SUITE_MAX_STEPS["libero_90"], action_noise=0.2,
-                noise_seed=i,
-            )  # fmt: skip
-            for i in (0, 1)
-        ]
+        results = []
+        for i in (0, 1):
+            np.random.seed(i)  # the reset's fixture placement (the microwave moves by ~1 cm)
+            init = load_init_states("libero_90", task)[i]
+            results.append(
+                run_expert_episode(env, init, SUITE_MAX_STEPS["libero_90"], action_noise=0.2, noise_seed=i)
+            )
     finally:
         env.close()
     for r in results:
         assert r.success, f"phases {sorted(set(r.phases))}"
-        assert "push_grasp" in r.phases and len(r.actions) < 150
+        assert phase in r.phases and len(r.actions) < 150
 
 
 @pytest.mark.libero
