@@ -145,37 +145,47 @@ class _ArticulationMixin:
         yaw = _yaw_for_closing_axis(np.array([-push[1], push[0]]), self._eef_yaw())
         return _PushPlan(start, target, closed, yaw, lambda: yaw, rot=rot, back_off=back_off)
 
+    def _door_frame(self, goal: JointGoal) -> tuple[int, np.ndarray, float, np.ndarray, np.ndarray, int]:
+        """``(joint, hinge xy, spin, corners, corners' xy from the hinge, leaf)`` of a hinged door: ``spin``
+        is the door's world yaw per unit of joint, ``leaf`` the index of its widest geom."""
+        model, data = self._model, self._data
+        j = self._joint_of(goal.target)
+        if abs(data.xaxis[j][2]) < 0.9:
+            raise NotImplementedError(f"scripted expert: {goal.target!r} does not turn about the vertical")
+        corners = _geom_corners(
+            model, data, _collision_geoms(model, _subtree_bodies(model, int(model.jnt_bodyid[j])))
+        )
+        rel = corners[..., :2] - data.xanchor[j][:2]
+        leaf = int(np.argmax(np.ptp(np.linalg.norm(rel, axis=-1), axis=1)))
+        return j, data.xanchor[j][:2].copy(), float(np.sign(data.xaxis[j][2])), corners, rel, leaf
+
+    @staticmethod
+    def _turned(hinge: np.ndarray, offset: np.ndarray, angle: float, z: float) -> np.ndarray:
+        """The point ``offset`` from ``hinge`` (xy) turned by ``angle`` about the vertical, at height ``z``."""
+        c, s = np.cos(angle), np.sin(angle)
+        return np.array(
+            [hinge[0] + c * offset[0] - s * offset[1], hinge[1] + s * offset[0] + c * offset[1], z]
+        )
+
     def _plan_close_door(self, goal: JointGoal) -> _PushPlan:
         """Close a hinged door (a vertical hinge: the microwave) by pushing its outer face with the closed
         fingertips, the hand top-down, at ``_DOOR_PUSH_AT`` of the door's width from the hinge. The push
         follows the door's arc: the target is the contact point turned ``_DOOR_LEAD`` further on, and the
         hand's yaw turns with the door (fingers side by side along it)."""
-        model, data = self._model, self._data
-        j = self._joint_of(goal.target)
-        anchor, axis = data.xanchor[j].copy(), data.xaxis[j].copy()
-        if abs(axis[2]) < 0.9:
-            raise NotImplementedError(f"scripted expert: {goal.target!r} does not turn about the vertical")
+        j, hinge, spin, corners, rel, leaf = self._door_frame(goal)
         q0 = self._qpos(j)
         closes_up = q0 < 0  # LIBERO's doors are closed at q = 0
-        spin = float(np.sign(axis[2]))  # the door's world yaw per unit of joint
         turn = spin * (1.0 if closes_up else -1.0)  # the world yaw sign of the closing
-        corners = _geom_corners(
-            model, data, _collision_geoms(model, _subtree_bodies(model, int(model.jnt_bodyid[j])))
-        )
-        rel = corners[..., :2] - anchor[:2]
-        leaf = int(np.argmax(np.ptp(np.linalg.norm(rel, axis=-1), axis=1)))  # the widest geom: the door leaf
         far = rel[leaf][np.argmax(np.linalg.norm(rel[leaf], axis=1))]
         width = float(np.linalg.norm(far))
         along = far / width
         normal = turn * np.array([-along[1], along[0]])  # where the door's points move as it closes
         face = float((rel[leaf] @ normal).min())  # the outer face, pushed from outside
-        z = float(0.5 * (corners[leaf, :, 2].max() + corners[leaf, :, 2].min()))
+        z = float(0.5 * (corners[leaf, :, 2].max() + corners[leaf, :, 2].min())) + _FINGER_BELOW_EEF
         contact = along * width * _DOOR_PUSH_AT + normal * (face - 0.012)
 
         def at(q: float, lead: float = 0.0, out: float = 0.0) -> np.ndarray:
-            c, s = np.cos(spin * (q - q0) + turn * lead), np.sin(spin * (q - q0) + turn * lead)
-            p = np.array([[c, -s], [s, c]]) @ (contact - normal * out)
-            return np.array([anchor[0] + p[0], anchor[1] + p[1], z + _FINGER_BELOW_EEF])
+            return self._turned(hinge, contact - normal * out, spin * (q - q0) + turn * lead, z)
 
         start = at(q0, out=0.03)
         done_at = -0.002 if closes_up else 0.002
@@ -253,22 +263,12 @@ class _ArticulationMixin:
         grasps the bar's top, where the palm clears the bar's upper standoff, and pulls it along the
         door's arc, the target turned ``_DOOR_LEAD`` further on, the yaw turning with the door, until the
         joint is past LIBERO's "open" threshold."""
-        model, data = self._model, self._data
-        j = self._joint_of(goal.target)
-        anchor, axis = data.xanchor[j].copy(), data.xaxis[j].copy()
-        if abs(axis[2]) < 0.9:
-            raise NotImplementedError(f"scripted expert: {goal.target!r} does not turn about the vertical")
+        j, hinge, spin, corners, rel, leaf = self._door_frame(goal)
         sign, threshold = self._open_threshold(goal.target)
         goal_q = threshold + 0.1 * sign
         q0 = self._qpos(j)
-        spin = float(np.sign(axis[2]))  # the door's world yaw per unit of joint
         turn = spin * sign  # the world yaw sign of the opening
-        corners = _geom_corners(
-            model, data, _collision_geoms(model, _subtree_bodies(model, int(model.jnt_bodyid[j])))
-        )
-        rel = corners[..., :2] - anchor[:2]
         reach = np.linalg.norm(rel, axis=-1)
-        leaf = int(np.argmax(np.ptp(reach, axis=1)))  # the widest geom: the door leaf
         tall = np.ptp(corners[..., 2], axis=1) > 0.5 * np.ptp(corners[leaf, :, 2])
         tall[leaf] = False
         if not tall.any():
@@ -280,9 +280,7 @@ class _ArticulationMixin:
         along = along / np.linalg.norm(along)
 
         def at(q: float, lead: float = 0.0) -> np.ndarray:
-            c, s = np.cos(spin * (q - q0) + turn * lead), np.sin(spin * (q - q0) + turn * lead)
-            p = np.array([[c, -s], [s, c]]) @ (grip[:2] - anchor[:2])
-            return np.array([anchor[0] + p[0], anchor[1] + p[1], grip[2]])
+            return self._turned(hinge, grip[:2] - hinge, spin * (q - q0) + turn * lead, grip[2])
 
         yaw0 = _yaw_for_closing_axis(along, self._eef_yaw())
 
