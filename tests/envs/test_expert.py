@@ -372,26 +372,33 @@ def test_frying_pan_is_grasped_across_its_handle_beside_the_moka_pot():
     assert result.phases.count("grasp") < 30, "the pan was grasped more than once"
 
 
+def _noisy_episodes(suite: str, task: int) -> list:
+    """The expert on init states 0 and 1 of ``suite`` task ``task`` under DART noise 0.2 (the demos'),
+    seeded: the reset's fixture placement draws from the global NumPy RNG (the microwave, a cabinet
+    move by ~1 cm)."""
+    from stemvla.envs.expert import load_init_states, make_expert_env, run_expert_episode
+
+    env = make_expert_env(suite, task)
+    try:
+        results = []
+        for i in (0, 1):
+            np.random.seed(i)
+            init = load_init_states(suite, task)[i]
+            results.append(
+                run_expert_episode(env, init, SUITE_MAX_STEPS[suite], action_noise=0.2, noise_seed=i)
+            )
+        return results
+    finally:
+        env.close()
+
+
 @pytest.mark.libero
 @pytest.mark.parametrize(("task", "phase"), [(33, "push"), (35, "push_grasp")])
 def test_microwave_door_is_pushed_shut_and_pulled_open(task: int, phase: str):
     """LIBERO-90 task 33 (close the microwave) and 35 (open it), init states 0 and 1 under DART noise
     0.2: the closed fingertips push the hinged door's outer face along its arc; for the open, the
     hand grasps the handle bar's top and pulls it along the arc, until LIBERO's own check holds."""
-    from stemvla.envs.expert import load_init_states, make_expert_env, run_expert_episode
-
-    env = make_expert_env("libero_90", task)
-    try:
-        results = []
-        for i in (0, 1):
-            np.random.seed(i)  # the reset's fixture placement (the microwave moves by ~1 cm)
-            init = load_init_states("libero_90", task)[i]
-            results.append(
-                run_expert_episode(env, init, SUITE_MAX_STEPS["libero_90"], action_noise=0.2, noise_seed=i)
-            )
-    finally:
-        env.close()
-    for r in results:
+    for r in _noisy_episodes("libero_90", task):
         assert r.success, f"phases {sorted(set(r.phases))}"
         assert phase in r.phases and len(r.actions) < 150
 
@@ -416,20 +423,7 @@ def test_drawer_opens_under_dart_noise():
     """LIBERO-Goal task 0 with DART noise 0.2 (``generate_demos --action-noise 0.2``): the drift must not
     make the hand close on nothing in front of the handle and pull for the whole timeout. The reach goes
     back onto its line first, and a hand that holds no handle lets go and grasps it again."""
-    from stemvla.envs.expert import load_init_states, make_expert_env, run_expert_episode
-
-    env = make_expert_env("libero_goal", 0)
-    try:
-        results = []
-        for i in (0, 1):
-            np.random.seed(i)
-            init = load_init_states("libero_goal", 0)[i]
-            results.append(
-                run_expert_episode(env, init, SUITE_MAX_STEPS["libero_goal"], action_noise=0.2, noise_seed=i)
-            )
-    finally:
-        env.close()
-    for r in results:
+    for r in _noisy_episodes("libero_goal", 0):
         assert r.success, f"phases {sorted(set(r.phases))}"
         assert r.phases.count("push") < 60  # no pull that times out holding nothing
 
