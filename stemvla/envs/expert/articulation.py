@@ -114,7 +114,10 @@ class _ArticulationMixin:
         if model.jnt_type[j] == 3:  # mjJNT_HINGE
             return self._plan_close_door(goal)
         if model.jnt_type[j] != 2:  # mjJNT_SLIDE
-            raise NotImplementedError(f"scripted expert: closing {goal.target!r} (not a drawer) is not done")
+            raise NotImplementedError(
+                f"scripted expert: closing {goal.target!r}: expected a slide (drawer) or hinge (door) joint, "
+                f"got MuJoCo joint type {int(model.jnt_type[j])}"
+            )
         q0 = self._qpos(j)
         push = data.xaxis[j].copy() * (1.0 if q0 < 0 else -1.0)
         push[2] = 0.0
@@ -211,7 +214,10 @@ class _ArticulationMixin:
         if model.jnt_type[j] == 3:  # mjJNT_HINGE
             return self._plan_open_door(goal)
         if model.jnt_type[j] != 2:  # mjJNT_SLIDE
-            raise NotImplementedError(f"scripted expert: opening {goal.target!r} (not a drawer) is not done")
+            raise NotImplementedError(
+                f"scripted expert: opening {goal.target!r}: expected a slide (drawer) or hinge (door) joint, "
+                f"got MuJoCo joint type {int(model.jnt_type[j])}"
+            )
         sign, threshold = self._open_threshold(goal.target)
         lo, hi = model.jnt_range[j] if model.jnt_limited[j] else (-np.inf, np.inf)
         goal_q = threshold + 0.01 * sign if goal.room <= 0 else sign * goal.room  # closed at q = 0

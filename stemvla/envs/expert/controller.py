@@ -92,7 +92,8 @@ class ScriptedExpert(_PickPlaceMixin, _DragMixin, _ArticulationMixin, _SceneMixi
                 door = model.jnt_type[j] == 3  # mjJNT_HINGE
                 if g.predicate in ("open", "close") and model.jnt_type[j] != 2 and not door:
                     raise NotImplementedError(
-                        f"scripted expert: {g.predicate} {g.target!r} (not a drawer) is not done"
+                        f"scripted expert: {g.predicate} {g.target!r}: expected a slide (drawer) or hinge "
+                        f"(door) joint, got MuJoCo joint type {int(model.jnt_type[j])}"
                     )
         self._goal_idx = 0
         self._tilted = False
