@@ -64,6 +64,7 @@ DECISION_COUNT = "decision_count"  # int64 [1]: chunk decisions since reset (the
 
 # --- bookkeeping ---------------------------------------------------------------------------------
 SUCCESS = "success"
+GOALS_MET = "goals_met"  # int64 [1]: the task's BDDL goal predicates that hold now (success: all)
 EPISODE = ("collector", "traj_ids")
 TASK_ID = "task_id"
 FRAME_INDEX = "frame_index"  # int64: index of a frame within its episode (dataset frames)

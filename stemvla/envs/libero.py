@@ -13,6 +13,8 @@ What this adds to torchrl's ``LiberoEnv`` (everything else is torchrl's):
   HDF5 ``agentview_rgb`` / ``eye_in_hand_rgb``) are upside down and need the same
   ``img[::-1, ::-1]``; see ``docs/envs.md``;
 - the 8-D dataset state, frame/feature history, gripper snapping (:mod:`stemvla.envs.transforms`);
+- ``"goals_met"``: how many of the task's BDDL goal predicates hold at each step (success is all of
+  them), so that a failed two-stage episode still says whether its first stage was done;
 - opt-in cheaper rendering for Mesa on the CPU: ``render_mode="fast"`` (no reflections, no MSAA) and
   ``render_mode="lowpoly"`` (fast plus decimated visual meshes, :mod:`stemvla.envs.lowpoly`);
   ``docs/envs.md`` says what each changes.
@@ -76,6 +78,8 @@ __all__ = [
     "num_tasks",
     "task_bddl_instruction",
     "task_bddl_path",
+    "task_goal",
+    "goals_met",
     "task_init_states",
     "task_instruction",
     "task_names",
@@ -163,6 +167,25 @@ def task_bddl_instruction(suite: str, task_id: int) -> str:
     """
     text = task_bddl_path(suite, task_id).read_text()
     return _bddl_section(text, "language").lower().rstrip(".").strip()
+
+
+def task_goal(suite: str, task_id: int) -> list[tuple[str, ...]]:
+    """The predicates of a task's BDDL ``(:goal (And ...))`` that LIBERO's success check conjoins.
+
+    Example:
+        >>> task_goal("libero_10", 0)  # doctest: +SKIP
+        [('in', 'alphabet_soup_1', 'basket_1_contain_region'), ('in', 'tomato_sauce_1', 'basket_1_contain_region')]
+    """
+    from libero.libero.envs.bddl_utils import robosuite_parse_problem
+
+    problem = robosuite_parse_problem(str(task_bddl_path(suite, task_id)))
+    return [tuple(str(w) for w in predicate) for predicate in problem["goal_state"]]
+
+
+def goals_met(bddl_env: Any) -> int:
+    """How many goal predicates of a LIBERO BDDL env (``OffScreenRenderEnv().env``) hold now, with
+    the env's own predicate check (the one its ``_check_success`` conjoins)."""
+    return sum(bool(bddl_env._eval_predicate(p)) for p in bddl_env.parsed_problem["goal_state"])
 
 
 def task_scene(suite: str, task_id: int) -> tuple[str, str]:
@@ -318,6 +341,7 @@ class _LiberoEnv(LiberoEnv):
 
     def _make_specs(self, env: Any) -> None:
         super()._make_specs(env)
+        self.observation_spec[keys.GOALS_MET] = Unbounded(shape=(1,), dtype=torch.int64, device=self.device)
         if self._record_size:
             size = self._record_size
             shape = (size, size * len(self._cameras()), 3)
@@ -327,6 +351,7 @@ class _LiberoEnv(LiberoEnv):
 
     def _read_obs(self, obs: dict, *, success: bool) -> TensorDictBase:
         out = super()._read_obs(obs, success=success)
+        out.set(keys.GOALS_MET, torch.tensor([goals_met(self._env.env)], dtype=torch.int64))
         if self._record_size:
             out.set(keys.VIDEO_FRAME, self._video_frame())
         return out
@@ -444,7 +469,8 @@ def make_libero_env(
 
     Writes ``("observation","image")`` / ``("observation","wrist_image")`` uint8 ``[3,S,S]`` (180-degree
     rotated), ``("observation","state")`` float ``[8]`` (``dataset_state``; else torchrl's 9-D),
-    ``"language_instruction"``, ``"success"`` bool ``[1]``, ``"is_init"``; with ``history=T``
+    ``"language_instruction"``, ``"success"`` bool ``[1]``, ``"goals_met"`` int64 ``[1]`` (goal
+    predicates that hold, :func:`goals_met`), ``"is_init"``; with ``history=T``
     ``("history","image")`` ``[T,3,S,S]``, ``("history","mask")`` ``[T]`` and ``"step_count"``; with
     ``feature_encoder`` also ``("history","geometry")`` ``[T,P,C]`` (one encoder pass per step).
     Reward is 1.0 at success, done = success or ``max_episode_steps`` (None: the suite's standard).

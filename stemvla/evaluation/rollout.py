@@ -36,6 +36,10 @@ class EpisodeResult:
     steps: int
     action_checksum: float  # sum of |executed actions|: same checkpoint + seed => same value
     fault: str | None = None  # the simulator failed in this episode (why); it counts as a failure
+    # the most of the task's goal predicates that held at once during the episode, and how many it has
+    # (0 / 0 from an env without keys.GOALS_MET): a failed two-stage episode that did its first stage
+    goals_met: int = 0
+    num_goals: int = 0
 
 
 class SimulatorFault(RuntimeError):
@@ -66,9 +70,10 @@ def rollout_task(
     """Run ``cfg.num_episodes`` episodes of one task (init states ``offset .. offset+N-1``, cycle mode)
     under the instruction mode and perturbation of ``cfg`` (:func:`task_protocol`)."""
     from stemvla.envs.chunking import receding_horizon
-    from stemvla.envs.libero import make_libero_env
+    from stemvla.envs.libero import make_libero_env, task_goal
 
     protocol = task_protocol(cfg, task_id)
+    num_goals = len(task_goal(protocol.env_suite, task_id))
     model_cfg = policy.config
     ids = [(cfg.init_state_offset + i) % 50 for i in range(cfg.num_episodes)]
     max_steps = max_steps_for(cfg)
@@ -118,6 +123,7 @@ def rollout_task(
                         bar=bar,
                         record=recorded,
                         instruction=protocol.instruction,
+                        num_goals=num_goals,
                     )
                 pending = []
             except SimulatorFault as fault:
@@ -183,6 +189,7 @@ def run_episodes(
     bar: Any = None,
     record: set[int] | None = None,
     instruction: str = "",
+    num_goals: int = 0,
 ) -> list[EpisodeResult]:
     """Step all workers of a LIBERO env built with ``init_state_mode="cycle"`` over ``ids`` until each
     has finished its own init states (``ids[w::num_envs]``); one :class:`EpisodeResult` per episode.
@@ -191,7 +198,9 @@ def run_episodes(
     With ``video_dir``, the episodes of the init states in ``record`` (default: the first
     ``cfg.num_videos`` of ``ids``) are written there as MP4 (:func:`stemvla.envs.video.write_episode_video`,
     ``instruction`` in the banner) from the env's ``keys.VIDEO_FRAME`` (``make_libero_env(record_size=...)``),
-    or from the policy's agentview image when the env records none.
+    or from the policy's agentview image when the env records none. ``num_goals`` (the task's goal
+    predicates, :func:`stemvla.envs.libero.task_goal`) goes into each result next to the most of them
+    the env's ``keys.GOALS_MET`` counted at once.
 
     A worker whose episode ends is reset to its next init state at once (``step_and_maybe_reset``)
     instead of waiting for the other workers' episodes: a batch no longer lasts as long as its slowest
@@ -213,6 +222,7 @@ def run_episodes(
     steps = [0] * num_envs
     checksum = [0.0] * num_envs
     success = [False] * num_envs
+    most_goals = [0] * num_envs
     frames: list[list[torch.Tensor]] = [[] for _ in range(num_envs)]
     record = set(ids[: cfg.num_videos]) if record is None else set(record)
     results: list[EpisodeResult] = []
@@ -224,7 +234,11 @@ def run_episodes(
         faulted = [w for w in running if culprit is None or w == culprit]
         for w in faulted:
             init_id = queues[w][finished[w]]
-            results.append(EpisodeResult(cfg.suite, task_id, init_id, False, steps[w], 0.0, fault=reason))
+            results.append(
+                EpisodeResult(
+                    cfg.suite, task_id, init_id, False, steps[w], 0.0, reason, most_goals[w], num_goals
+                )
+            )
             finished[w] += 1
             bar.update(1)
         remaining = [i for i in ids if i not in {r.init_state_id for r in results}]
@@ -237,6 +251,7 @@ def run_episodes(
     except Exception as exc:  # the simulator, not the policy: the actor runs outside these blocks
         raise fault(exc) from exc
     video_key = keys.VIDEO_FRAME if keys.VIDEO_FRAME in td.keys(include_nested=True) else keys.IMAGE
+    counts_goals = keys.GOALS_MET in td.keys()
 
     def video_frame(row: TensorDictBase, *prefix: str) -> torch.Tensor:
         frame = row.get((*prefix, *video_key))
@@ -253,6 +268,7 @@ def run_episodes(
         action = batched.get(keys.ACTION).abs().sum(-1)
         ok = batched.get(("next", keys.SUCCESS)).reshape(num_envs)
         done = batched.get(("next", "done")).reshape(num_envs)
+        met = batched.get(("next", keys.GOALS_MET)).reshape(num_envs) if counts_goals else None
         for w in range(num_envs):
             if finished[w] >= len(queues[w]):
                 continue  # this worker is through its init states; it idles until the others finish
@@ -260,6 +276,8 @@ def run_episodes(
             steps[w] += 1
             checksum[w] += float(action[w])
             success[w] |= bool(ok[w])
+            if met is not None:
+                most_goals[w] = max(most_goals[w], int(met[w]))
             keep_video = video_dir is not None and init_id in record
             if keep_video:
                 if not frames[w]:  # the episode's first observation (after the settle steps)
@@ -268,7 +286,16 @@ def run_episodes(
             if not bool(done[w]):
                 continue
             results.append(
-                EpisodeResult(cfg.suite, task_id, init_id, success[w], steps[w], round(checksum[w], 4))
+                EpisodeResult(
+                    cfg.suite,
+                    task_id,
+                    init_id,
+                    success[w],
+                    steps[w],
+                    round(checksum[w], 4),
+                    goals_met=most_goals[w],
+                    num_goals=num_goals,
+                )
             )
             if keep_video:
                 name = f"{cfg.suite}_task{task_id}_init{init_id}_{'success' if success[w] else 'fail'}.mp4"
@@ -280,7 +307,7 @@ def run_episodes(
                     success=success[w],
                 )
             finished[w] += 1
-            steps[w], checksum[w], success[w], frames[w] = 0, 0.0, False, []
+            steps[w], checksum[w], success[w], most_goals[w], frames[w] = 0, 0.0, False, 0, []
             bar.update(1)
             bar.set_postfix(success=f"{sum(r.success for r in results)}/{len(results)}")
             if num_envs == 1 and finished[w] < len(queues[w]):

@@ -6,7 +6,7 @@ Example:
     >>> from stemvla.evaluation.rollout import EpisodeResult
     >>> summary = summarize([EpisodeResult("libero_object", 0, 0, True, 90, 1.0)], EvalConfig(num_episodes=1))
     >>> summary["success_rate"], markdown_table(summary).splitlines()[-1]
-    (1.0, '| **libero_object** | all | | **100.0%** | [20.7, 100.0] | 1 | |')
+    (1.0, '| **libero_object** | all | | **100.0%** | [20.7, 100.0] | 1 | |  |')
 """
 
 from __future__ import annotations
@@ -33,11 +33,15 @@ def summarize(
     """Per-task and per-suite success with 95% Wilson intervals, plus the protocol settings.
 
     ``protocols`` (task id -> :class:`TaskProtocol`) adds each task's instruction and, when it is
-    another task's, whose init states its episodes started from.
+    another task's, whose init states its episodes started from. ``goals_met`` / ``goals`` add up,
+    over the episodes, the most goal predicates that held at once and the task's predicate count.
     """
     tasks: dict[str, Any] = {}
     for r in results:
-        t = tasks.setdefault(str(r.task_id), {"successes": 0, "episodes": 0, "faults": 0, "steps": []})
+        t = tasks.setdefault(
+            str(r.task_id),
+            {"successes": 0, "episodes": 0, "faults": 0, "steps": [], "goals_met": 0, "goals": 0},
+        )
         t["faults"] += int(r.fault is not None)
         p = (protocols or {}).get(r.task_id)
         if p is not None:
@@ -46,6 +50,8 @@ def summarize(
         t["successes"] += int(r.success)
         t["episodes"] += 1
         t["steps"].append(r.steps)
+        t["goals_met"] += r.goals_met
+        t["goals"] += r.num_goals
     for t in tasks.values():
         t["success_rate"] = t["successes"] / max(t["episodes"], 1)
         t["ci95"] = list(wilson_interval(t["successes"], t["episodes"]))
@@ -58,6 +64,8 @@ def summarize(
         "successes": k,
         "episodes": n,
         "faults": sum(r.fault is not None for r in results),  # simulator failures, counted as failed episodes
+        "goals_met": sum(r.goals_met for r in results),
+        "goals": sum(r.num_goals for r in results),
         "tasks": tasks,
         "protocol": {
             "replan_every": cfg.replan_every,
@@ -88,8 +96,15 @@ _INSTRUCTION_NOTE = {
 }
 
 
+def _goals_text(counts: dict[str, Any]) -> str:
+    """``"k/n"`` goal predicates met (empty for results without the count)."""
+    return f"{counts['goals_met']}/{counts['goals']}" if counts.get("goals") else ""
+
+
 def markdown_table(summary: dict[str, Any]) -> str:
-    """The success table (one row per task, then the suite) as markdown."""
+    """The success table (one row per task, then the suite) as markdown; "goals met" counts, over the
+    episodes, the most of the task's goal predicates that held at once (a two-stage task's failed
+    episodes that did one stage count 1 of 2)."""
     p = summary["protocol"]
     lines = [
         f"Replan every {p['replan_every']} steps, max {p['max_steps']} steps, {p['settle_steps']} settle steps, "
@@ -118,8 +133,8 @@ def markdown_table(summary: dict[str, Any]) -> str:
             else []
         ),
         "",
-        "| suite | task | instruction | success | 95% CI | episodes | mean steps |",
-        "|---|---|---|---|---|---|---|",
+        "| suite | task | instruction | success | 95% CI | episodes | mean steps | goals met |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for task, t in summary["tasks"].items():
         lo, hi = t["ci95"]
@@ -128,11 +143,11 @@ def markdown_table(summary: dict[str, Any]) -> str:
             said += f" (init states of task {t['init_states_task']})"
         lines.append(
             f"| {summary['suite']} | {task} | {said} | {100 * t['success_rate']:.1f}% "
-            f"| [{100 * lo:.1f}, {100 * hi:.1f}] | {t['episodes']} | {t['mean_steps']:.0f} |"
+            f"| [{100 * lo:.1f}, {100 * hi:.1f}] | {t['episodes']} | {t['mean_steps']:.0f} | {_goals_text(t)} |"
         )
     lo, hi = summary["ci95"]
     lines.append(
         f"| **{summary['suite']}** | all | | **{100 * summary['success_rate']:.1f}%** "
-        f"| [{100 * lo:.1f}, {100 * hi:.1f}] | {summary['episodes']} | |"
+        f"| [{100 * lo:.1f}, {100 * hi:.1f}] | {summary['episodes']} | | {_goals_text(summary)} |"
     )
     return "\n".join(lines) + "\n"

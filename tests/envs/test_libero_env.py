@@ -11,6 +11,7 @@ import pytest
 import torch
 from tensordict.nn import TensorDictModule
 from torchrl.envs import check_env_specs
+from torchrl.envs.utils import step_mdp
 
 from stemvla import keys
 from stemvla.envs.chunking import receding_horizon
@@ -21,6 +22,7 @@ from stemvla.envs.libero import (
     make_libero_env,
     num_tasks,
     task_bddl_instruction,
+    task_goal,
     task_init_states,
     task_instruction,
     task_names,
@@ -90,7 +92,6 @@ def env(encoder):
 
 
 @pytest.mark.libero
-@pytest.mark.libero
 def test_task_helpers():
     assert num_tasks(SUITE) == 10
     assert len(task_names(SUITE)) == 10
@@ -129,6 +130,31 @@ def test_instruction_and_init_states_of_another_task():
 
 
 @pytest.mark.libero
+def test_goals_met_counts_the_goal_predicates_that_hold():
+    # LIBERO-10 task 0 wants two cans in the basket: with one dropped in, one of two holds (no success)
+    assert task_goal("libero_10", 0) == [
+        ("in", "alphabet_soup_1", "basket_1_contain_region"),
+        ("in", "tomato_sauce_1", "basket_1_contain_region"),
+    ]
+    env = make_libero_env(
+        "libero_10", 0, image_size=32, settle_steps=1, render_mode="lowpoly", init_state_ids=[0]
+    )
+    try:
+        td = env.reset()
+        assert td[keys.GOALS_MET].tolist() == [0]
+        bddl = env.base_env._env.env
+        joint = bddl.objects_dict["alphabet_soup_1"].joints[-1]
+        pose = bddl.sim.data.get_joint_qpos(joint).copy()
+        pose[:3] = bddl.sim.data.body_xpos[bddl.obj_body_id["basket_1"]] + np.array([0.0, 0.0, 0.08])
+        bddl.sim.data.set_joint_qpos(joint, pose)
+        bddl.sim.forward()
+        for _ in range(10):  # the can falls into the basket
+            td = step_mdp(env.step(td.set(keys.ACTION, torch.tensor([0.0] * 6 + [-1.0]))))
+        assert td[keys.GOALS_MET].tolist() == [1] and not td[keys.SUCCESS].item()
+    finally:
+        env.close()
+
+
 @pytest.mark.libero
 def test_build_defaults(env):
     base = env.base_env
@@ -137,7 +163,6 @@ def test_build_defaults(env):
     assert base.flip_image and base.wrist_camera == "robot0_eye_in_hand" and base.camera == "agentview"
 
 
-@pytest.mark.libero
 @pytest.mark.libero
 def test_reset_schema_and_history_start(env, encoder):
     td = env.reset()
@@ -156,7 +181,6 @@ def test_reset_schema_and_history_start(env, encoder):
 
 
 @pytest.mark.libero
-@pytest.mark.libero
 def test_step_history_features_and_success(env, encoder):
     encoder.calls = 0
     roll = env.rollout(3)
@@ -174,12 +198,10 @@ def test_step_history_features_and_success(env, encoder):
 
 
 @pytest.mark.libero
-@pytest.mark.libero
 def test_check_env_specs(env):
     check_env_specs(env)
 
 
-@pytest.mark.libero
 @pytest.mark.libero
 def test_receding_horizon_on_libero(env):
     calls = []
@@ -200,7 +222,6 @@ def test_receding_horizon_on_libero(env):
     assert (z.diff() > 0).all()  # the executed actions moved the end effector up
 
 
-@pytest.mark.libero
 @pytest.mark.libero
 def test_fast_render_mode_and_two_envs_in_one_process(env):
     import mujoco
@@ -264,7 +285,6 @@ def test_lowpoly_render_mode_draws_fewer_triangles_with_the_same_physics():
         make_libero_env(SUITE, TASK, render_mode="wireframe")
 
 
-@pytest.mark.libero
 @pytest.mark.libero
 def test_parallel_env_two_workers():
     # no hard reset and no wrist camera: this checks the ParallelEnv plumbing, cheaply

@@ -34,3 +34,16 @@ def test_summary_and_table_name_each_task_instruction_and_scene() -> None:
     table = markdown_table(summary)
     assert "Swapped instructions" in table
     assert '| libero_goal | 7 | "turn on the stove" (init states of task 1) | 100.0% |' in table
+
+
+def test_goal_predicates_met_add_up_per_task_and_suite() -> None:
+    # a two-stage task: one episode did both stages, one did the first, one nothing
+    results = [
+        EpisodeResult("libero_10", 0, i, i == 0, 100, 1.0, goals_met=met, num_goals=2)
+        for i, met in enumerate((2, 1, 0))
+    ]
+    summary = summarize(results, EvalConfig(suite="libero_10", tasks=(0,), num_episodes=3))
+    assert (summary["tasks"]["0"]["goals_met"], summary["tasks"]["0"]["goals"]) == (3, 6)
+    assert (summary["goals_met"], summary["goals"]) == (3, 6)
+    table = markdown_table(summary)
+    assert "| goals met |" in table and table.splitlines()[-1].endswith("| | 3/6 |")

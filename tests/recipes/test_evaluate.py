@@ -40,6 +40,9 @@ def test_evaluate_in_libero_is_reproducible(tmp_path: Path, tiny_checkpoint: Pat
     assert first["episodes"] == 2 and first["protocol"]["replan_every"] == 2
     assert [e["init_state_id"] for e in first["episodes_detail"]] == [0, 1]
     assert all(e["steps"] == 6 for e in first["episodes_detail"])
+    # LIBERO-Object goals are one predicate; six steps of a tiny policy meet none of them
+    assert [(e["goals_met"], e["num_goals"]) for e in first["episodes_detail"]] == [(0, 1), (0, 1)]
+    assert (first["goals_met"], first["goals"]) == (0, 2)
     assert len(list((tmp_path / "a" / "videos").glob("*.mp4"))) == 1
     assert (tmp_path / "a" / "results.md").read_text().startswith("Replan every 2 steps")
     assert first["env_steps"] == 12 and first["env_steps_per_s"] > 0
