@@ -84,10 +84,32 @@ def generate_demos(cfg: TrainConfig, image_size: int, *, progress: bool = True) 
         cmd.append("--no-progress")
     print(f"[stemvla] generating demos: {' '.join(cmd[1:])}", flush=True)
     done = subprocess.run(cmd, check=False)
-    missing = short_demo_files(files, cfg.data.num_demos)
-    if done.returncode != 0 or missing:
-        raise RunError(
-            f"demo generation failed (exit {done.returncode}); missing {[str(m) for m in missing]}"
+    return check_generated(files, cfg.data.num_demos, done.returncode)
+
+
+def check_generated(files: list[Path], num_demos: int, returncode: int) -> list[Path]:
+    """The demo files after a generator run: a failed run or a task without any demo is a
+    :class:`RunError`; a task the expert solved fewer than ``num_demos`` times within its attempts
+    (``generate_demos --max-attempts``) is trained on as it is, with one warning line naming it.
+
+    Example:
+        >>> check_generated([Path("/nonexistent_demo.hdf5")], 20, 0)
+        Traceback (most recent call last):
+        ...
+        stemvla.training.errors.RunError: demo generation wrote no demos for ['/nonexistent_demo.hdf5']
+    """
+    from stemvla.data.hdf5_writer import count_demos
+
+    if returncode != 0:
+        raise RunError(f"demo generation failed (exit {returncode}); see its output above")
+    empty = [str(f) for f in files if not count_demos(f)]
+    if empty:
+        raise RunError(f"demo generation wrote no demos for {empty}")
+    for f in short_demo_files(files, num_demos):
+        print(
+            f"[stemvla] {f.name}: {count_demos(f)} of {num_demos} demos (the expert's attempts ran out); "
+            "training on them",
+            flush=True,
         )
     return files
 

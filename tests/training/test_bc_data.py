@@ -10,6 +10,7 @@ import torch
 from stemvla.configs.train import ConfigError, train_config
 from stemvla.training import RunError, init_distributed
 from stemvla.training.bc_data import (
+    check_generated,
     count_steps,
     demo_dir,
     make_bc_buffers,
@@ -39,6 +40,22 @@ def test_a_demo_file_with_fewer_demos_than_asked_is_short(tmp_path: Path) -> Non
     missing = tmp_path / "missing_demo.hdf5"
     assert short_demo_files([two, one, missing], 2) == [one, missing]
     assert short_demo_files([two, one], 1) == []
+
+
+def test_a_task_the_expert_filled_only_in_part_is_trained_on_and_named(tmp_path: Path, capsys) -> None:
+    # the generator ran out of attempts on one task (LIBERO-Goal task 3 under DART noise): the run
+    # goes on with what it got; a task with no demo, or a failed generator, stops it
+    from stemvla.data.hdf5_writer import DemoData, FileAttrs, write_libero_hdf5
+
+    full, part = tmp_path / "full_demo.hdf5", tmp_path / "part_demo.hdf5"
+    write_libero_hdf5(full, [DemoData.dummy(3), DemoData.dummy(4)], FileAttrs.dummy())
+    write_libero_hdf5(part, [DemoData.dummy(3)], FileAttrs.dummy())
+    assert check_generated([full, part], 2, 0) == [full, part]
+    assert "part_demo.hdf5: 1 of 2 demos (the expert's attempts ran out)" in capsys.readouterr().out
+    with pytest.raises(RunError, match=r"wrote no demos for \[.*missing_demo.hdf5'\]"):
+        check_generated([full, tmp_path / "missing_demo.hdf5"], 2, 0)
+    with pytest.raises(RunError, match=r"demo generation failed \(exit 1\)"):
+        check_generated([full, part], 2, 1)
 
 
 def test_synthetic_source_is_seeded() -> None:
