@@ -236,7 +236,15 @@ def run_episodes(
             init_id = queues[w][finished[w]]
             results.append(
                 EpisodeResult(
-                    cfg.suite, task_id, init_id, False, steps[w], 0.0, reason, most_goals[w], num_goals
+                    cfg.suite,
+                    task_id,
+                    init_id,
+                    False,
+                    steps[w],
+                    0.0,
+                    fault=reason,
+                    goals_met=most_goals[w],
+                    num_goals=num_goals,
                 )
             )
             finished[w] += 1
