@@ -54,7 +54,7 @@ from stemvla import keys  # noqa: E402
 from stemvla.envs.lowpoly import decimate_visual_meshes  # noqa: E402
 from stemvla.envs.parallel import YieldingParallelEnv  # noqa: E402
 from stemvla.envs.render_gate import RenderGate  # noqa: E402
-from stemvla.envs.soft_reset import reset_gripper_commands  # noqa: E402
+from stemvla.envs.soft_reset import clear_solver_warmstart, reset_gripper_commands  # noqa: E402
 from stemvla.envs.suites import SUITE_MAX_STEPS  # noqa: E402
 from stemvla.envs.transforms import (  # noqa: E402
     DatasetStateTransform,
@@ -377,6 +377,21 @@ class _LiberoEnv(LiberoEnv):
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs: Any) -> TensorDictBase:
         self._make_current()  # a hard reset makes a new context current itself; a soft one does not
         reset_gripper_commands(self._env)
+        inner, set_state = self._env, self._env.set_init_state
+
+        def set_init_state(state: np.ndarray) -> Any:
+            clear_solver_warmstart(inner)  # torchrl's _reset sets the state right after the placement
+            return set_state(state)
+
+        inner.set_init_state = set_init_state
+        try:
+            return self._reset_rendering_last_settle_step(tensordict, **kwargs)
+        finally:
+            del inner.set_init_state
+
+    def _reset_rendering_last_settle_step(
+        self, tensordict: TensorDictBase | None, **kwargs: Any
+    ) -> TensorDictBase:
         if self.settle_steps < 1 or self._render_settle_steps:
             self._render_gate().skip = frozenset()
             return super()._reset(tensordict, **kwargs)

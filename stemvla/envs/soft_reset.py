@@ -1,8 +1,8 @@
-"""What a robosuite soft reset keeps and a hard reset does not, undone at every reset.
+"""What a reset and ``set_init_state`` keep from the simulation before them, undone at every reset.
 
 Used by the policy env (:mod:`stemvla.envs.libero`) and the scripted expert
 (:mod:`stemvla.envs.expert`), so that an episode never depends on the one before it in the same
-simulator (``tests/envs/test_episode_independence.py``).
+simulator, nor on the placement robosuite samples at reset (``tests/envs/test_episode_independence.py``).
 """
 
 from __future__ import annotations
@@ -11,7 +11,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["reset_gripper_commands"]
+__all__ = ["clear_solver_warmstart", "reset_gripper_commands"]
 
 
 def reset_gripper_commands(env: Any) -> None:
@@ -37,3 +37,22 @@ def reset_gripper_commands(env: Any) -> None:
         for gripper in grippers.values() if isinstance(grippers, dict) else [grippers]:
             if gripper is not None and hasattr(gripper, "current_action"):
                 gripper.current_action = np.zeros_like(gripper.current_action)
+
+
+def clear_solver_warmstart(env: Any) -> None:
+    """Zero MuJoCo's constraint-solver warm start (``qacc_warmstart``), which setting a state keeps.
+
+    ``mj_step`` starts its solver from the accelerations of the step before. ``set_init_state`` loads
+    positions and velocities, not those, so an episode's first steps start from whatever the simulator
+    did last: robosuite's random placement at reset, or the previous episode. The solver then lands
+    on the same contact forces to within rounding, but not bitwise, and contact amplifies the last-bit
+    difference into a different episode, so the same actions from the same init state did not repeat
+    across fresh envs. Call it right before ``set_init_state``; ``env`` is a LIBERO
+    ``OffScreenRenderEnv`` or the robosuite env inside it.
+
+    Example:
+        >>> env = make_expert_env("libero_object", 0)  # doctest: +SKIP
+        >>> env.reset(); clear_solver_warmstart(env); env.set_init_state(state)  # doctest: +SKIP
+    """
+    base = getattr(env, "env", env)
+    base.sim.data.qacc_warmstart[:] = 0.0

@@ -18,7 +18,7 @@ import numpy as np
 
 from stemvla.envs.expert.config import SETTLE_ACTION, ExpertConfig, Phase
 from stemvla.envs.expert.controller import ScriptedExpert
-from stemvla.envs.soft_reset import reset_gripper_commands
+from stemvla.envs.soft_reset import clear_solver_warmstart, reset_gripper_commands
 from stemvla.envs.suites import SETTLE_STEPS as NUM_SETTLE_STEPS
 
 _DONE_PATIENCE = 15  # steps an episode waits for success once every sub-goal is carried out
@@ -114,6 +114,7 @@ def settle(
     if on_reset is not None:
         on_reset(env)
     if init_state is not None:
+        clear_solver_warmstart(env)  # else the first steps start from the placement reset() sampled
         env.set_init_state(init_state)
     for _ in range(num_steps):
         env.step(SETTLE_ACTION.copy())
