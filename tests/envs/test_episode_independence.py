@@ -24,28 +24,22 @@ WATCH = [keys.IMAGE, keys.WRIST_IMAGE, keys.STATE, keys.HISTORY_IMAGE, keys.HIST
 KW = dict(image_size=64, history=2, init_state_mode="cycle", render_mode="fast")
 
 
-@pytest.fixture(scope="module")
-def expert_actions() -> torch.Tensor:
-    """The expert's successful episode from init state 3: it grasps, so its steps are in contact."""
+@pytest.mark.libero
+def test_the_episode_after_a_success_starts_like_a_fresh_one():
     torch.set_num_threads(1)
     expert = run_expert_episode(
         make_expert_env(SUITE, TASK), load_init_states(SUITE, TASK)[3], SUITE_MAX_STEPS[SUITE]
     )
     assert expert.success and expert.actions[-1, -1] > 0  # ends holding the object: the case that leaked
-    return torch.as_tensor(expert.actions, dtype=torch.float32)
+    actions = torch.as_tensor(expert.actions, dtype=torch.float32)
 
-
-@pytest.mark.libero
-def test_the_episode_after_a_success_starts_like_a_fresh_one(expert_actions):
-    actions, kw = expert_actions, KW
-
-    fresh = make_libero_env(SUITE, TASK, init_state_ids=[0], **kw)
+    fresh = make_libero_env(SUITE, TASK, init_state_ids=[0], **KW)
     try:
         first = fresh.reset()
     finally:
         fresh.close()
 
-    env = make_libero_env(SUITE, TASK, init_state_ids=[3, 0], **kw)  # soft resets, one model
+    env = make_libero_env(SUITE, TASK, init_state_ids=[3, 0], **KW)  # soft resets, one model
     try:
         td = env.reset()
         for action in actions:  # the expert's successful episode from init state 3, replayed
